@@ -1,0 +1,79 @@
+//! The one error type of `panoloc`.
+
+use core::fmt;
+
+/// Everything that can go wrong in `panoloc`. Every public function returns it
+/// instead of panicking.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Error {
+    /// The blob is shorter than its header or than the length it declares.
+    Truncated,
+    /// The blob does not start with the panoloc magic bytes.
+    BadMagic,
+    /// The blob was written for a format version this library does not read.
+    UnsupportedVersion,
+    /// The blob is longer than the length its header declares.
+    LengthMismatch,
+    /// The CRC-32 stored in the header does not match the blob's bytes.
+    BadChecksum,
+    /// A header field holds a value that is out of range or inconsistent.
+    BadHeader,
+    /// A section-table entry points outside the blob, overlaps another, is
+    /// misaligned or has a length that does not match its element count.
+    BadSection,
+    /// An op record names an unknown op, a missing tensor, a wrong shape or an
+    /// arena region outside the plan.
+    BadGraph,
+    /// A spherical sampling table is inconsistent with its layer.
+    BadTable,
+    /// The blob bytes (or the arena) are not aligned to 16 bytes in memory.
+    Misaligned,
+    /// This target cannot run the blob (for example a big-endian CPU).
+    Unsupported,
+    /// The input slice does not have the length the model expects.
+    WrongInputSize,
+    /// The output slice does not have the descriptor length.
+    WrongOutputSize,
+    /// The input contains NaN or infinity.
+    NonFiniteInput,
+    /// The arena is smaller than [`crate::Model::arena_bytes`].
+    ArenaTooSmall,
+    /// The model is for the other branch (image vs point cloud).
+    WrongBranch,
+}
+
+impl Error {
+    /// A short static description.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Error::Truncated => "blob truncated",
+            Error::BadMagic => "not a panoloc blob (bad magic)",
+            Error::UnsupportedVersion => "unsupported blob format version",
+            Error::LengthMismatch => "blob longer than its declared length",
+            Error::BadChecksum => "blob checksum mismatch",
+            Error::BadHeader => "invalid blob header field",
+            Error::BadSection => "invalid blob section table entry",
+            Error::BadGraph => "invalid op record in blob",
+            Error::BadTable => "invalid spherical sampling table",
+            Error::Misaligned => "buffer not aligned to 16 bytes",
+            Error::Unsupported => "blob not supported on this target",
+            Error::WrongInputSize => "input has the wrong size",
+            Error::WrongOutputSize => "output has the wrong size",
+            Error::NonFiniteInput => "input contains NaN or infinity",
+            Error::ArenaTooSmall => "arena smaller than the model needs",
+            Error::WrongBranch => "model is for the other branch",
+        }
+    }
+}
+
+impl fmt::Display for Error {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl core::error::Error for Error {}
+
+/// `Result` with [`Error`].
+pub type Result<T> = core::result::Result<T, Error>;

@@ -1,0 +1,422 @@
+//! Blob format v1: the flash image that `weights-tool convert` writes and
+//! [`crate::Model::from_blob`] reads in place.
+//!
+//! All integers are little-endian `u32` unless said otherwise.
+//!
+//! ```text
+//! offset  size  field
+//! 0       8     magic  b"PANOLOC\0"
+//! 8       4     version (= 1)
+//! 12      4     total_bytes: length of the whole blob
+//! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
+//! 20      4     branch: 1 = image, 2 = point cloud
+//! 24      4     flags: bit 0 spherical backbone, bit 1 attention, bits 8..15 precision
+//! 28      4     section_count
+//! 32      4     arena_bytes: size of the activation arena the plan needs
+//! 36      4     input_offset: arena byte offset of the input tensor
+//! 40      12    input_dims: image [3, H, W]; points [N, 3, 0]
+//! 52      4     output_offset: arena byte offset of the descriptor
+//! 56      4     descriptor_len (number of f32)
+//! 60      4     reserved (0)
+//! 64      16*n  section table: n entries of {dtype, offset, bytes, elems}
+//! ...           sections, each starting at a multiple of 16, in ascending order,
+//!               not overlapping, the last one ending exactly at total_bytes
+//!               (padding between sections is zero)
+//! ```
+//!
+//! Section 0 holds the op list ([`DType::Ops`]: records of [`OP_RECORD_BYTES`]
+//! bytes, see [`crate::graph`]); the others hold weights and spherical tables
+//! that ops refer to by section index. Every section is aligned to 16 bytes
+//! relative to the blob start, and the blob itself must sit at a 16-byte aligned
+//! address, so weights are read in place (zero copy) from flash.
+//!
+//! Loading checks, in order: length >= header, magic, version, declared length,
+//! CRC, then every header field and section entry; op records are checked by
+//! [`crate::graph`]. Any failure is an [`Error`], never a panic.
+
+use crate::error::{Error, Result};
+
+/// The first eight bytes of every blob.
+pub const MAGIC: [u8; 8] = *b"PANOLOC\0";
+/// The format version this library reads and writes.
+pub const VERSION: u32 = 1;
+/// Size of the fixed header.
+pub const HEADER_BYTES: usize = 64;
+/// Size of one section-table entry.
+pub const SECTION_ENTRY_BYTES: usize = 16;
+/// Alignment of every section (and of the blob in memory).
+pub const ALIGN: usize = 16;
+/// Size of one op record in section 0.
+pub const OP_RECORD_BYTES: usize = 64;
+/// Upper bound on sections, so that a corrupt count cannot make validation slow.
+pub const MAX_SECTIONS: usize = 4096;
+
+/// Byte offsets of the header fields (used by the writer and by tests).
+pub mod field {
+    /// `version`
+    pub const VERSION: usize = 8;
+    /// `total_bytes`
+    pub const TOTAL_BYTES: usize = 12;
+    /// `crc32`
+    pub const CRC: usize = 16;
+    /// `branch`
+    pub const BRANCH: usize = 20;
+    /// `flags`
+    pub const FLAGS: usize = 24;
+    /// `section_count`
+    pub const SECTION_COUNT: usize = 28;
+    /// `arena_bytes`
+    pub const ARENA_BYTES: usize = 32;
+    /// `input_offset`
+    pub const INPUT_OFFSET: usize = 36;
+    /// `input_dims`
+    pub const INPUT_DIMS: usize = 40;
+    /// `output_offset`
+    pub const OUTPUT_OFFSET: usize = 52;
+    /// `descriptor_len`
+    pub const DESCRIPTOR_LEN: usize = 56;
+    /// `reserved`
+    pub const RESERVED: usize = 60;
+}
+
+/// Header flag: the image backbone uses spherical convolutions.
+pub const FLAG_SPHERICAL: u32 = 1;
+/// Header flag: the model applies squeeze-and-excitation attention.
+pub const FLAG_ATTENTION: u32 = 2;
+
+/// Which network a blob holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Branch {
+    /// The 360-image branch (input 3 x H x W).
+    Image,
+    /// The point-cloud branch (input N x 3).
+    Points,
+}
+
+impl Branch {
+    /// The header code.
+    pub const fn code(self) -> u32 {
+        match self {
+            Branch::Image => 1,
+            Branch::Points => 2,
+        }
+    }
+    /// From the header code.
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(Branch::Image),
+            2 => Some(Branch::Points),
+            _ => None,
+        }
+    }
+}
+
+/// Storage precision of the weights (flags bits 8..15).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Precision {
+    /// 32-bit float weights.
+    F32,
+    /// 16-bit float weights, computed in f32.
+    F16,
+}
+
+impl Precision {
+    /// The code stored in flags bits 8..15.
+    pub const fn code(self) -> u32 {
+        match self {
+            Precision::F32 => 0,
+            Precision::F16 => 1,
+        }
+    }
+    /// From the flags code.
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Precision::F32),
+            1 => Some(Precision::F16),
+            _ => None,
+        }
+    }
+}
+
+/// Element type of a section.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    /// Op records (section 0 only).
+    Ops,
+    /// `f32`
+    F32,
+    /// `f16` (IEEE half)
+    F16,
+    /// `u32`
+    U32,
+    /// `u16`
+    U16,
+}
+
+impl DType {
+    /// The section-table code.
+    pub const fn code(self) -> u32 {
+        match self {
+            DType::Ops => 1,
+            DType::F32 => 2,
+            DType::F16 => 3,
+            DType::U32 => 4,
+            DType::U16 => 5,
+        }
+    }
+    /// From the section-table code.
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(DType::Ops),
+            2 => Some(DType::F32),
+            3 => Some(DType::F16),
+            4 => Some(DType::U32),
+            5 => Some(DType::U16),
+            _ => None,
+        }
+    }
+    /// Bytes per element (an op record for [`DType::Ops`]).
+    pub const fn size(self) -> usize {
+        match self {
+            DType::Ops => OP_RECORD_BYTES,
+            DType::F32 | DType::U32 => 4,
+            DType::F16 | DType::U16 => 2,
+        }
+    }
+}
+
+/// One validated section: a typed, aligned byte range of the blob.
+#[derive(Clone, Copy, Debug)]
+pub struct Section<'a> {
+    /// Element type.
+    pub dtype: DType,
+    /// Number of elements.
+    pub elems: usize,
+    /// The bytes (`elems * dtype.size()` of them, 16-byte aligned in memory).
+    pub bytes: &'a [u8],
+}
+
+/// The validated header fields.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Header {
+    /// Which network.
+    pub branch: Branch,
+    /// Weight precision.
+    pub precision: Precision,
+    /// Spherical backbone (image branch).
+    pub spherical: bool,
+    /// Squeeze-and-excitation applied.
+    pub attention: bool,
+    /// Number of sections.
+    pub section_count: usize,
+    /// Arena bytes the plan needs.
+    pub arena_bytes: usize,
+    /// Arena offset of the input tensor.
+    pub input_offset: usize,
+    /// Input dims: image `[3, H, W]`, points `[N, 3, 0]`.
+    pub input_dims: [usize; 3],
+    /// Arena offset of the descriptor.
+    pub output_offset: usize,
+    /// Descriptor length.
+    pub descriptor_len: usize,
+}
+
+/// Reads a little-endian `u32` at `at`, or `Truncated`.
+pub fn read_u32(bytes: &[u8], at: usize) -> Result<u32> {
+    let end = at.checked_add(4).ok_or(Error::Truncated)?;
+    let b = bytes.get(at..end).ok_or(Error::Truncated)?;
+    Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+}
+
+fn read_usize(bytes: &[u8], at: usize) -> Result<usize> {
+    read_u32(bytes, at).map(|v| v as usize)
+}
+
+/// CRC-32 (IEEE 802.3, reflected, as zlib) of `bytes`, with the four bytes at
+/// `skip..skip + 4` read as zero (the header's own CRC field).
+pub fn crc32_skipping(bytes: &[u8], skip: usize) -> u32 {
+    let (head, rest) = bytes.split_at(skip.min(bytes.len()));
+    let tail = rest.get(4..).unwrap_or(&[]);
+    let zeros = &[0u8; 4][..rest.len().min(4)];
+    !crc_update(crc_update(crc_update(!0, head), zeros), tail)
+}
+
+/// CRC-32 (IEEE) of `bytes`.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    !crc_update(!0, bytes)
+}
+
+fn crc_update(mut crc: u32, bytes: &[u8]) -> u32 {
+    for &b in bytes {
+        crc = CRC_TABLE[((crc ^ b as u32) & 0xFF) as usize] ^ (crc >> 8);
+    }
+    crc
+}
+
+const CRC_TABLE: [u32; 256] = {
+    let mut table = [0u32; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut c = i as u32;
+        let mut k = 0;
+        while k < 8 {
+            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            k += 1;
+        }
+        table[i] = c;
+        i += 1;
+    }
+    table
+};
+
+/// A blob whose header, checksum and section table have been validated.
+#[derive(Clone, Copy, Debug)]
+pub struct Blob<'a> {
+    bytes: &'a [u8],
+    header: Header,
+}
+
+impl<'a> Blob<'a> {
+    /// Validates `bytes` as a v1 blob. Does not look inside sections.
+    pub fn parse(bytes: &'a [u8]) -> Result<Self> {
+        if bytes.len() < HEADER_BYTES {
+            return Err(Error::Truncated);
+        }
+        if bytes.get(..8) != Some(&MAGIC[..]) {
+            return Err(Error::BadMagic);
+        }
+        if read_u32(bytes, field::VERSION)? != VERSION {
+            return Err(Error::UnsupportedVersion);
+        }
+        let total = read_usize(bytes, field::TOTAL_BYTES)?;
+        if bytes.len() < total || total < HEADER_BYTES {
+            return Err(Error::Truncated);
+        }
+        if bytes.len() > total {
+            return Err(Error::LengthMismatch);
+        }
+        if crc32_skipping(bytes, field::CRC) != read_u32(bytes, field::CRC)? {
+            return Err(Error::BadChecksum);
+        }
+        if (bytes.as_ptr() as usize) % ALIGN != 0 {
+            return Err(Error::Misaligned);
+        }
+        if cfg!(target_endian = "big") {
+            return Err(Error::Unsupported);
+        }
+        let header = parse_header(bytes)?;
+        let blob = Blob { bytes, header };
+        blob.check_sections()?;
+        Ok(blob)
+    }
+
+    /// The header fields.
+    pub fn header(&self) -> &Header {
+        &self.header
+    }
+
+    /// The whole blob.
+    pub fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+
+    /// Section `index`, or `BadGraph` if there is none.
+    pub fn section(&self, index: usize) -> Result<Section<'a>> {
+        if index >= self.header.section_count {
+            return Err(Error::BadGraph);
+        }
+        let (dtype, start, len, elems) =
+            self.raw_entry(index).map_err(|_| Error::BadGraph)?;
+        let bytes = self.bytes.get(start..start + len).ok_or(Error::BadGraph)?;
+        Ok(Section { dtype, elems, bytes })
+    }
+
+    fn raw_entry(&self, index: usize) -> Result<(DType, usize, usize, usize)> {
+        let at = HEADER_BYTES + index * SECTION_ENTRY_BYTES;
+        let dtype = DType::from_code(read_u32(self.bytes, at)?).ok_or(Error::BadSection)?;
+        let offset = read_usize(self.bytes, at + 4)?;
+        let len = read_usize(self.bytes, at + 8)?;
+        let elems = read_usize(self.bytes, at + 12)?;
+        Ok((dtype, offset, len, elems))
+    }
+
+    fn check_sections(&self) -> Result<()> {
+        let count = self.header.section_count;
+        let table_end = HEADER_BYTES + count * SECTION_ENTRY_BYTES;
+        if table_end > self.bytes.len() {
+            return Err(Error::BadSection);
+        }
+        let mut cursor = table_end;
+        for index in 0..count {
+            let (dtype, offset, len, elems) = self.raw_entry(index)?;
+            if (dtype == DType::Ops) != (index == 0) {
+                return Err(Error::BadSection);
+            }
+            let expected = elems.checked_mul(dtype.size()).ok_or(Error::BadSection)?;
+            let end = offset.checked_add(len).ok_or(Error::BadSection)?;
+            if len != expected || offset % ALIGN != 0 || offset < cursor || end > self.bytes.len()
+            {
+                return Err(Error::BadSection);
+            }
+            let padding = self.bytes.get(cursor..offset).ok_or(Error::BadSection)?;
+            if padding.iter().any(|&b| b != 0) {
+                return Err(Error::BadSection);
+            }
+            cursor = end;
+        }
+        if cursor != self.bytes.len() {
+            return Err(Error::BadSection);
+        }
+        Ok(())
+    }
+}
+
+fn parse_header(bytes: &[u8]) -> Result<Header> {
+    let branch = Branch::from_code(read_u32(bytes, field::BRANCH)?).ok_or(Error::BadHeader)?;
+    let flags = read_u32(bytes, field::FLAGS)?;
+    if flags & !(0xFF00 | FLAG_SPHERICAL | FLAG_ATTENTION) != 0 {
+        return Err(Error::BadHeader);
+    }
+    let precision = Precision::from_code((flags >> 8) & 0xFF).ok_or(Error::BadHeader)?;
+    let section_count = read_usize(bytes, field::SECTION_COUNT)?;
+    if section_count == 0 || section_count > MAX_SECTIONS {
+        return Err(Error::BadHeader);
+    }
+    let dims = [
+        read_usize(bytes, field::INPUT_DIMS)?,
+        read_usize(bytes, field::INPUT_DIMS + 4)?,
+        read_usize(bytes, field::INPUT_DIMS + 8)?,
+    ];
+    let dims_ok = match branch {
+        Branch::Image => dims[0] == 3 && dims[1] > 0 && dims[2] > 0,
+        Branch::Points => dims[0] > 0 && dims[1] == 3 && dims[2] == 0,
+    };
+    let header = Header {
+        branch,
+        precision,
+        spherical: flags & FLAG_SPHERICAL != 0,
+        attention: flags & FLAG_ATTENTION != 0,
+        section_count,
+        arena_bytes: read_usize(bytes, field::ARENA_BYTES)?,
+        input_offset: read_usize(bytes, field::INPUT_OFFSET)?,
+        input_dims: dims,
+        output_offset: read_usize(bytes, field::OUTPUT_OFFSET)?,
+        descriptor_len: read_usize(bytes, field::DESCRIPTOR_LEN)?,
+    };
+    let input_len = dims[0].checked_mul(dims[1]).and_then(|v| v.checked_mul(dims[2].max(1)));
+    let fits = |offset: usize, elems: Option<usize>| {
+        elems
+            .and_then(|e| e.checked_mul(4))
+            .and_then(|b| b.checked_add(offset))
+            .is_some_and(|end| end <= header.arena_bytes && offset % ALIGN == 0)
+    };
+    if !dims_ok
+        || header.descriptor_len == 0
+        || read_u32(bytes, field::RESERVED)? != 0
+        || !fits(header.input_offset, input_len)
+        || !fits(header.output_offset, Some(header.descriptor_len))
+    {
+        return Err(Error::BadHeader);
+    }
+    Ok(header)
+}

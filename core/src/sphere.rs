@@ -1,0 +1,1 @@
+//! Spherical sampling: decoding the per-row tables written by weights-tool.
