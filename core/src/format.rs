@@ -260,7 +260,11 @@ const CRC_TABLE: [u32; 256] = {
         let mut c = i as u32;
         let mut k = 0;
         while k < 8 {
-            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            c = if c & 1 != 0 {
+                0xEDB8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
             k += 1;
         }
         table[i] = c;
@@ -325,10 +329,13 @@ impl<'a> Blob<'a> {
         if index >= self.header.section_count {
             return Err(Error::BadGraph);
         }
-        let (dtype, start, len, elems) =
-            self.raw_entry(index).map_err(|_| Error::BadGraph)?;
+        let (dtype, start, len, elems) = self.raw_entry(index).map_err(|_| Error::BadGraph)?;
         let bytes = self.bytes.get(start..start + len).ok_or(Error::BadGraph)?;
-        Ok(Section { dtype, elems, bytes })
+        Ok(Section {
+            dtype,
+            elems,
+            bytes,
+        })
     }
 
     fn raw_entry(&self, index: usize) -> Result<(DType, usize, usize, usize)> {
@@ -354,8 +361,7 @@ impl<'a> Blob<'a> {
             }
             let expected = elems.checked_mul(dtype.size()).ok_or(Error::BadSection)?;
             let end = offset.checked_add(len).ok_or(Error::BadSection)?;
-            if len != expected || offset % ALIGN != 0 || offset < cursor || end > self.bytes.len()
-            {
+            if len != expected || offset % ALIGN != 0 || offset < cursor || end > self.bytes.len() {
                 return Err(Error::BadSection);
             }
             let padding = self.bytes.get(cursor..offset).ok_or(Error::BadSection)?;
@@ -403,7 +409,9 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         output_offset: read_usize(bytes, field::OUTPUT_OFFSET)?,
         descriptor_len: read_usize(bytes, field::DESCRIPTOR_LEN)?,
     };
-    let input_len = dims[0].checked_mul(dims[1]).and_then(|v| v.checked_mul(dims[2].max(1)));
+    let input_len = dims[0]
+        .checked_mul(dims[1])
+        .and_then(|v| v.checked_mul(dims[2].max(1)));
     let fits = |offset: usize, elems: Option<usize>| {
         elems
             .and_then(|e| e.checked_mul(4))

@@ -1,10 +1,22 @@
-//! panoloc: fixed-size inference for cross-modal (360 image / point cloud) place
-//! recognition, for microcontrollers and hosts alike.
+//! panoloc: fixed-size inference for cross-modal (360 image / point cloud)
+//! place recognition, for microcontrollers and hosts alike.
+//!
+//! `#![no_std]`, no allocation, no panics: a [`Model`] borrows a blob written by
+//! `weights-tool convert` (see [`format`]), the caller supplies an arena of
+//! [`Model::arena_bytes`] bytes, and every failure is an [`Error`].
 #![no_std]
 #![deny(missing_docs)]
+#![deny(clippy::undocumented_unsafe_blocks)]
 
+pub mod arena;
+mod bytes;
 pub mod error;
 pub mod format;
+pub mod graph;
+pub mod kernels;
+pub mod model;
 pub mod sphere;
 
 pub use error::{Error, Result};
+pub use format::{Branch, Header, Precision};
+pub use model::Model;

@@ -1,1 +1,72 @@
-//! Golden tests live in `tests/`.
+//! Shared helpers of the golden tests: paths, golden file reading, error
+//! metrics.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+/// The committed golden folder.
+pub fn golden(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("golden")
+        .join(name)
+}
+
+/// Reads an `.npy` file as f32 with its shape.
+pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    weights_tool::inputs::read_npy_f32(path)
+}
+
+/// Reads an `.npy` file of u8 with its shape.
+pub fn read_u8(path: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let npy = npyz::NpyFile::new(&bytes[..])?;
+    let shape = npy.shape().iter().map(|&d| d as usize).collect();
+    Ok((shape, npy.into_vec::<u8>()?))
+}
+
+/// Euclidean distance.
+pub fn distance(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// Euclidean norm.
+pub fn norm(a: &[f32]) -> f32 {
+    a.iter().map(|x| x * x).sum::<f32>().sqrt()
+}
+
+/// Agreement of computed descriptors with expected ones (both `[m][d]`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Agreement {
+    /// Largest `||got - want|| / ||want||` over the inputs.
+    pub max_rel_l2: f32,
+    /// Largest `||got - want||` divided by the distance from `want` to the
+    /// nearest other expected descriptor.
+    pub max_rel_to_nearest: f32,
+    /// Mean over inputs of the nearest-other distance divided by the norm
+    /// (how distinct the inputs' descriptors are).
+    pub separation: f32,
+}
+
+/// Compares `got` with `want`, both `m` descriptors of `d` floats.
+pub fn agreement(got: &[f32], want: &[f32], d: usize) -> Agreement {
+    let want: Vec<&[f32]> = want.chunks_exact(d).collect();
+    let mut a = Agreement::default();
+    for (i, (g, w)) in got.chunks_exact(d).zip(&want).enumerate() {
+        let err = distance(g, w);
+        let nearest = want
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != i)
+            .map(|(_, o)| distance(w, o))
+            .fold(f32::INFINITY, f32::min);
+        a.max_rel_l2 = a.max_rel_l2.max(err / norm(w));
+        a.max_rel_to_nearest = a.max_rel_to_nearest.max(err / nearest);
+        a.separation += nearest / norm(w) / want.len() as f32;
+    }
+    a
+}

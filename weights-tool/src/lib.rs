@@ -1,4 +1,55 @@
-//! weights-tool: converts reference checkpoints into panoloc blobs.
+//! weights-tool: converts AE-CrossModal checkpoints into panoloc blobs,
+//! inspects blobs and runs them on the host.
 
+pub mod blob_file;
 pub mod checkpoint;
+pub mod fold;
+pub mod import;
+pub mod inputs;
+pub mod inspect;
+pub mod network;
+pub mod plan;
 pub mod sphere_grid;
+pub mod write;
+
+use std::path::Path;
+
+use anyhow::{anyhow, Result};
+use panoloc::format::Precision;
+
+pub use blob_file::AlignedBytes;
+pub use import::{ImportOptions, Variant};
+pub use write::BlobStats;
+
+/// Reads a checkpoint and converts it to a blob.
+pub fn convert(
+    checkpoint: &Path,
+    opts: &ImportOptions,
+    precision: Precision,
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    let sd = checkpoint::load(checkpoint)?;
+    let variant = Variant::detect(&sd)?;
+    let net = import::import(&sd, opts)?;
+    let (blob, stats) = write::write_blob(&net, precision)?;
+    Ok((blob, stats, variant))
+}
+
+/// Runs a blob on each input with `panoloc` and returns the descriptors
+/// concatenated (`inputs.len() * descriptor_len` floats).
+pub fn embed_all(blob: &AlignedBytes, inputs: &[Vec<f32>]) -> Result<Vec<f32>> {
+    let model =
+        panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let mut arena = vec![0u8; model.arena_bytes()];
+    let mut out = vec![0.0; inputs.len() * model.descriptor_len()];
+    for (input, desc) in inputs
+        .iter()
+        .zip(out.chunks_exact_mut(model.descriptor_len()))
+    {
+        match model.header().branch {
+            panoloc::Branch::Image => model.embed_image(input, &mut arena, desc),
+            panoloc::Branch::Points => model.embed_points(input, &mut arena, desc),
+        }
+        .map_err(|e| anyhow!("inference failed: {e}"))?;
+    }
+    Ok(out)
+}

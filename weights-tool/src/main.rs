@@ -1,1 +1,228 @@
-fn main() {}
+//! The `weights-tool` command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use panoloc::format::Precision;
+use weights_tool::{convert, embed_all, inputs, inspect, AlignedBytes, ImportOptions};
+
+/// Converts AE-CrossModal PyTorch checkpoints into panoloc flash blobs,
+/// inspects blobs and runs them on the host.
+#[derive(Parser, Debug)]
+#[command(version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Weight storage precision.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PrecisionArg {
+    /// 32-bit floats.
+    F32,
+    /// 16-bit floats.
+    F16,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Converts a checkpoint (torch.save file or .safetensors) into a blob.
+    Convert {
+        /// The checkpoint (`checkpoint.pth.tar`, `model.ckpt`, `*.safetensors`, ...).
+        checkpoint: PathBuf,
+        /// Where to write the blob.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Image input size HxW.
+        #[arg(long, default_value = "512x1024", value_parser = parse_size)]
+        input_size: (usize, usize),
+        /// Number of points of the point branch.
+        #[arg(long, default_value_t = 4096)]
+        points: usize,
+        /// Weight precision.
+        #[arg(long, value_enum, default_value = "f32")]
+        precision: PrecisionArg,
+        /// Leave out the squeeze-and-excitation attention even if present.
+        #[arg(long)]
+        no_attention: bool,
+        /// Also write a Rust source with the blob's constants (for firmware).
+        #[arg(long)]
+        emit_rs: Option<PathBuf>,
+    },
+    /// Describes a blob: branch, variant, per-layer table, flash and arena bytes.
+    Inspect {
+        /// The blob.
+        blob: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Runs a blob on inputs and writes the descriptors as `.npy` `[inputs, D]`.
+    Embed {
+        /// The blob.
+        blob: PathBuf,
+        /// Inputs: `.npy` float32 [3,H,W] or PNG/JPEG for images; `.npy`
+        /// float32 [N,3] or KITTI `.bin` for point clouds.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Where to write the descriptors.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Seed of the random point subset drawn from larger KITTI scans.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or("expected HxW, e.g. 512x1024")?;
+    Ok((
+        h.parse().map_err(|e| format!("{e}"))?,
+        w.parse().map_err(|e| format!("{e}"))?,
+    ))
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Convert {
+            checkpoint,
+            output,
+            input_size,
+            points,
+            precision,
+            no_attention,
+            emit_rs,
+        } => {
+            let precision = match precision {
+                PrecisionArg::F32 => Precision::F32,
+                PrecisionArg::F16 => Precision::F16,
+            };
+            let opts = ImportOptions {
+                input_size,
+                points,
+                no_attention,
+            };
+            let (blob, stats, variant) = convert(&checkpoint, &opts, precision)
+                .with_context(|| format!("converting {}", checkpoint.display()))?;
+            if no_attention
+                && matches!(
+                    variant,
+                    weights_tool::Variant::Image {
+                        attention: true,
+                        ..
+                    } | weights_tool::Variant::Points { attention: true }
+                )
+            {
+                eprintln!("warning: --no-attention leaves out the squeeze-and-excitation weights this checkpoint carries; if they were trained, the descriptors change completely");
+            }
+            std::fs::write(&output, &blob)
+                .with_context(|| format!("writing {}", output.display()))?;
+            let report = inspect::inspect(AlignedBytes::new(&blob).bytes())?;
+            println!(
+                "{}: {} -> {} ({} bytes flash, {} bytes arena; live peak {} bytes)",
+                checkpoint.display(),
+                variant.name(),
+                output.display(),
+                stats.blob_bytes,
+                stats.arena_bytes,
+                stats.peak_live_bytes
+            );
+            if let Some(path) = emit_rs {
+                std::fs::write(&path, constants_rs(&report, stats.arena_bytes + 15))
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+        Command::Inspect { blob, json } => {
+            let report = inspect::inspect(AlignedBytes::read(&blob)?.bytes())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", inspect::render(&report));
+            }
+        }
+        Command::Embed {
+            blob,
+            inputs: paths,
+            output,
+            seed,
+        } => {
+            let bytes = AlignedBytes::read(&blob)?;
+            let model = panoloc::Model::from_blob(bytes.bytes())
+                .map_err(|e| anyhow::anyhow!("{}: {e}", blob.display()))?;
+            let h = *model.header();
+            let mut tensors = Vec::new();
+            for path in &paths {
+                tensors.push(match h.branch {
+                    panoloc::Branch::Image => {
+                        inputs::load_image(path, h.input_dims[1], h.input_dims[2])?
+                    }
+                    panoloc::Branch::Points => {
+                        if !path.extension().is_some_and(|e| e == "npy") {
+                            eprintln!(
+                                "{}: random subset of {} points, seed {seed}",
+                                path.display(),
+                                h.input_dims[0]
+                            );
+                        }
+                        inputs::load_points(path, h.input_dims[0], seed)?
+                    }
+                });
+            }
+            if tensors.is_empty() {
+                bail!("no inputs");
+            }
+            let out = embed_all(&bytes, &tensors)?;
+            inputs::write_npy_f32(&output, tensors.len(), model.descriptor_len(), &out)?;
+            println!(
+                "wrote {} descriptors of {} floats to {}",
+                tensors.len(),
+                model.descriptor_len(),
+                output.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The Rust source written by `convert --emit-rs`.
+fn constants_rs(r: &inspect::Report, arena_bytes: usize) -> String {
+    format!(
+        "// Generated by weights-tool convert: constants of the blob ({} {}).\n\
+         /// Bytes of arena `Model::arena_bytes` asks for.\npub const ARENA_BYTES: usize = {arena_bytes};\n\
+         /// Input shape: image [3, H, W] or points [N, 3].\npub const INPUT_SHAPE: [usize; {}] = {:?};\n\
+         /// Number of input floats.\npub const INPUT_LEN: usize = {};\n\
+         /// Descriptor length.\npub const DESCRIPTOR_LEN: usize = {};\n\
+         /// Blob bytes (flash).\npub const BLOB_BYTES: usize = {};\n",
+        r.branch,
+        r.variant,
+        r.input_shape.len(),
+        r.input_shape,
+        r.input_shape.iter().product::<usize>(),
+        r.descriptor_len,
+        r.flash_bytes
+    )
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_well_formed() {
+        super::Cli::command().debug_assert();
+    }
+}

@@ -1,0 +1,812 @@
+//! The op list of a blob (section 0) and the loop that runs it.
+//!
+//! Each op is a record of 16 little-endian `u32` words:
+//!
+//! | word | meaning |
+//! | --- | --- |
+//! | 0 | opcode ([`opcode`]) |
+//! | 1 | flags ([`flag`]) |
+//! | 2, 3 | arena byte offsets of the source and destination tensors |
+//! | 4 | arena byte offset of the op's scratch ([`NONE`] if it needs none) |
+//! | 5 | arena byte offset of an extra input (residual, transform matrix) or [`NONE`] |
+//! | 6..=9 | dims `d0..d3`, meaning per opcode (below) |
+//! | 10 | geometry: `k | stride << 8 | pad << 16` (conv, pool) |
+//! | 11..=14 | section indices `s0..s3` ([`NONE`] if absent) |
+//! | 15 | reserved, 0 |
+//!
+//! | opcode | dims | sections | what it computes |
+//! | --- | --- | --- | --- |
+//! | CONV | h, w, cin, cout | weight `[k*k*cin][cout]`, bias `[cout]` f32, rows table, exceptions | conv (spherical nearest gather or zero-padded), + bias (+ residual), optional ReLU |
+//! | MAX_POOL | h, w, c | -, -, rows table | spherical bilinear or plain (-inf padded) max-pool |
+//! | DENSE | rows, in, out | weight `[in][out]`, bias `[out]` f32 | `act(x . W + b)` for every row |
+//! | TRANSFORM | rows, d | - | `x[rows][d] . T[d][d]`, T from the extra input |
+//! | MAX_ROWS | rows, c | - | max over rows |
+//! | SQUEEZE_EXCITE | rows, c, hidden | fc1 `[c][hidden]`, fc2 `[hidden][c]` | in place: `x * sigmoid(relu(mean(x) . fc1) . fc2)` |
+//! | NETVLAD | n, c, k | assign `[c][k]`, assign bias `[k]`, centroids `[k][c]`, all f32 | [`crate::kernels::vlad::netvlad`] |
+//! | GATING | d | weight `[d][d]`, bias `[d]` f32 | `y * sigmoid(y . W + b)` |
+//!
+//! Weights are f32 or f16 sections (the blob's precision); biases are f32.
+//! Every tensor is an f32 row-major matrix in the arena; images are HWC.
+
+use crate::arena::{carve, Region};
+use crate::bytes::{cast, cast_mut};
+use crate::error::{Error, Result};
+use crate::format::{Blob, DType, Section, ALIGN, OP_RECORD_BYTES};
+use crate::kernels::gather::{gather_patches, plain_row_indices};
+use crate::kernels::gemm::{gemm, Act};
+use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row};
+use crate::kernels::vector::{max_rows, mean_rows, scale_rows};
+use crate::kernels::vlad::{netvlad, VladWeights};
+use crate::sphere::{BilinearTable, BilinearTap, NearestTable, SphereGeom};
+
+/// Word value meaning "no offset" / "no section".
+pub const NONE: u32 = u32::MAX;
+/// Largest dimension accepted in an op record (keeps all products in range).
+pub const MAX_DIM: usize = 1 << 20;
+
+/// Op codes (word 0).
+pub mod opcode {
+    /// Convolution.
+    pub const CONV: u32 = 1;
+    /// Max-pool.
+    pub const MAX_POOL: u32 = 2;
+    /// Per-row dense layer.
+    pub const DENSE: u32 = 3;
+    /// Per-row product with a matrix computed at run time.
+    pub const TRANSFORM: u32 = 4;
+    /// Max over rows.
+    pub const MAX_ROWS: u32 = 5;
+    /// Squeeze-and-excitation.
+    pub const SQUEEZE_EXCITE: u32 = 6;
+    /// NetVLAD aggregation.
+    pub const NETVLAD: u32 = 7;
+    /// Context gating.
+    pub const GATING: u32 = 8;
+}
+
+/// Flag bits (word 1).
+pub mod flag {
+    /// Activation ReLU (CONV, DENSE).
+    pub const RELU: u32 = 1;
+    /// Activation sigmoid (DENSE).
+    pub const SIGMOID: u32 = 2;
+    /// Spherical sampling from tables (CONV, MAX_POOL).
+    pub const SPHERICAL: u32 = 4;
+    /// Add the extra input before the activation (CONV).
+    pub const RESIDUAL: u32 = 8;
+    /// L2-normalise each input row first (NETVLAD).
+    pub const NORMALIZE_INPUT: u32 = 16;
+}
+
+/// One op record as 16 words; the writer builds these, the loader reads them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct OpRecord(pub [u32; 16]);
+
+impl OpRecord {
+    /// Reads record `index` of the op section.
+    pub fn read(ops: &Section<'_>, index: usize) -> Result<Self> {
+        let start = index.checked_mul(OP_RECORD_BYTES).ok_or(Error::BadGraph)?;
+        let bytes = ops
+            .bytes
+            .get(start..start + OP_RECORD_BYTES)
+            .ok_or(Error::BadGraph)?;
+        let mut words = [0u32; 16];
+        for (w, b) in words.iter_mut().zip(bytes.chunks_exact(4)) {
+            *w = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        }
+        Ok(OpRecord(words))
+    }
+
+    /// The record as little-endian bytes.
+    pub fn to_bytes(&self) -> [u8; OP_RECORD_BYTES] {
+        let mut out = [0u8; OP_RECORD_BYTES];
+        for (chunk, w) in out.chunks_exact_mut(4).zip(self.0) {
+            chunk.copy_from_slice(&w.to_le_bytes());
+        }
+        out
+    }
+
+    fn dim(&self, i: usize) -> Result<usize> {
+        let d = self.0[6 + i] as usize;
+        if d == 0 || d > MAX_DIM {
+            return Err(Error::BadGraph);
+        }
+        Ok(d)
+    }
+}
+
+/// Weights as stored in the blob.
+#[derive(Clone, Copy, Debug)]
+pub enum Weights<'a> {
+    /// f32 weights.
+    F32(&'a [f32]),
+    /// f16 weights.
+    F16(&'a [half::f16]),
+}
+
+impl Weights<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Weights::F32(w) => w.len(),
+            Weights::F16(w) => w.len(),
+        }
+    }
+}
+
+/// Runs `$body` with `$w` bound to the typed weight slice.
+macro_rules! with_weights {
+    ($weights:expr, $w:ident => $body:expr) => {
+        match $weights {
+            Weights::F32($w) => $body,
+            Weights::F16($w) => $body,
+        }
+    };
+}
+
+/// How a conv or pool finds its input samples.
+#[derive(Clone, Copy, Debug)]
+enum Sampler<'a> {
+    Plain { pad: usize },
+    Nearest(NearestTable<'a>),
+    Bilinear(BilinearTable<'a>),
+}
+
+/// A decoded, validated op.
+#[derive(Clone, Copy, Debug)]
+enum Op<'a> {
+    Conv {
+        src: Region,
+        dst: Region,
+        idx: Region,
+        patch: Region,
+        residual: Option<Region>,
+        geom: SphereGeom,
+        cin: usize,
+        cout: usize,
+        sampler: Sampler<'a>,
+        weight: Weights<'a>,
+        bias: &'a [f32],
+        act: Act,
+    },
+    MaxPool {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        geom: SphereGeom,
+        c: usize,
+        sampler: Sampler<'a>,
+    },
+    Dense {
+        src: Region,
+        dst: Region,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        weight: Weights<'a>,
+        bias: Option<&'a [f32]>,
+        act: Act,
+    },
+    Transform {
+        src: Region,
+        matrix: Region,
+        dst: Region,
+        rows: usize,
+        d: usize,
+    },
+    MaxRows {
+        src: Region,
+        dst: Region,
+        c: usize,
+    },
+    SqueezeExcite {
+        x: Region,
+        scratch: Region,
+        c: usize,
+        hidden: usize,
+        fc1: Weights<'a>,
+        fc2: Weights<'a>,
+    },
+    NetVlad {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        n: usize,
+        c: usize,
+        k: usize,
+        normalize: bool,
+        weights: VladWeights<'a>,
+    },
+    Gating {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        d: usize,
+        weight: Weights<'a>,
+        bias: &'a [f32],
+    },
+}
+
+/// The validated op list of a blob.
+#[derive(Clone, Copy, Debug)]
+pub struct Graph<'a> {
+    blob: Blob<'a>,
+    ops: Section<'a>,
+}
+
+fn f32_bytes(elems: usize) -> Result<usize> {
+    elems.checked_mul(4).ok_or(Error::BadGraph)
+}
+
+fn align_up(bytes: usize) -> usize {
+    bytes.div_ceil(ALIGN) * ALIGN
+}
+
+impl<'a> Graph<'a> {
+    /// Reads and validates every op of `blob` against its arena size.
+    pub fn new(blob: Blob<'a>) -> Result<Self> {
+        let ops = blob.section(0)?;
+        if ops.dtype != DType::Ops || ops.elems == 0 {
+            return Err(Error::BadGraph);
+        }
+        let graph = Graph { blob, ops };
+        for i in 0..ops.elems {
+            graph.op(i)?;
+        }
+        Ok(graph)
+    }
+
+    /// Number of ops.
+    pub fn len(&self) -> usize {
+        self.ops.elems
+    }
+
+    /// Always false: a valid graph has at least one op.
+    pub fn is_empty(&self) -> bool {
+        self.ops.elems == 0
+    }
+
+    /// The raw record of op `index`.
+    pub fn record(&self, index: usize) -> Result<OpRecord> {
+        OpRecord::read(&self.ops, index)
+    }
+
+    /// Runs every op on `arena` (16-byte aligned, at least the plan's size).
+    pub fn run(&self, arena: &mut [u8]) -> Result<()> {
+        for i in 0..self.len() {
+            run_op(self.op(i)?, arena)?;
+        }
+        Ok(())
+    }
+
+    fn region(&self, offset: u32, bytes: usize) -> Result<Region> {
+        let offset = offset as usize;
+        let end = offset.checked_add(bytes).ok_or(Error::BadGraph)?;
+        if offset % ALIGN != 0 || end > self.blob.header().arena_bytes || bytes == 0 {
+            return Err(Error::BadGraph);
+        }
+        Ok((offset, bytes))
+    }
+
+    fn section(&self, index: u32) -> Result<Section<'a>> {
+        self.blob.section(index as usize)
+    }
+
+    fn weights(&self, index: u32, elems: usize) -> Result<Weights<'a>> {
+        let s = self.section(index)?;
+        let w = match s.dtype {
+            DType::F32 => Weights::F32(cast(s.bytes)?),
+            DType::F16 => Weights::F16(cast(s.bytes)?),
+            _ => return Err(Error::BadGraph),
+        };
+        if w.len() != elems {
+            return Err(Error::BadGraph);
+        }
+        Ok(w)
+    }
+
+    fn f32s(&self, index: u32, elems: usize) -> Result<&'a [f32]> {
+        let s = self.section(index)?;
+        if s.dtype != DType::F32 || s.elems != elems {
+            return Err(Error::BadGraph);
+        }
+        cast(s.bytes)
+    }
+
+    fn opt_f32s(&self, index: u32, elems: usize) -> Result<Option<&'a [f32]>> {
+        if index == NONE {
+            return Ok(None);
+        }
+        self.f32s(index, elems).map(Some)
+    }
+
+    fn typed<T: crate::bytes::Plain>(&self, index: u32, dtype: DType) -> Result<&'a [T]> {
+        let s = self.section(index)?;
+        if s.dtype != dtype {
+            return Err(Error::BadGraph);
+        }
+        cast(s.bytes)
+    }
+
+    fn geom(&self, r: &OpRecord) -> Result<SphereGeom> {
+        let g = r.0[10];
+        let geom = SphereGeom {
+            h: r.dim(0)?,
+            w: r.dim(1)?,
+            k: (g & 0xFF) as usize,
+            stride: ((g >> 8) & 0xFF) as usize,
+        };
+        if geom.k == 0 || geom.stride == 0 || geom.k % 2 == 0 || g >> 24 != 0 {
+            return Err(Error::BadGraph);
+        }
+        Ok(geom)
+    }
+
+    fn sampler(&self, r: &OpRecord, geom: SphereGeom, nearest: bool) -> Result<Sampler<'a>> {
+        let pad = ((r.0[10] >> 16) & 0xFF) as usize;
+        if r.0[1] & flag::SPHERICAL == 0 {
+            if pad >= geom.k || r.0[13] != NONE || r.0[14] != NONE {
+                return Err(Error::BadGraph);
+            }
+            return Ok(Sampler::Plain { pad });
+        }
+        if pad != 0 {
+            return Err(Error::BadGraph);
+        }
+        let rows = self.typed::<u32>(r.0[13], DType::U32)?;
+        if nearest {
+            let exceptions = self.typed::<u16>(r.0[14], DType::U16)?;
+            Ok(Sampler::Nearest(NearestTable::new(geom, rows, exceptions)?))
+        } else {
+            if r.0[14] != NONE {
+                return Err(Error::BadGraph);
+            }
+            Ok(Sampler::Bilinear(BilinearTable::new(geom, rows)?))
+        }
+    }
+
+    /// Decodes and validates op `index`.
+    fn op(&self, index: usize) -> Result<Op<'a>> {
+        let r = self.record(index)?;
+        let [code, flags, src, dst, scratch, aux, ..] = r.0;
+        if r.0[15] != 0 {
+            return Err(Error::BadGraph);
+        }
+        let act = match flags & (flag::RELU | flag::SIGMOID) {
+            0 => Act::None,
+            flag::RELU => Act::Relu,
+            flag::SIGMOID => Act::Sigmoid,
+            _ => return Err(Error::BadGraph),
+        };
+        let op = match code {
+            opcode::CONV => {
+                let geom = self.geom(&r)?;
+                let (cin, cout) = (r.dim(2)?, r.dim(3)?);
+                let sampler = self.sampler(&r, geom, true)?;
+                let (oh, ow) = match sampler {
+                    Sampler::Plain { pad } => plain_out(geom, pad)?,
+                    _ => (geom.out_h(), geom.out_w()),
+                };
+                let taps = geom.taps();
+                let idx_bytes = align_up(f32_bytes(taps * ow)?);
+                let scratch = self.region(scratch, scratch_bytes(&r)?)?;
+                let patch_bytes = scratch.1 - idx_bytes;
+                let residual = if flags & flag::RESIDUAL != 0 {
+                    Some(self.region(aux, f32_bytes(oh * ow * cout)?)?)
+                } else if aux != NONE {
+                    return Err(Error::BadGraph);
+                } else {
+                    None
+                };
+                if act == Act::Sigmoid || flags & flag::NORMALIZE_INPUT != 0 {
+                    return Err(Error::BadGraph);
+                }
+                Op::Conv {
+                    src: self.region(src, f32_bytes(geom.h * geom.w * cin)?)?,
+                    dst: self.region(dst, f32_bytes(oh * ow * cout)?)?,
+                    idx: (scratch.0, idx_bytes),
+                    patch: (scratch.0 + idx_bytes, patch_bytes),
+                    residual,
+                    geom,
+                    cin,
+                    cout,
+                    sampler,
+                    weight: self.weights(r.0[11], taps * cin * cout)?,
+                    bias: self.f32s(r.0[12], cout)?,
+                    act,
+                }
+            }
+            opcode::MAX_POOL => {
+                let geom = self.geom(&r)?;
+                let c = r.dim(2)?;
+                let sampler = self.sampler(&r, geom, false)?;
+                let (oh, ow) = match sampler {
+                    Sampler::Plain { pad } => plain_out(geom, pad)?,
+                    _ => (geom.out_h(), geom.out_w()),
+                };
+                if flags & !flag::SPHERICAL != 0 || aux != NONE {
+                    return Err(Error::BadGraph);
+                }
+                Op::MaxPool {
+                    src: self.region(src, f32_bytes(geom.h * geom.w * c)?)?,
+                    dst: self.region(dst, f32_bytes(oh * ow * c)?)?,
+                    scratch: self.region(scratch, scratch_bytes(&r)?)?,
+                    geom,
+                    c,
+                    sampler,
+                }
+            }
+            opcode::DENSE => {
+                let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                Op::Dense {
+                    src: self.region(src, f32_bytes(rows * inp)?)?,
+                    dst: self.region(dst, f32_bytes(rows * out)?)?,
+                    rows,
+                    inp,
+                    out,
+                    weight: self.weights(r.0[11], inp * out)?,
+                    bias: self.opt_f32s(r.0[12], out)?,
+                    act,
+                }
+            }
+            opcode::TRANSFORM => {
+                let (rows, d) = (r.dim(0)?, r.dim(1)?);
+                Op::Transform {
+                    src: self.region(src, f32_bytes(rows * d)?)?,
+                    matrix: self.region(aux, f32_bytes(d * d)?)?,
+                    dst: self.region(dst, f32_bytes(rows * d)?)?,
+                    rows,
+                    d,
+                }
+            }
+            opcode::MAX_ROWS => {
+                let (rows, c) = (r.dim(0)?, r.dim(1)?);
+                Op::MaxRows {
+                    src: self.region(src, f32_bytes(rows * c)?)?,
+                    dst: self.region(dst, f32_bytes(c)?)?,
+                    c,
+                }
+            }
+            opcode::SQUEEZE_EXCITE => {
+                let (rows, c, hidden) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                if dst != src {
+                    return Err(Error::BadGraph);
+                }
+                Op::SqueezeExcite {
+                    x: self.region(src, f32_bytes(rows * c)?)?,
+                    scratch: self.region(scratch, scratch_bytes(&r)?)?,
+                    c,
+                    hidden,
+                    fc1: self.weights(r.0[11], c * hidden)?,
+                    fc2: self.weights(r.0[12], hidden * c)?,
+                }
+            }
+            opcode::NETVLAD => {
+                let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                Op::NetVlad {
+                    src: self.region(src, f32_bytes(n * c)?)?,
+                    dst: self.region(dst, f32_bytes(k * c)?)?,
+                    scratch: self.region(scratch, scratch_bytes(&r)?)?,
+                    n,
+                    c,
+                    k,
+                    normalize: flags & flag::NORMALIZE_INPUT != 0,
+                    weights: VladWeights {
+                        assign: self.f32s(r.0[11], c * k)?,
+                        assign_bias: self.opt_f32s(r.0[12], k)?,
+                        centroids: self.f32s(r.0[13], k * c)?,
+                    },
+                }
+            }
+            opcode::GATING => {
+                let d = r.dim(0)?;
+                Op::Gating {
+                    src: self.region(src, f32_bytes(d)?)?,
+                    dst: self.region(dst, f32_bytes(d)?)?,
+                    scratch: self.region(scratch, scratch_bytes(&r)?)?,
+                    d,
+                    weight: self.weights(r.0[11], d * d)?,
+                    bias: self.f32s(r.0[12], d)?,
+                }
+            }
+            _ => return Err(Error::BadGraph),
+        };
+        check_disjoint(&op)?;
+        Ok(op)
+    }
+}
+
+/// Bytes of scratch that the op described by `r` needs (0 if none). The
+/// host-side planner and the loader both use this, so they cannot disagree.
+pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
+    let words = &r.0;
+    let geom = || -> Result<(usize, usize)> {
+        let g = words[10];
+        let (w, k, stride, pad) = (
+            r.dim(1)?,
+            (g & 0xFF) as usize,
+            ((g >> 8) & 0xFF) as usize,
+            ((g >> 16) & 0xFF) as usize,
+        );
+        if k == 0 || stride == 0 {
+            return Err(Error::BadGraph);
+        }
+        let out_w = if words[1] & flag::SPHERICAL != 0 {
+            w.div_ceil(stride)
+        } else {
+            (w + 2 * pad).checked_sub(k).ok_or(Error::BadGraph)? / stride + 1
+        };
+        Ok((k * k, out_w))
+    };
+    match words[0] {
+        opcode::CONV => {
+            let (taps, out_w) = geom()?;
+            Ok(align_up(f32_bytes(taps * out_w)?) + f32_bytes(out_w * taps * r.dim(2)?)?)
+        }
+        opcode::MAX_POOL => {
+            let (taps, out_w) = geom()?;
+            let per_tap = if words[1] & flag::SPHERICAL != 0 {
+                core::mem::size_of::<BilinearTap>()
+            } else {
+                4
+            };
+            Ok(taps * out_w * per_tap)
+        }
+        opcode::SQUEEZE_EXCITE => f32_bytes(r.dim(1)? + r.dim(2)?),
+        opcode::NETVLAD => f32_bytes(2 * r.dim(0)? * r.dim(2)? + r.dim(2)?),
+        opcode::GATING => f32_bytes(r.dim(0)?),
+        opcode::DENSE | opcode::TRANSFORM | opcode::MAX_ROWS => Ok(0),
+        _ => Err(Error::BadGraph),
+    }
+}
+
+/// Output size of a plain (zero-padded) k x k conv or pool.
+fn plain_out(g: SphereGeom, pad: usize) -> Result<(usize, usize)> {
+    let out = |n: usize| {
+        (n + 2 * pad)
+            .checked_sub(g.k)
+            .map(|v| v / g.stride + 1)
+            .ok_or(Error::BadGraph)
+    };
+    Ok((out(g.h)?, out(g.w)?))
+}
+
+fn overlaps(a: Region, b: Region) -> bool {
+    a.0 < b.0 + b.1 && b.0 < a.0 + a.1
+}
+
+fn check_disjoint(op: &Op<'_>) -> Result<()> {
+    let mut regions: heapless::Vec<Region, 5> = heapless::Vec::new();
+    let mut push = |r: Region| regions.push(r).map_err(|_| Error::BadGraph);
+    match *op {
+        Op::Conv {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            ..
+        } => {
+            push(src)?;
+            push(dst)?;
+            push(idx)?;
+            push(patch)?;
+            if let Some(r) = residual {
+                push(r)?;
+            }
+        }
+        Op::MaxPool {
+            src, dst, scratch, ..
+        }
+        | Op::NetVlad {
+            src, dst, scratch, ..
+        }
+        | Op::Gating {
+            src, dst, scratch, ..
+        } => {
+            push(src)?;
+            push(dst)?;
+            push(scratch)?;
+        }
+        Op::Dense { src, dst, .. } | Op::MaxRows { src, dst, .. } => {
+            push(src)?;
+            push(dst)?;
+        }
+        Op::Transform {
+            src, matrix, dst, ..
+        } => {
+            push(src)?;
+            push(matrix)?;
+            push(dst)?;
+        }
+        Op::SqueezeExcite { x, scratch, .. } => {
+            push(x)?;
+            push(scratch)?;
+        }
+    }
+    for (i, &a) in regions.iter().enumerate() {
+        if regions.iter().skip(i + 1).any(|&b| overlaps(a, b)) {
+            return Err(Error::BadGraph);
+        }
+    }
+    Ok(())
+}
+
+fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
+    match op {
+        Op::Conv {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            geom,
+            cin,
+            cout,
+            sampler,
+            weight,
+            bias,
+            act,
+        } => {
+            let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
+            let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+            let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
+            let idx: &mut [u32] = cast_mut(idx)?;
+            let patch: &mut [f32] = cast_mut(patch)?;
+            let res: &[f32] = cast(res)?;
+            let taps = geom.taps();
+            let out_w = dst.len() / cout / out_rows(geom, sampler)?;
+            let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+            for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
+                match sampler {
+                    Sampler::Plain { pad } => {
+                        plain_row_indices(geom.h, geom.w, geom.k, geom.stride, pad, ho, out_w, idx)?
+                    }
+                    Sampler::Nearest(table) => table.fill_row(ho, idx)?,
+                    Sampler::Bilinear(_) => return Err(Error::BadGraph),
+                }
+                gather_patches(src, cin, idx, taps, patch)?;
+                let residual = match residual {
+                    Some(_) => Some(
+                        res.get(ho * out_w * cout..(ho + 1) * out_w * cout)
+                            .ok_or(Error::BadGraph)?,
+                    ),
+                    None => None,
+                };
+                with_weights!(weight, w => gemm(out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
+            }
+            Ok(())
+        }
+        Op::MaxPool {
+            src,
+            dst,
+            scratch,
+            geom,
+            c,
+            sampler,
+        } => {
+            let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
+            let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
+            let taps = geom.taps();
+            let out_w = dst.len() / c / out_rows(geom, sampler)?;
+            for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
+                match sampler {
+                    Sampler::Plain { pad } => {
+                        let idx: &mut [u32] = cast_mut(scratch)?;
+                        plain_row_indices(
+                            geom.h,
+                            geom.w,
+                            geom.k,
+                            geom.stride,
+                            pad,
+                            ho,
+                            out_w,
+                            idx,
+                        )?;
+                        max_pool_row(src, c, idx, taps, out_row)?;
+                    }
+                    Sampler::Bilinear(table) => {
+                        let samples: &mut [BilinearTap] = cast_mut(scratch)?;
+                        table.fill_row(ho, samples)?;
+                        bilinear_max_pool_row(src, c, samples, taps, out_row)?;
+                    }
+                    Sampler::Nearest(_) => return Err(Error::BadGraph),
+                }
+            }
+            Ok(())
+        }
+        Op::Dense {
+            src,
+            dst,
+            rows,
+            inp,
+            out,
+            weight,
+            bias,
+            act,
+        } => {
+            let [src, dst] = carve(arena, [src, dst])?;
+            let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
+            with_weights!(weight, w => gemm(rows, inp, out, src, w, bias, None, act, dst))
+        }
+        Op::Transform {
+            src,
+            matrix,
+            dst,
+            rows,
+            d,
+        } => {
+            let [src, matrix, dst] = carve(arena, [src, matrix, dst])?;
+            let (src, matrix, dst): (&[f32], &[f32], &mut [f32]) =
+                (cast(src)?, cast(matrix)?, cast_mut(dst)?);
+            gemm(rows, d, d, src, matrix, None, None, Act::None, dst)
+        }
+        Op::MaxRows { src, dst, c } => {
+            let [src, dst] = carve(arena, [src, dst])?;
+            max_rows(cast(src)?, c, cast_mut(dst)?)
+        }
+        Op::SqueezeExcite {
+            x,
+            scratch,
+            c,
+            hidden,
+            fc1,
+            fc2,
+        } => {
+            let [x, scratch] = carve(arena, [x, scratch])?;
+            let x: &mut [f32] = cast_mut(x)?;
+            let (z, h) = cast_mut::<f32>(scratch)?
+                .split_at_mut_checked(c)
+                .ok_or(Error::BadGraph)?;
+            mean_rows(x, c, z)?;
+            with_weights!(fc1, w => gemm(1, c, hidden, z, w, None, None, Act::Relu, h))?;
+            with_weights!(fc2, w => gemm(1, hidden, c, h, w, None, None, Act::Sigmoid, z))?;
+            scale_rows(x, z)
+        }
+        Op::NetVlad {
+            src,
+            dst,
+            scratch,
+            n,
+            c,
+            k,
+            normalize,
+            weights,
+        } => {
+            let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
+            netvlad(
+                cast_mut(src)?,
+                n,
+                c,
+                k,
+                normalize,
+                weights,
+                cast_mut(scratch)?,
+                cast_mut(dst)?,
+            )
+        }
+        Op::Gating {
+            src,
+            dst,
+            scratch,
+            d,
+            weight,
+            bias,
+        } => {
+            let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
+            let (y, out, g): (&[f32], &mut [f32], &mut [f32]) =
+                (cast(src)?, cast_mut(dst)?, cast_mut(scratch)?);
+            with_weights!(weight, w => gemm(1, d, d, y, w, Some(bias), None, Act::Sigmoid, g))?;
+            for ((o, &v), &gate) in out.iter_mut().zip(y).zip(g.iter()) {
+                *o = v * gate;
+            }
+            Ok(())
+        }
+    }
+}
+
+fn out_rows(geom: SphereGeom, sampler: Sampler<'_>) -> Result<usize> {
+    match sampler {
+        Sampler::Plain { pad } => plain_out(geom, pad).map(|(h, _)| h),
+        _ => Ok(geom.out_h()),
+    }
+}

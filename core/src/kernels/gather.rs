@@ -1,0 +1,93 @@
+//! im2col: gathering the k x k patches of one output row into a matrix.
+
+use crate::error::{Error, Result};
+use crate::sphere::OUTSIDE;
+
+/// Fills the sample indices of output row `ho` of a plain (zero-padded)
+/// convolution or pooling: `out[t * out_w + wo]` = `iy * w + ix`, or
+/// [`OUTSIDE`] where the tap falls in the padding.
+#[allow(clippy::too_many_arguments)]
+pub fn plain_row_indices(
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    ho: usize,
+    out_w: usize,
+    out: &mut [u32],
+) -> Result<()> {
+    if out.len() != k * k * out_w {
+        return Err(Error::BadGraph);
+    }
+    for (t, taps) in out.chunks_exact_mut(out_w.max(1)).enumerate() {
+        let (i, j) = (t / k, t % k);
+        let iy = (ho * stride + i).checked_sub(pad).filter(|&y| y < h);
+        for (wo, slot) in taps.iter_mut().enumerate() {
+            let ix = (wo * stride + j).checked_sub(pad).filter(|&x| x < w);
+            *slot = match (iy, ix) {
+                (Some(y), Some(x)) => (y * w + x) as u32,
+                _ => OUTSIDE,
+            };
+        }
+    }
+    Ok(())
+}
+
+/// Builds the patch matrix of one output row: `patch[wo][t * c + ch]` =
+/// `src[idx[t * out_w + wo] * c + ch]`, zero where the index is [`OUTSIDE`].
+/// `src` is `[pixels][c]`, `idx` is `[taps][out_w]`, `patch` is
+/// `[out_w][taps * c]`.
+pub fn gather_patches(
+    src: &[f32],
+    c: usize,
+    idx: &[u32],
+    taps: usize,
+    patch: &mut [f32],
+) -> Result<()> {
+    if taps == 0 || c == 0 || idx.len() % taps != 0 {
+        return Err(Error::BadGraph);
+    }
+    let out_w = idx.len() / taps;
+    if patch.len() != out_w * taps * c {
+        return Err(Error::BadGraph);
+    }
+    for (wo, row) in patch.chunks_exact_mut(taps * c).enumerate() {
+        for (t, dst) in row.chunks_exact_mut(c).enumerate() {
+            let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
+            if index == OUTSIDE {
+                dst.fill(0.0);
+            } else {
+                let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
+                let pixel = src.get(start..start + c).ok_or(Error::BadGraph)?;
+                dst.copy_from_slice(pixel);
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plain_indices_pad_with_outside() {
+        let mut idx = [0u32; 9 * 2];
+        plain_row_indices(4, 4, 3, 2, 1, 0, 2, &mut idx).unwrap();
+        // tap (0, *) is above the image
+        assert!(idx[..6].iter().all(|&i| i == OUTSIDE));
+        // tap (1, 0): row 0, columns -1 and 1
+        assert_eq!(&idx[6..8], &[OUTSIDE, 1]);
+    }
+
+    #[test]
+    fn gathers_channels_of_each_tap() {
+        let src = [1.0, 2.0, 3.0, 4.0]; // 2 pixels x 2 channels
+        let idx = [1, OUTSIDE, 0, 1]; // 2 taps x 2 columns
+        let mut patch = [9.0; 8];
+        gather_patches(&src, 2, &idx, 2, &mut patch).unwrap();
+        assert_eq!(patch, [3.0, 4.0, 1.0, 2.0, 0.0, 0.0, 3.0, 4.0]);
+        assert!(gather_patches(&src, 2, &[7, 0], 1, &mut patch[..4]).is_err());
+    }
+}

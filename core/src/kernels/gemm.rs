@@ -1,0 +1,800 @@
+//! Dense matrix multiply with a fused bias / residual / activation epilogue.
+//!
+//! All matrices are row-major. [`gemm`] is the fast path: `b` is packed panel
+//! by panel (`KC` rows x `NR` columns, converted to `f32` once) into a small
+//! stack buffer, and an `MR x NR` register-blocked micro-kernel that LLVM
+//! vectorises walks the rows of `a` over it. `m == 1` (matrix-vector) takes a
+//! streaming path that reads `b` exactly once. [`gemm_reference`] is the
+//! plain triple loop the fast path is tested against.
+//!
+//! Neither function allocates, and neither panics: every length is checked
+//! up front and a mismatch (or an `m * k` that overflows) is
+//! [`Error::BadGraph`].
+
+use crate::error::{Error, Result};
+
+/// A weight element type the kernels read (f32 or f16 in flash).
+pub trait Weight: Copy + 'static {
+    /// The value as `f32` (exact for both implementations).
+    fn to_f32(self) -> f32;
+}
+
+impl Weight for f32 {
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl Weight for half::f16 {
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        f16_bits_to_f32(self.to_bits())
+    }
+}
+
+/// Branch-free IEEE binary16 -> binary32 conversion, exact for every input
+/// (normals, subnormals, infinities, NaN payloads), and vectorisable, unlike
+/// `half`'s `no_std` fallback. Subnormal halves go through an f32 subnormal,
+/// so they flush to zero only if the FPU is set to flush denormal inputs.
+#[inline(always)]
+fn f16_bits_to_f32(h: u16) -> f32 {
+    let h = u32::from(h);
+    let sign = (h & 0x8000) << 16;
+    let em = h & 0x7fff;
+    // Reinterpret exponent+mantissa with the f32 bias (127) instead of the
+    // f16 one (15), then rescale by 2^(127-15) = 2^112: exact, and it also
+    // normalises subnormals.
+    let mag = (f32::from_bits(em << 13) * f32::from_bits(0x7780_0000)).to_bits();
+    // Infinity / NaN: force the f32 exponent to all ones (payload preserved).
+    let mag = if em >= 0x7c00 { mag | 0x7f80_0000 } else { mag };
+    f32::from_bits(mag | sign)
+}
+
+/// Epilogue activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    /// Identity.
+    None,
+    /// `max(x, 0)` (NaN becomes 0).
+    Relu,
+    /// `1 / (1 + e^-x)`, with `libm::expf`.
+    Sigmoid,
+}
+
+/// Branch-free (`maxss`): random signs would mispredict a branch.
+#[inline(always)]
+fn relu(x: f32) -> f32 {
+    x.max(0.0)
+}
+
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + libm::expf(-x))
+}
+
+/// `a * b + c`, as one fused instruction where the build enables FMA.
+#[inline(always)]
+fn fma(a: f32, b: f32, c: f32) -> f32 {
+    #[cfg(all(target_arch = "x86_64", target_feature = "fma"))]
+    {
+        use core::arch::x86_64::{_mm_cvtss_f32, _mm_fmadd_ss, _mm_set_ss};
+        // SAFETY: these intrinsics only operate on registers (no memory
+        // access); the `fma` and `sse` target features they need are enabled
+        // for the whole build (checked by the `cfg` above), so the
+        // instructions exist on every CPU this code can run on.
+        unsafe { _mm_cvtss_f32(_mm_fmadd_ss(_mm_set_ss(a), _mm_set_ss(b), _mm_set_ss(c))) }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "fma")))]
+    {
+        a * b + c
+    }
+}
+
+// Micro-kernel shape per target: MR rows x NR columns of `c` in registers.
+// NR is a multiple of the vector width; MR * NR / lanes accumulators must fit
+// the register file with room for the `b` row and a broadcast.
+
+/// AVX-512 (32 vector registers; LLVM uses 256-bit ones): 6 x 32 = 24 ymm.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+mod shape {
+    pub const MR: usize = 6;
+    pub const NR: usize = 32;
+    pub const PACK_FLOATS: usize = 2048;
+}
+/// AVX2 (16 ymm): 6 x 16 = 12 accumulators.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "avx2",
+    not(target_feature = "avx512f")
+))]
+mod shape {
+    pub const MR: usize = 6;
+    pub const NR: usize = 16;
+    pub const PACK_FLOATS: usize = 2048;
+}
+/// Baseline x86-64 (SSE2, 16 xmm, no FMA): 6 x 8 = 12 accumulators.
+#[cfg(all(target_arch = "x86_64", not(target_feature = "avx2")))]
+mod shape {
+    pub const MR: usize = 6;
+    pub const NR: usize = 8;
+    pub const PACK_FLOATS: usize = 2048;
+}
+/// AArch64 NEON (32 q registers): 6 x 16 = 24 accumulators.
+#[cfg(target_arch = "aarch64")]
+mod shape {
+    pub const MR: usize = 6;
+    pub const NR: usize = 16;
+    pub const PACK_FLOATS: usize = 2048;
+}
+/// Scalar FPUs (Cortex-M4F/M7: 32 single registers): 4 x 4 accumulators,
+/// and a 2 KB pack buffer to spare small stacks.
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+mod shape {
+    pub const MR: usize = 4;
+    pub const NR: usize = 4;
+    pub const PACK_FLOATS: usize = 512;
+}
+
+use shape::{MR, NR, PACK_FLOATS};
+const NR2: usize = NR / 2;
+const NR4: usize = NR / 4;
+/// Rows of `a` per outer block: the `MC x KC` block of `a` stays in L2 while
+/// every column panel of `b` passes over it.
+const MC: usize = 256;
+
+/// Checks every slice length against the shape (overflow-safe).
+#[allow(clippy::too_many_arguments)]
+fn check<W>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    b: &[W],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    c: &[f32],
+) -> Result<()> {
+    let mk = m.checked_mul(k).ok_or(Error::BadGraph)?;
+    let kn = k.checked_mul(n).ok_or(Error::BadGraph)?;
+    let mn = m.checked_mul(n).ok_or(Error::BadGraph)?;
+    let ok = a.len() == mk
+        && b.len() == kn
+        && c.len() == mn
+        && bias.is_none_or(|v| v.len() == n)
+        && residual.is_none_or(|v| v.len() == mn);
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::BadGraph)
+    }
+}
+
+/// Finishes `c` in place when it holds the raw sums:
+/// `c = act(c + bias + residual)`. `n > 0`; lengths already checked.
+fn epilogue_in_place(
+    n: usize,
+    c: &mut [f32],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Act,
+) {
+    let mut sum = [0.0f32; 64];
+    for (i, row) in c.chunks_exact_mut(n).enumerate() {
+        let res = residual.and_then(|r| r.get(i * n..(i + 1) * n));
+        // `finish` reads the sums from a separate slice: go through a small
+        // copy, 64 columns at a time.
+        for (j0, part) in row.chunks_mut(64).enumerate() {
+            let w = part.len();
+            let Some(sum) = sum.get_mut(..w) else {
+                return;
+            };
+            for (d, s) in sum.iter_mut().zip(part.iter()) {
+                *d = *s;
+            }
+            let lo = j0 * 64;
+            let b = bias.and_then(|b| b.get(lo..lo + w));
+            let r = res.and_then(|r| r.get(lo..lo + w));
+            finish(part, sum, b, r, act);
+        }
+    }
+}
+
+/// `c[m][n] = act(sum_k a[m][k] * b[k][n] + bias[n] + residual[m][n])`.
+///
+/// All matrices are row-major: `a` is `m * k`, `b` is `k * n`, `bias` is `n`,
+/// `residual` is `m * n` and `c` is `m * n`; `c` is overwritten, not
+/// accumulated into. `bias` and `residual` are optional. The sum is formed
+/// first, then `bias`, then `residual` are added, then `act` is applied
+/// (`Sigmoid` is `1 / (1 + libm::expf(-x))`). Summation order over `k`
+/// differs from [`gemm_reference`] (blocked, fused multiply-add where the
+/// target has it).
+///
+/// Returns [`Error::BadGraph`] if any slice length does not match the shape
+/// or a product of dimensions overflows `usize`; `c` is then untouched.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm<W: Weight>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    b: &[W],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Act,
+    c: &mut [f32],
+) -> Result<()> {
+    check(m, k, n, a, b, bias, residual, c)?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        c.fill(0.0);
+        epilogue_in_place(n, c, bias, residual, act);
+        return Ok(());
+    }
+    if m == 1 {
+        gemv(n, a, b, c);
+        epilogue_in_place(n, c, bias, residual, act);
+        return Ok(());
+    }
+    let ctx = Ctx {
+        k,
+        n,
+        a,
+        b,
+        bias,
+        residual,
+        act,
+    };
+    let mut m_lo = 0;
+    while m_lo < m {
+        let m_hi = m.min(m_lo + MC);
+        let mut n0 = 0;
+        while n0 < n {
+            let rem = n - n0;
+            // Full panels at NR; the last, narrow one at NR/2 or NR/4 so that
+            // little of the padded width is wasted.
+            let width = if rem > NR2 {
+                ctx.panel::<NR, { PACK_FLOATS / NR }>(m_lo, m_hi, n0, rem.min(NR), c);
+                rem.min(NR)
+            } else if rem > NR4 {
+                ctx.panel::<NR2, { PACK_FLOATS / NR2 }>(m_lo, m_hi, n0, rem, c);
+                rem
+            } else {
+                ctx.panel::<NR4, { PACK_FLOATS / NR4 }>(m_lo, m_hi, n0, rem, c);
+                rem
+            };
+            n0 += width;
+        }
+        m_lo = m_hi;
+    }
+    Ok(())
+}
+
+/// `c[0..n] = sum_k a[k] * b[k][..]` for `m == 1`: streams `b` once, four
+/// rows at a time, with `c` (one row) as the accumulator. `k, n > 0`.
+fn gemv<W: Weight>(n: usize, a: &[f32], b: &[W], c: &mut [f32]) {
+    c.fill(0.0);
+    let a4 = a.chunks_exact(4);
+    let a_tail = a4.remainder();
+    let b4 = b.chunks_exact(4 * n);
+    let b_tail = b4.remainder();
+    for (x, rows) in a4.zip(b4) {
+        let (r0, rest) = rows.split_at(n);
+        let (r1, rest) = rest.split_at(n);
+        let (r2, r3) = rest.split_at(n);
+        let (x0, x1, x2, x3) = match *x {
+            [x0, x1, x2, x3] => (x0, x1, x2, x3),
+            _ => return,
+        };
+        for ((((cv, w0), w1), w2), w3) in c.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+            let s = fma(x0, w0.to_f32(), *cv);
+            let s = fma(x1, w1.to_f32(), s);
+            let s = fma(x2, w2.to_f32(), s);
+            *cv = fma(x3, w3.to_f32(), s);
+        }
+    }
+    for (x, row) in a_tail.iter().zip(b_tail.chunks_exact(n)) {
+        for (cv, w) in c.iter_mut().zip(row) {
+            *cv = fma(*x, w.to_f32(), *cv);
+        }
+    }
+}
+
+/// The checked arguments of one [`gemm`] call.
+struct Ctx<'a, W> {
+    k: usize,
+    n: usize,
+    a: &'a [f32],
+    b: &'a [W],
+    bias: Option<&'a [f32]>,
+    residual: Option<&'a [f32]>,
+    act: Act,
+}
+
+impl<W: Weight> Ctx<'_, W> {
+    /// Computes columns `n0..n0 + width` (`width <= P`) of rows
+    /// `m_lo..m_hi` of `c`, with a `KC x P` packed panel of `b`.
+    #[inline(never)]
+    fn panel<const P: usize, const KC: usize>(
+        &self,
+        m_lo: usize,
+        m_hi: usize,
+        n0: usize,
+        width: usize,
+        c: &mut [f32],
+    ) {
+        let (k, n) = (self.k, self.n);
+        let mut bp = [[0.0f32; P]; KC];
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = KC.min(k - k0);
+            let first = k0 == 0;
+            let last = k0 + kc == k;
+            // Pack rows k0..k0+kc, columns n0..n0+width of b, zero-padded.
+            let rows = self.b.get(k0 * n..(k0 + kc) * n).unwrap_or(&[]);
+            for (dst, src) in bp.iter_mut().zip(rows.chunks_exact(n)) {
+                *dst = [0.0; P];
+                let src = src.get(n0..n0 + width).unwrap_or(&[]);
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = s.to_f32();
+                }
+            }
+            let bp = bp.get(..kc).unwrap_or(&[]);
+            let mut m0 = m_lo;
+            while m0 < m_hi {
+                let rows = MR.min(m_hi - m0);
+                // Rows past the edge repeat the last valid row; their
+                // results are computed but never stored.
+                let a_rows: [&[f32]; MR] = core::array::from_fn(|r| {
+                    let i = m0 + r.min(rows - 1);
+                    self.a.get(i * k + k0..i * k + k0 + kc).unwrap_or(&[])
+                });
+                let mut acc = [[0.0f32; P]; MR];
+                if !first {
+                    for (r, acc_row) in acc.iter_mut().enumerate().take(rows) {
+                        let at = (m0 + r) * n + n0;
+                        let src = c.get(at..at + width).unwrap_or(&[]);
+                        for (d, s) in acc_row.iter_mut().zip(src) {
+                            *d = *s;
+                        }
+                    }
+                }
+                micro(&a_rows, bp, &mut acc);
+                for (r, acc_row) in acc.iter().enumerate().take(rows) {
+                    let i = m0 + r;
+                    let at = i * n + n0;
+                    let Some(dst) = c.get_mut(at..at + width) else {
+                        return;
+                    };
+                    if last {
+                        self.store_final(i, n0, acc_row, dst);
+                    } else {
+                        for (d, s) in dst.iter_mut().zip(acc_row) {
+                            *d = *s;
+                        }
+                    }
+                }
+                m0 += rows;
+            }
+            k0 += kc;
+        }
+    }
+
+    /// Writes `act(acc + bias + residual)` to `dst` (row `i`, from column
+    /// `n0`, `dst.len()` columns).
+    #[inline(always)]
+    fn store_final(&self, i: usize, n0: usize, acc: &[f32], dst: &mut [f32]) {
+        let w = dst.len();
+        let bias = self.bias.and_then(|b| b.get(n0..n0 + w));
+        let at = i * self.n + n0;
+        let res = self.residual.and_then(|r| r.get(at..at + w));
+        finish(dst, acc, bias, res, self.act);
+    }
+}
+
+/// `dst = act(sum + bias + residual)` element-wise, with `act` and the
+/// optional operands decided once per row so the loops vectorise.
+#[inline(always)]
+fn finish(dst: &mut [f32], sum: &[f32], bias: Option<&[f32]>, res: Option<&[f32]>, act: Act) {
+    match act {
+        Act::None => finish_with(dst, sum, bias, res, |x| x),
+        Act::Relu => finish_with(dst, sum, bias, res, relu),
+        Act::Sigmoid => finish_with(dst, sum, bias, res, sigmoid),
+    }
+}
+
+#[inline(always)]
+fn finish_with(
+    dst: &mut [f32],
+    sum: &[f32],
+    bias: Option<&[f32]>,
+    res: Option<&[f32]>,
+    f: impl Fn(f32) -> f32,
+) {
+    match (bias, res) {
+        (Some(b), Some(r)) => {
+            for (((d, s), b), r) in dst.iter_mut().zip(sum).zip(b).zip(r) {
+                *d = f(*s + *b + *r);
+            }
+        }
+        (Some(b), None) => {
+            for ((d, s), b) in dst.iter_mut().zip(sum).zip(b) {
+                *d = f(*s + *b);
+            }
+        }
+        (None, Some(r)) => {
+            for ((d, s), r) in dst.iter_mut().zip(sum).zip(r) {
+                *d = f(*s + *r);
+            }
+        }
+        (None, None) => {
+            for (d, s) in dst.iter_mut().zip(sum) {
+                *d = f(*s);
+            }
+        }
+    }
+}
+
+/// Columns of `a` packed at a time by [`micro`] (`MR * KA` floats on the
+/// stack).
+const KA: usize = 64;
+
+/// The register-blocked inner loop: `acc[r][..] += sum_kk a[r][kk] * bp[kk][..]`.
+/// Every `a[r]` must hold at least `bp.len()` values (else nothing is done).
+/// `a` is copied `KA` columns at a time into a `[kk][r]` tile so that the hot
+/// loop is a zip of two contiguous arrays, free of bounds checks.
+#[inline(always)]
+fn micro<const R: usize, const P: usize>(
+    a: &[&[f32]; R],
+    bp: &[[f32; P]],
+    acc: &mut [[f32; P]; R],
+) {
+    let kc = bp.len();
+    if a.iter().any(|row| row.len() < kc) {
+        return;
+    }
+    let mut ap = [[0.0f32; R]; KA];
+    for (kb, bchunk) in bp.chunks(KA).enumerate() {
+        let lo = kb * KA;
+        let hi = lo + bchunk.len();
+        for (r, row) in a.iter().enumerate() {
+            let src = row.get(lo..hi).unwrap_or(&[]);
+            for (dst, x) in ap.iter_mut().zip(src) {
+                if let Some(d) = dst.get_mut(r) {
+                    *d = *x;
+                }
+            }
+        }
+        micro_tile(&ap, bchunk, acc);
+    }
+}
+
+/// `acc += ap^T * bp` over `min(ap.len(), bp.len())` steps; the accumulator
+/// lives in registers for the whole loop (kept out of line so that LLVM
+/// promotes it: inlined into the packing loop it spills).
+#[inline(never)]
+fn micro_tile<const R: usize, const P: usize>(
+    ap: &[[f32; R]],
+    bp: &[[f32; P]],
+    acc: &mut [[f32; P]; R],
+) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+    if P == 32 || P == 16 {
+        avx512::tile(ap, bp, acc);
+        return;
+    }
+    let mut t = *acc;
+    for (ak, bk) in ap.iter().zip(bp) {
+        for r in 0..R {
+            for j in 0..P {
+                t[r][j] = fma(ak[r], bk[j], t[r][j]);
+            }
+        }
+    }
+    *acc = t;
+}
+
+/// The AVX-512 micro-kernel. LLVM's autovectoriser sticks to 256-bit
+/// vectors on CPUs where it prefers them (`-C target-cpu=native` on recent
+/// Xeons), which halves the peak of CPUs with two 512-bit FMA units; this
+/// kernel uses 512-bit registers explicitly.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+mod avx512 {
+    use core::arch::x86_64::{
+        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
+        _mm512_storeu_ps,
+    };
+
+    /// `acc += ap^T * bp` for `P` = 16 or 32 (other widths: nothing done).
+    #[inline(always)]
+    pub(super) fn tile<const R: usize, const P: usize>(
+        ap: &[[f32; R]],
+        bp: &[[f32; P]],
+        acc: &mut [[f32; P]; R],
+    ) {
+        if P != 16 && P != 32 {
+            return;
+        }
+        let v = P / 16;
+        // SAFETY: `avx512f` is enabled for the whole build (cfg above), so
+        // every intrinsic here is supported by the CPU. Every pointer access
+        // reads or writes 16 floats at offset `16 * h` with `h < P / 16` of a
+        // `[f32; P]` array borrowed for the duration of the access, so it is
+        // in bounds (unaligned loads/stores have no alignment requirement).
+        unsafe {
+            let mut t = [[_mm512_setzero_ps(); 2]; R];
+            for (tr, ar) in t.iter_mut().zip(acc.iter()) {
+                for (h, tv) in tr.iter_mut().enumerate().take(v) {
+                    *tv = _mm512_loadu_ps(ar.as_ptr().add(16 * h));
+                }
+            }
+            for (ak, bk) in ap.iter().zip(bp) {
+                let b: [__m512; 2] = [
+                    _mm512_loadu_ps(bk.as_ptr()),
+                    if v == 2 {
+                        _mm512_loadu_ps(bk.as_ptr().add(16 * (v - 1)))
+                    } else {
+                        _mm512_setzero_ps()
+                    },
+                ];
+                for (tr, x) in t.iter_mut().zip(ak) {
+                    let x = _mm512_set1_ps(*x);
+                    for (tv, bv) in tr.iter_mut().zip(&b).take(v) {
+                        *tv = _mm512_fmadd_ps(x, *bv, *tv);
+                    }
+                }
+            }
+            for (tr, ar) in t.iter().zip(acc.iter_mut()) {
+                for (h, tv) in tr.iter().enumerate().take(v) {
+                    _mm512_storeu_ps(ar.as_mut_ptr().add(16 * h), *tv);
+                }
+            }
+        }
+    }
+}
+
+/// The portable scalar reference of [`gemm`]: a plain triple loop with `k`
+/// innermost, summed in order with separate multiply and add, then `+ bias`,
+/// `+ residual`, `act`. Same arguments, checks and errors as [`gemm`]; meant
+/// for tests.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_reference<W: Weight>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    b: &[W],
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Act,
+    c: &mut [f32],
+) -> Result<()> {
+    check(m, k, n, a, b, bias, residual, c)?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    for (i, c_row) in c.chunks_exact_mut(n).enumerate() {
+        let a_row = a.get(i * k..(i + 1) * k).unwrap_or(&[]);
+        for (j, cv) in c_row.iter_mut().enumerate() {
+            let mut s = 0.0f32;
+            for (x, w) in a_row.iter().zip(b.iter().skip(j).step_by(n)) {
+                s += *x * w.to_f32();
+            }
+            *cv = s;
+        }
+    }
+    epilogue_in_place(n, c, bias, residual, act);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use half::f16;
+
+    struct Rng(u32);
+    impl Rng {
+        fn next(&mut self) -> f32 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 17;
+            self.0 ^= self.0 << 5;
+            (self.0 >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
+        }
+        fn fill(&mut self, v: &mut [f32]) {
+            v.iter_mut().for_each(|x| *x = self.next());
+        }
+    }
+
+    const SHAPES: &[(usize, usize, usize)] = &[
+        (1, 1, 1),
+        (3, 5, 7),
+        (17, 33, 65),
+        (4, 1, 129),
+        (1, 300, 37),
+        (1, 7, 256),
+        (2, 3, 4),
+        (6, 64, 32),
+        (7, 65, 33),
+        (13, 130, 8),
+        (5, 257, 17),
+        (12, 9, 48),
+        (31, 200, 70),
+        (300, 27, 24),
+        (2, 1000, 3),
+        (40, 3, 1),
+        (0, 3, 4),
+        (3, 0, 4),
+        (3, 4, 0),
+    ];
+
+    /// Runs `gemm` and `gemm_reference` on the same random data and compares
+    /// them with a tolerance relative to `sum |a*b| + |bias| + |residual|`.
+    fn check_case<W: Weight>(m: usize, k: usize, n: usize, b: &[W], rng: &mut Rng) {
+        let mut a = [0.0f32; 16384];
+        let mut bias = [0.0f32; 512];
+        let mut res = [0.0f32; 16384];
+        let a = &mut a[..m * k];
+        let bias = &mut bias[..n];
+        let res = &mut res[..m * n];
+        rng.fill(a);
+        rng.fill(bias);
+        rng.fill(res);
+        for act in [Act::None, Act::Relu, Act::Sigmoid] {
+            for (use_bias, use_res) in [(false, false), (true, false), (false, true), (true, true)]
+            {
+                let bias = use_bias.then_some(&bias[..]);
+                let res = use_res.then_some(&res[..]);
+                let mut c = [f32::NAN; 16384];
+                let mut r = [f32::NAN; 16384];
+                let c = &mut c[..m * n];
+                let r = &mut r[..m * n];
+                gemm(m, k, n, a, b, bias, res, act, c).unwrap();
+                gemm_reference(m, k, n, a, b, bias, res, act, r).unwrap();
+                for i in 0..m {
+                    for j in 0..n {
+                        let mut scale: f32 = (0..k)
+                            .map(|kk| (a[i * k + kk] * b[kk * n + j].to_f32()).abs())
+                            .sum();
+                        scale += bias.map_or(0.0, |v| v[j].abs())
+                            + res.map_or(0.0, |v| v[i * n + j].abs());
+                        let (x, y) = (c[i * n + j], r[i * n + j]);
+                        assert!(
+                            (x - y).abs() <= 1e-5 * scale.max(1e-3),
+                            "m={m} k={k} n={n} act={act:?} bias={use_bias} res={use_res} [{i}][{j}]: {x} vs {y}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gemm_matches_reference_f32_and_f16() {
+        let mut rng = Rng(0x9e37_79b9);
+        for &(m, k, n) in SHAPES {
+            let mut b = [0.0f32; 16384];
+            let b = &mut b[..k * n];
+            rng.fill(b);
+            check_case(m, k, n, b, &mut rng);
+            let mut b16 = [f16::ZERO; 16384];
+            let b16 = &mut b16[..k * n];
+            b16.iter_mut()
+                .zip(b.iter())
+                .for_each(|(h, x)| *h = f16::from_f32(*x));
+            check_case(m, k, n, b16, &mut rng);
+        }
+    }
+
+    #[test]
+    fn gemm_large_shapes() {
+        // Several k blocks, several m blocks (MC), all panel widths.
+        let mut rng = Rng(12345);
+        for &(m, k, n) in &[(260usize, 31usize, 29usize), (9, 700, 11), (1, 8000, 1)] {
+            let mut b = [0.0f32; 16384];
+            let b = &mut b[..k * n];
+            rng.fill(b);
+            check_case(m, k, n, b, &mut rng);
+        }
+    }
+
+    #[test]
+    fn gemm_f16_conversion_is_exact() {
+        for bits in 0..=u16::MAX {
+            let h = f16::from_bits(bits);
+            let (x, y) = (h.to_f32(), Weight::to_f32(h));
+            assert!(
+                x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+                "{bits:#x}"
+            );
+        }
+    }
+
+    #[test]
+    fn gemm_rejects_bad_lengths() {
+        let a = [1.0f32; 12];
+        let b = [1.0f32; 20];
+        let bias = [0.0f32; 5];
+        let res = [0.0f32; 15];
+        let mut c = [0.0f32; 15];
+        type F = fn(
+            usize,
+            usize,
+            usize,
+            &[f32],
+            &[f32],
+            Option<&[f32]>,
+            Option<&[f32]>,
+            Act,
+            &mut [f32],
+        ) -> Result<()>;
+        for f in [gemm::<f32> as F, gemm_reference::<f32> as F] {
+            assert_eq!(
+                f(3, 4, 5, &a, &b, Some(&bias), Some(&res), Act::Relu, &mut c),
+                Ok(())
+            );
+            let bad = Err(Error::BadGraph);
+            assert_eq!(f(3, 4, 5, &a[..11], &b, None, None, Act::None, &mut c), bad);
+            assert_eq!(f(3, 4, 5, &a, &b[..19], None, None, Act::None, &mut c), bad);
+            assert_eq!(
+                f(3, 4, 5, &a, &b, Some(&bias[..4]), None, Act::None, &mut c),
+                bad
+            );
+            assert_eq!(
+                f(3, 4, 5, &a, &b, None, Some(&res[..14]), Act::None, &mut c),
+                bad
+            );
+            assert_eq!(f(3, 4, 5, &a, &b, None, None, Act::None, &mut c[..14]), bad);
+            assert_eq!(f(4, 3, 5, &a, &b, None, None, Act::None, &mut c), bad);
+            // Overflowing products.
+            assert_eq!(
+                f(usize::MAX, 2, 1, &a, &b, None, None, Act::None, &mut c),
+                bad
+            );
+            assert_eq!(
+                f(1, usize::MAX, 2, &a, &b, None, None, Act::None, &mut c),
+                bad
+            );
+            assert_eq!(
+                f(2, 1, usize::MAX, &a, &b, None, None, Act::None, &mut c),
+                bad
+            );
+            assert_eq!(
+                f(
+                    usize::MAX / 2 + 1,
+                    0,
+                    2,
+                    &[],
+                    &[],
+                    None,
+                    None,
+                    Act::None,
+                    &mut []
+                ),
+                bad
+            );
+            assert_eq!(f(0, 0, 0, &[], &[], None, None, Act::None, &mut []), Ok(()));
+        }
+    }
+
+    #[test]
+    fn gemm_k_zero_is_epilogue_only() {
+        let bias = [1.0f32, -2.0];
+        let res = [0.5f32, 0.5, 3.0, -4.0];
+        let mut c = [9.0f32; 4];
+        gemm::<f32>(
+            2,
+            0,
+            2,
+            &[],
+            &[],
+            Some(&bias),
+            Some(&res),
+            Act::Relu,
+            &mut c,
+        )
+        .unwrap();
+        assert_eq!(c, [1.5, 0.0, 4.0, 0.0]);
+    }
+}

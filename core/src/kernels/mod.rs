@@ -1,0 +1,9 @@
+//! Compute kernels: pure functions over slices, knowing nothing of blobs or
+//! models. Activations are row-major `[rows][channels]` matrices (an image is
+//! `[H * W][C]`, HWC).
+
+pub mod gather;
+pub mod gemm;
+pub mod pool;
+pub mod vector;
+pub mod vlad;

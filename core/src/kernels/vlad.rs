@@ -1,0 +1,88 @@
+//! NetVLAD aggregation, shared by the image NetVLAD and the point branch's
+//! NetVLADLoupe (whose c-major flatten is folded into `hidden1` on the host).
+
+use super::gemm::{gemm, Act};
+use super::vector::{l2_normalize, softmax};
+use crate::error::{Error, Result};
+
+/// The weights of one NetVLAD layer (always f32: the soft assignment is
+/// sensitive to them, and they are small).
+#[derive(Clone, Copy, Debug)]
+pub struct VladWeights<'a> {
+    /// Soft-assignment weights `[c][k]`.
+    pub assign: &'a [f32],
+    /// Optional assignment bias `[k]` (the Loupe's folded BatchNorm).
+    pub assign_bias: Option<&'a [f32]>,
+    /// Centroids `[k][c]` (the Loupe's `cluster_weights2`, transposed).
+    pub centroids: &'a [f32],
+}
+
+/// NetVLAD over `x` (`[n][c]`, overwritten when `normalize_input`):
+/// `a = softmax(x . assign + bias)` per row; `V[k][c] = sum_n a[n][k] x[n][c]
+/// - (sum_n a[n][k]) centroids[k][c]`; each row of `V` L2-normalised, then all
+/// of it. `out` is `V`, `[k][c]`. `scratch` holds `2 * n * k + k` floats.
+#[allow(clippy::too_many_arguments)]
+pub fn netvlad(
+    x: &mut [f32],
+    n: usize,
+    c: usize,
+    k: usize,
+    normalize_input: bool,
+    weights: VladWeights<'_>,
+    scratch: &mut [f32],
+    out: &mut [f32],
+) -> Result<()> {
+    let nk = n.checked_mul(k).ok_or(Error::BadGraph)?;
+    if n == 0
+        || c == 0
+        || k == 0
+        || x.len() != n * c
+        || out.len() != k * c
+        || weights.centroids.len() != k * c
+    {
+        return Err(Error::BadGraph);
+    }
+    let (soft, rest) = scratch.split_at_mut_checked(nk).ok_or(Error::BadGraph)?;
+    let (soft_t, rest) = rest.split_at_mut_checked(nk).ok_or(Error::BadGraph)?;
+    let mass = rest.get_mut(..k).ok_or(Error::BadGraph)?;
+    if normalize_input {
+        x.chunks_exact_mut(c).for_each(l2_normalize);
+    }
+    gemm(
+        n,
+        c,
+        k,
+        x,
+        weights.assign,
+        weights.assign_bias,
+        None,
+        Act::None,
+        soft,
+    )?;
+    soft.chunks_exact_mut(k).for_each(softmax);
+    mass.fill(0.0);
+    for (row, a) in soft.chunks_exact(k).enumerate() {
+        for (kk, &v) in a.iter().enumerate() {
+            if let Some(slot) = soft_t.get_mut(kk * n + row) {
+                *slot = v;
+            }
+            if let Some(m) = mass.get_mut(kk) {
+                *m += v;
+            }
+        }
+    }
+    let x: &[f32] = x;
+    gemm(k, n, c, soft_t, x, None, None, Act::None, out)?;
+    for ((row, centroid), &m) in out
+        .chunks_exact_mut(c)
+        .zip(weights.centroids.chunks_exact(c))
+        .zip(mass.iter())
+    {
+        row.iter_mut()
+            .zip(centroid)
+            .for_each(|(v, &ct)| *v -= m * ct);
+        l2_normalize(row);
+    }
+    l2_normalize(out);
+    Ok(())
+}

@@ -1,0 +1,118 @@
+//! The public face of `panoloc`: load a blob, size the arena, embed an input.
+
+use crate::bytes::{cast, cast_mut};
+use crate::error::{Error, Result};
+use crate::format::{Blob, Branch, Header, ALIGN};
+use crate::graph::Graph;
+
+/// A validated model, borrowing its blob (typically `&'static` flash).
+#[derive(Clone, Copy, Debug)]
+pub struct Model<'a> {
+    blob: Blob<'a>,
+    graph: Graph<'a>,
+}
+
+impl<'a> Model<'a> {
+    /// Validates `bytes` (header, checksum, sections, every op and table).
+    /// `bytes` must start at a 16-byte aligned address.
+    pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
+        let blob = Blob::parse(bytes)?;
+        let graph = Graph::new(blob)?;
+        Ok(Model { blob, graph })
+    }
+
+    /// The blob's header.
+    pub fn header(&self) -> &Header {
+        self.blob.header()
+    }
+
+    /// The op list.
+    pub fn graph(&self) -> &Graph<'a> {
+        &self.graph
+    }
+
+    /// Bytes of arena that [`Model::embed_image`] and [`Model::embed_points`]
+    /// need: the planned size plus up to 15 bytes to reach 16-byte alignment.
+    pub fn arena_bytes(&self) -> usize {
+        self.header().arena_bytes + ALIGN - 1
+    }
+
+    /// Number of floats in a descriptor.
+    pub fn descriptor_len(&self) -> usize {
+        self.header().descriptor_len
+    }
+
+    /// Number of floats of input: `3 * H * W` or `N * 3`.
+    pub fn input_len(&self) -> usize {
+        let [a, b, c] = self.header().input_dims;
+        a * b * c.max(1)
+    }
+
+    /// Embeds one image given as the normalised float tensor `[3][H][W]` the
+    /// reference network receives (CHW, row-major) into `out`.
+    pub fn embed_image(&self, chw: &[f32], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
+        if self.header().branch != Branch::Image {
+            return Err(Error::WrongBranch);
+        }
+        let [_, h, w] = self.header().input_dims;
+        self.embed(chw, arena, out, |src, dst| {
+            for (p, pixel) in dst.chunks_exact_mut(3).enumerate() {
+                for (ch, v) in pixel.iter_mut().enumerate() {
+                    *v = *src.get(ch * h * w + p).ok_or(Error::WrongInputSize)?;
+                }
+            }
+            Ok(())
+        })
+    }
+
+    /// Embeds one point cloud given as `[N][3]` (x, y, z in metres) into `out`.
+    pub fn embed_points(&self, xyz: &[f32], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
+        if self.header().branch != Branch::Points {
+            return Err(Error::WrongBranch);
+        }
+        self.embed(xyz, arena, out, |src, dst| {
+            dst.copy_from_slice(src);
+            Ok(())
+        })
+    }
+
+    fn embed(
+        &self,
+        input: &[f32],
+        arena: &mut [u8],
+        out: &mut [f32],
+        load: impl FnOnce(&[f32], &mut [f32]) -> Result<()>,
+    ) -> Result<()> {
+        let header = *self.header();
+        if input.len() != self.input_len() {
+            return Err(Error::WrongInputSize);
+        }
+        if out.len() != header.descriptor_len {
+            return Err(Error::WrongOutputSize);
+        }
+        if input.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFiniteInput);
+        }
+        let arena = aligned(arena, header.arena_bytes)?;
+        let input_bytes = input.len() * 4;
+        let dst = arena
+            .get_mut(header.input_offset..header.input_offset + input_bytes)
+            .ok_or(Error::BadHeader)?;
+        load(input, cast_mut(dst)?)?;
+        self.graph.run(arena)?;
+        let result = arena
+            .get(header.output_offset..header.output_offset + out.len() * 4)
+            .ok_or(Error::BadHeader)?;
+        out.copy_from_slice(cast(result)?);
+        Ok(())
+    }
+}
+
+/// The 16-byte aligned part of `arena` of length `bytes`.
+fn aligned(arena: &mut [u8], bytes: usize) -> Result<&mut [u8]> {
+    let skip = arena.as_ptr().align_offset(ALIGN);
+    arena
+        .get_mut(skip..)
+        .and_then(|a| a.get_mut(..bytes))
+        .ok_or(Error::ArenaTooSmall)
+}

@@ -1,0 +1,218 @@
+//! `inspect`: what a blob holds, layer by layer, and what it costs.
+
+use anyhow::{anyhow, Result};
+use panoloc::format::{Blob, DType};
+use panoloc::graph::{flag, opcode, Graph, NONE};
+use serde::Serialize;
+
+/// One op of a blob.
+#[derive(Clone, Debug, Serialize)]
+pub struct OpInfo {
+    /// Position in the op list.
+    pub index: usize,
+    /// Op kind.
+    pub op: String,
+    /// Input shape.
+    pub input: Vec<usize>,
+    /// Output shape.
+    pub output: Vec<usize>,
+    /// Stored parameters (weights and biases).
+    pub params: usize,
+    /// Multiply-accumulates per inference.
+    pub macs: u64,
+}
+
+/// A whole blob.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// "image" or "points".
+    pub branch: String,
+    /// Variant name.
+    pub variant: String,
+    /// "f32" or "f16".
+    pub precision: String,
+    /// Input shape.
+    pub input_shape: Vec<usize>,
+    /// Descriptor length.
+    pub descriptor_len: usize,
+    /// Ops.
+    pub ops: Vec<OpInfo>,
+    /// Bytes of weights and biases.
+    pub weight_bytes: usize,
+    /// Bytes of spherical sampling tables.
+    pub table_bytes: usize,
+    /// Whole blob bytes (flash).
+    pub flash_bytes: usize,
+    /// Arena bytes the plan needs.
+    pub arena_bytes: usize,
+    /// Total multiply-accumulates.
+    pub macs: u64,
+}
+
+/// Describes a blob (which must be valid).
+pub fn inspect(bytes: &[u8]) -> Result<Report> {
+    let blob = Blob::parse(bytes).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let graph = Graph::new(blob).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let h = *blob.header();
+    let mut weight_bytes = 0;
+    let mut table_bytes = 0;
+    for i in 1..h.section_count {
+        let s = blob.section(i).map_err(|e| anyhow!("{e}"))?;
+        match s.dtype {
+            DType::F32 | DType::F16 => weight_bytes += s.bytes.len(),
+            _ => table_bytes += s.bytes.len(),
+        }
+    }
+    let mut ops = Vec::new();
+    for index in 0..graph.len() {
+        let r = graph.record(index).map_err(|e| anyhow!("{e}"))?.0;
+        let d = |i: usize| r[6 + i] as usize;
+        let elems = |s: u32| {
+            if s == NONE {
+                0
+            } else {
+                blob.section(s as usize).map_or(0, |s| s.elems)
+            }
+        };
+        let params = elems(r[11])
+            + elems(r[12])
+            + if r[0] == opcode::NETVLAD {
+                elems(r[13])
+            } else {
+                0
+            };
+        let (k, stride, pad) = (
+            (r[10] & 0xFF) as usize,
+            ((r[10] >> 8) & 0xFF) as usize,
+            ((r[10] >> 16) & 0xFF) as usize,
+        );
+        let out_hw = |n: usize| {
+            if r[1] & flag::SPHERICAL != 0 {
+                n.div_ceil(stride)
+            } else {
+                (n + 2 * pad - k) / stride + 1
+            }
+        };
+        let spherical = if r[1] & flag::SPHERICAL != 0 {
+            "spherical "
+        } else {
+            ""
+        };
+        let (op, input, output, macs) = match r[0] {
+            opcode::CONV => {
+                let (oh, ow) = (out_hw(d(0)), out_hw(d(1)));
+                (
+                    format!("{spherical}conv {k}x{k}/{stride}"),
+                    vec![d(0), d(1), d(2)],
+                    vec![oh, ow, d(3)],
+                    (oh * ow * d(3) * d(2) * k * k) as u64,
+                )
+            }
+            opcode::MAX_POOL => {
+                let (oh, ow) = (out_hw(d(0)), out_hw(d(1)));
+                let macs = if spherical.is_empty() {
+                    0
+                } else {
+                    4 * oh * ow * d(2) * k * k
+                };
+                (
+                    format!("{spherical}max_pool {k}x{k}/{stride}"),
+                    vec![d(0), d(1), d(2)],
+                    vec![oh, ow, d(2)],
+                    macs as u64,
+                )
+            }
+            opcode::DENSE => (
+                "dense".into(),
+                vec![d(0), d(1)],
+                vec![d(0), d(2)],
+                (d(0) * d(1) * d(2)) as u64,
+            ),
+            opcode::TRANSFORM => (
+                "transform".into(),
+                vec![d(0), d(1)],
+                vec![d(0), d(1)],
+                (d(0) * d(1) * d(1)) as u64,
+            ),
+            opcode::MAX_ROWS => ("max_rows".into(), vec![d(0), d(1)], vec![d(1)], 0),
+            opcode::SQUEEZE_EXCITE => (
+                "squeeze_excite".into(),
+                vec![d(0), d(1)],
+                vec![d(0), d(1)],
+                (2 * d(1) * d(2) + 2 * d(0) * d(1)) as u64,
+            ),
+            opcode::NETVLAD => (
+                "netvlad".into(),
+                vec![d(0), d(1)],
+                vec![d(2) * d(1)],
+                (2 * d(0) * d(1) * d(2)) as u64,
+            ),
+            opcode::GATING => (
+                "context_gating".into(),
+                vec![d(0)],
+                vec![d(0)],
+                (d(0) * d(0)) as u64,
+            ),
+            other => (format!("op {other}"), vec![], vec![], 0),
+        };
+        ops.push(OpInfo {
+            index,
+            op,
+            input,
+            output,
+            params,
+            macs,
+        });
+    }
+    let variant = match (h.branch, h.spherical, h.attention) {
+        (panoloc::Branch::Points, _, false) => "PointNetVLAD",
+        (panoloc::Branch::Points, _, true) => "AE-PointNetVLAD",
+        (_, false, false) => "ResNet baseline",
+        (_, true, false) => "SCNN (spherical)",
+        (_, false, true) => "AE-ResNet",
+        (_, true, true) => "AE-Spherical",
+    };
+    Ok(Report {
+        branch: match h.branch {
+            panoloc::Branch::Image => "image".into(),
+            panoloc::Branch::Points => "points".into(),
+        },
+        variant: variant.into(),
+        precision: format!("{:?}", h.precision).to_lowercase(),
+        input_shape: match h.branch {
+            panoloc::Branch::Image => h.input_dims.to_vec(),
+            panoloc::Branch::Points => h.input_dims[..2].to_vec(),
+        },
+        descriptor_len: h.descriptor_len,
+        macs: ops.iter().map(|o| o.macs).sum(),
+        ops,
+        weight_bytes,
+        table_bytes,
+        flash_bytes: bytes.len(),
+        arena_bytes: h.arena_bytes,
+    })
+}
+
+/// The report as an aligned text table.
+pub fn render(r: &Report) -> String {
+    let mut s = format!(
+        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}\n",
+        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, "#", "op", "input", "output", "params", "MACs"
+    );
+    for o in &r.ops {
+        s += &format!(
+            "{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}\n",
+            o.index,
+            o.op,
+            format!("{:?}", o.input),
+            format!("{:?}", o.output),
+            o.params,
+            o.macs
+        );
+    }
+    s += &format!(
+        "\ntotal MACs {}\nflash bytes: weights {}, tables {}, total {}\narena bytes {}\n",
+        r.macs, r.weight_bytes, r.table_bytes, r.flash_bytes, r.arena_bytes
+    );
+    s
+}

@@ -1,0 +1,243 @@
+//! The host-side graph: layers with owned (folded) weights, connected by
+//! activation values, before planning and writing.
+
+use panoloc::format::Branch;
+use panoloc::kernels::gemm::Act;
+
+/// An activation tensor (f32), identified by index into [`Network::values`].
+pub type Value = usize;
+
+/// How a conv or pool samples its input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sampling {
+    /// Zero padding of `pad` pixels (pools pad with -inf).
+    Plain {
+        /// Padding on every side.
+        pad: usize,
+    },
+    /// Spherical sampling from precomputed tables.
+    Spherical,
+}
+
+/// Geometry of a k x k conv or pool over an `h x w` input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Kernel size.
+    pub k: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Sampling.
+    pub sampling: Sampling,
+}
+
+impl Window {
+    /// Output height and width.
+    pub fn out(&self) -> (usize, usize) {
+        match self.sampling {
+            Sampling::Spherical => (self.h.div_ceil(self.stride), self.w.div_ceil(self.stride)),
+            Sampling::Plain { pad } => (
+                (self.h + 2 * pad - self.k) / self.stride + 1,
+                (self.w + 2 * pad - self.k) / self.stride + 1,
+            ),
+        }
+    }
+}
+
+/// One layer of the host graph.
+#[derive(Clone, Debug)]
+pub enum Layer {
+    /// Convolution + bias (+ residual) (+ ReLU); weight `[k*k*cin][cout]`.
+    Conv {
+        src: Value,
+        dst: Value,
+        residual: Option<Value>,
+        win: Window,
+        cin: usize,
+        cout: usize,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        relu: bool,
+    },
+    /// 3 x 3 max-pool.
+    MaxPool {
+        src: Value,
+        dst: Value,
+        win: Window,
+        c: usize,
+    },
+    /// Per-row dense layer; weight `[inp][out]`.
+    Dense {
+        src: Value,
+        dst: Value,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        weight: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        act: Act,
+    },
+    /// `src[rows][d] . matrix[d][d]`.
+    Transform {
+        src: Value,
+        matrix: Value,
+        dst: Value,
+        rows: usize,
+        d: usize,
+    },
+    /// Max over rows.
+    MaxRows {
+        src: Value,
+        dst: Value,
+        rows: usize,
+        c: usize,
+    },
+    /// Squeeze-and-excitation, in place on `x`; fc1 `[c][hidden]`, fc2 `[hidden][c]`.
+    SqueezeExcite {
+        x: Value,
+        rows: usize,
+        c: usize,
+        hidden: usize,
+        fc1: Vec<f32>,
+        fc2: Vec<f32>,
+    },
+    /// NetVLAD; assign `[c][k]`, centroids `[k][c]`.
+    NetVlad {
+        src: Value,
+        dst: Value,
+        n: usize,
+        c: usize,
+        k: usize,
+        normalize: bool,
+        assign: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        centroids: Vec<f32>,
+    },
+    /// Context gating; weight `[d][d]`.
+    Gating {
+        src: Value,
+        dst: Value,
+        d: usize,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+    },
+}
+
+impl Layer {
+    /// Values this layer reads.
+    pub fn reads(&self) -> Vec<Value> {
+        match self {
+            Layer::Conv { src, residual, .. } => std::iter::once(*src).chain(*residual).collect(),
+            Layer::Transform { src, matrix, .. } => vec![*src, *matrix],
+            Layer::SqueezeExcite { x, .. } => vec![*x],
+            Layer::MaxPool { src, .. }
+            | Layer::Dense { src, .. }
+            | Layer::MaxRows { src, .. }
+            | Layer::NetVlad { src, .. }
+            | Layer::Gating { src, .. } => vec![*src],
+        }
+    }
+
+    /// The value this layer writes (in place for squeeze-excite).
+    pub fn writes(&self) -> Value {
+        match self {
+            Layer::SqueezeExcite { x, .. } => *x,
+            Layer::Conv { dst, .. }
+            | Layer::MaxPool { dst, .. }
+            | Layer::Dense { dst, .. }
+            | Layer::Transform { dst, .. }
+            | Layer::MaxRows { dst, .. }
+            | Layer::NetVlad { dst, .. }
+            | Layer::Gating { dst, .. } => *dst,
+        }
+    }
+
+    /// Short op name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Layer::Conv { .. } => "conv",
+            Layer::MaxPool { .. } => "max_pool",
+            Layer::Dense { .. } => "dense",
+            Layer::Transform { .. } => "transform",
+            Layer::MaxRows { .. } => "max_rows",
+            Layer::SqueezeExcite { .. } => "squeeze_excite",
+            Layer::NetVlad { .. } => "netvlad",
+            Layer::Gating { .. } => "gating",
+        }
+    }
+}
+
+/// A whole network ready to plan and write.
+#[derive(Clone, Debug)]
+pub struct Network {
+    /// Which branch.
+    pub branch: Branch,
+    /// Spherical backbone.
+    pub spherical: bool,
+    /// Squeeze-and-excitation applied.
+    pub attention: bool,
+    /// Input dims as in the blob header.
+    pub input_dims: [usize; 3],
+    /// Number of f32 in each value.
+    pub values: Vec<usize>,
+    /// The input value.
+    pub input: Value,
+    /// The descriptor value.
+    pub output: Value,
+    /// Layers in execution order.
+    pub layers: Vec<Node>,
+    /// Whether layers pushed now keep f32 weights at every precision.
+    pub precise: bool,
+}
+
+/// A layer with its name and storage policy.
+#[derive(Clone, Debug)]
+pub struct Node {
+    /// Readable name (the reference's module path).
+    pub name: String,
+    /// The layer.
+    pub layer: Layer,
+    /// Keep f32 weights even in an f16 blob: the layer is small and its
+    /// rounding errors are amplified downstream.
+    pub keep_f32: bool,
+}
+
+impl Network {
+    /// An empty network whose input has `input_len` floats.
+    pub fn new(branch: Branch, input_dims: [usize; 3], input_len: usize) -> Self {
+        Network {
+            branch,
+            spherical: false,
+            attention: false,
+            input_dims,
+            values: vec![input_len],
+            input: 0,
+            output: 0,
+            layers: Vec::new(),
+            precise: false,
+        }
+    }
+
+    /// A new value of `len` floats.
+    pub fn value(&mut self, len: usize) -> Value {
+        self.values.push(len);
+        self.values.len() - 1
+    }
+
+    /// Appends a layer.
+    pub fn push(&mut self, name: impl Into<String>, layer: Layer) {
+        self.layers.push(Node {
+            name: name.into(),
+            layer,
+            keep_f32: self.precise,
+        });
+    }
+
+    /// Descriptor length.
+    pub fn descriptor_len(&self) -> usize {
+        self.values[self.output]
+    }
+}

@@ -1,0 +1,369 @@
+//! Writing a planned [`Network`] as a blob in the layout of [`panoloc::format`].
+
+use std::collections::HashMap;
+
+use anyhow::{Context, Result};
+use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTION_ENTRY_BYTES};
+use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE};
+use panoloc::kernels::gemm::Act;
+
+use crate::network::{Layer, Network, Sampling, Window};
+use crate::plan::{peak_live_bytes, plan, Buffer};
+use crate::sphere_grid::{build_bilinear, build_nearest};
+
+/// Sizes of a written blob, for reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BlobStats {
+    /// Arena bytes of the plan.
+    pub arena_bytes: usize,
+    /// Largest sum of buffers alive during one op (a lower bound of the plan).
+    pub peak_live_bytes: usize,
+    /// Total blob bytes.
+    pub blob_bytes: usize,
+}
+
+/// Collects sections, sharing identical spherical tables between layers.
+struct Sections {
+    list: Vec<(DType, Vec<u8>, usize)>,
+    tables: HashMap<(usize, usize, usize, usize, bool), (u32, u32)>,
+    precision: Precision,
+}
+
+impl Sections {
+    fn add(&mut self, dtype: DType, bytes: Vec<u8>, elems: usize) -> u32 {
+        self.list.push((dtype, bytes, elems));
+        (self.list.len() - 1) as u32
+    }
+
+    fn f32s(&mut self, v: &[f32]) -> u32 {
+        self.add(
+            DType::F32,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            v.len(),
+        )
+    }
+
+    fn weights(&mut self, v: &[f32]) -> u32 {
+        match self.precision {
+            Precision::F32 => self.f32s(v),
+            Precision::F16 => {
+                let bytes = v
+                    .iter()
+                    .flat_map(|&x| half::f16::from_f32(x).to_le_bytes())
+                    .collect();
+                self.add(DType::F16, bytes, v.len())
+            }
+        }
+    }
+
+    fn opt_f32s(&mut self, v: &Option<Vec<f32>>) -> u32 {
+        v.as_ref().map_or(NONE, |v| self.f32s(v))
+    }
+
+    /// (rows, exceptions) sections of a spherical layer (exceptions NONE for pools).
+    fn tables(&mut self, win: &Window, nearest: bool) -> Result<(u32, u32)> {
+        let key = (win.h, win.w, win.k, win.stride, nearest);
+        if let Some(&ids) = self.tables.get(&key) {
+            return Ok(ids);
+        }
+        let ids = if nearest {
+            let t = build_nearest(win.h, win.w, win.k, win.stride)?;
+            let rows = self.add(
+                DType::U32,
+                t.rows.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                t.rows.len(),
+            );
+            let ex = self.add(
+                DType::U16,
+                t.exceptions.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                t.exceptions.len(),
+            );
+            (rows, ex)
+        } else {
+            let rows = build_bilinear(win.h, win.w, win.k, win.stride)?;
+            (
+                self.add(
+                    DType::U32,
+                    rows.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    rows.len(),
+                ),
+                NONE,
+            )
+        };
+        self.tables.insert(key, ids);
+        Ok(ids)
+    }
+}
+
+fn act_flags(act: Act) -> u32 {
+    match act {
+        Act::None => 0,
+        Act::Relu => flag::RELU,
+        Act::Sigmoid => flag::SIGMOID,
+    }
+}
+
+fn geometry(win: &Window) -> u32 {
+    let pad = match win.sampling {
+        Sampling::Plain { pad } => pad,
+        Sampling::Spherical => 0,
+    };
+    (win.k | win.stride << 8 | pad << 16) as u32
+}
+
+fn spherical(win: &Window) -> bool {
+    win.sampling == Sampling::Spherical
+}
+
+/// One op record without arena offsets (words 2..=5 are filled by the planner).
+fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
+    let mut w = [NONE; 16];
+    w[15] = 0;
+    w[10] = 0;
+    let dims = |w: &mut [u32; 16], d: &[usize]| {
+        for (i, &v) in d.iter().enumerate() {
+            w[6 + i] = v as u32;
+        }
+        for slot in w.iter_mut().take(10).skip(6 + d.len()) {
+            *slot = 0;
+        }
+    };
+    match layer {
+        Layer::Conv {
+            win,
+            cin,
+            cout,
+            weight,
+            bias,
+            relu,
+            residual,
+            ..
+        } => {
+            w[0] = opcode::CONV;
+            w[1] = if *relu { flag::RELU } else { 0 }
+                | if residual.is_some() {
+                    flag::RESIDUAL
+                } else {
+                    0
+                };
+            dims(&mut w, &[win.h, win.w, *cin, *cout]);
+            w[10] = geometry(win);
+            w[11] = s.weights(weight);
+            w[12] = s.f32s(bias);
+            if spherical(win) {
+                w[1] |= flag::SPHERICAL;
+                (w[13], w[14]) = s.tables(win, true)?;
+            }
+        }
+        Layer::MaxPool { win, c, .. } => {
+            w[0] = opcode::MAX_POOL;
+            w[1] = 0;
+            dims(&mut w, &[win.h, win.w, *c]);
+            w[10] = geometry(win);
+            if spherical(win) {
+                w[1] |= flag::SPHERICAL;
+                (w[13], _) = s.tables(win, false)?;
+            }
+        }
+        Layer::Dense {
+            rows,
+            inp,
+            out,
+            weight,
+            bias,
+            act,
+            ..
+        } => {
+            w[0] = opcode::DENSE;
+            w[1] = act_flags(*act);
+            dims(&mut w, &[*rows, *inp, *out]);
+            w[11] = s.weights(weight);
+            w[12] = s.opt_f32s(bias);
+        }
+        Layer::Transform { rows, d, .. } => {
+            w[0] = opcode::TRANSFORM;
+            w[1] = 0;
+            dims(&mut w, &[*rows, *d]);
+        }
+        Layer::MaxRows { rows, c, .. } => {
+            w[0] = opcode::MAX_ROWS;
+            w[1] = 0;
+            dims(&mut w, &[*rows, *c]);
+        }
+        Layer::SqueezeExcite {
+            rows,
+            c,
+            hidden,
+            fc1,
+            fc2,
+            ..
+        } => {
+            w[0] = opcode::SQUEEZE_EXCITE;
+            w[1] = 0;
+            dims(&mut w, &[*rows, *c, *hidden]);
+            w[11] = s.weights(fc1);
+            w[12] = s.weights(fc2);
+        }
+        Layer::NetVlad {
+            n,
+            c,
+            k,
+            normalize,
+            assign,
+            bias,
+            centroids,
+            ..
+        } => {
+            w[0] = opcode::NETVLAD;
+            w[1] = if *normalize { flag::NORMALIZE_INPUT } else { 0 };
+            dims(&mut w, &[*n, *c, *k]);
+            // Soft assignment is sensitive to its (alpha-scaled) weights, and
+            // they are small: NetVLAD keeps f32 at every precision.
+            w[11] = s.f32s(assign);
+            w[12] = s.opt_f32s(bias);
+            w[13] = s.f32s(centroids);
+        }
+        Layer::Gating {
+            d, weight, bias, ..
+        } => {
+            w[0] = opcode::GATING;
+            w[1] = 0;
+            dims(&mut w, &[*d]);
+            w[11] = s.weights(weight);
+            w[12] = s.f32s(bias);
+        }
+    }
+    Ok(OpRecord(w))
+}
+
+/// Serialises `net` with weights in `precision`; returns the blob and its sizes.
+pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobStats)> {
+    let mut sections = Sections {
+        list: Vec::new(),
+        tables: HashMap::new(),
+        precision,
+    };
+    sections.add(DType::Ops, Vec::new(), net.layers.len());
+    let mut records = Vec::with_capacity(net.layers.len());
+    for node in &net.layers {
+        sections.precision = if node.keep_f32 {
+            Precision::F32
+        } else {
+            precision
+        };
+        records.push(
+            record(&node.layer, &mut sections).with_context(|| format!("layer `{}`", node.name))?,
+        );
+    }
+
+    // Lifetimes: values from the op that writes them to the last op that reads
+    // them (the input from op 0, the output to the end); scratch for its op.
+    let last_op = net.layers.len() - 1;
+    let mut first = vec![usize::MAX; net.values.len()];
+    let mut last = vec![0; net.values.len()];
+    first[net.input] = 0;
+    last[net.output] = last_op;
+    for (i, layer) in net.layers.iter().map(|n| &n.layer).enumerate() {
+        let v = layer.writes();
+        first[v] = first[v].min(i);
+        last[v] = last[v].max(i);
+        for r in layer.reads() {
+            last[r] = last[r].max(i);
+        }
+    }
+    let mut buffers: Vec<Buffer> = net
+        .values
+        .iter()
+        .enumerate()
+        .map(|(v, &len)| Buffer {
+            bytes: len * 4,
+            first: first[v].min(last[v]),
+            last: last[v],
+        })
+        .collect();
+    let mut scratch = Vec::with_capacity(records.len());
+    for (i, r) in records.iter().enumerate() {
+        let bytes = scratch_bytes(r).map_err(|e| anyhow::anyhow!("op {i}: {e}"))?;
+        scratch.push((bytes > 0).then(|| {
+            buffers.push(Buffer {
+                bytes,
+                first: i,
+                last: i,
+            });
+            buffers.len() - 1
+        }));
+    }
+    let p = plan(&buffers);
+    let offset = |b: usize| p.offsets[b] as u32;
+    for (i, (r, layer)) in records
+        .iter_mut()
+        .zip(net.layers.iter().map(|n| &n.layer))
+        .enumerate()
+    {
+        let (src, aux) = match layer {
+            Layer::Conv { src, residual, .. } => (*src, *residual),
+            Layer::Transform { src, matrix, .. } => (*src, Some(*matrix)),
+            other => (other.reads()[0], None),
+        };
+        r.0[2] = offset(src);
+        r.0[3] = offset(layer.writes());
+        r.0[4] = scratch[i].map_or(NONE, offset);
+        r.0[5] = aux.map_or(NONE, offset);
+    }
+    sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
+
+    // Layout: header, section table, 16-aligned sections.
+    let table_end = HEADER_BYTES + sections.list.len() * SECTION_ENTRY_BYTES;
+    let mut blob = vec![0u8; table_end];
+    for (i, (dtype, bytes, elems)) in sections.list.iter().enumerate() {
+        blob.resize(blob.len().div_ceil(ALIGN) * ALIGN, 0);
+        let entry = HEADER_BYTES + i * SECTION_ENTRY_BYTES;
+        for (j, v) in [
+            dtype.code(),
+            blob.len() as u32,
+            bytes.len() as u32,
+            *elems as u32,
+        ]
+        .iter()
+        .enumerate()
+        {
+            blob[entry + 4 * j..entry + 4 * j + 4].copy_from_slice(&v.to_le_bytes());
+        }
+        blob.extend_from_slice(bytes);
+    }
+    let total = u32::try_from(blob.len()).context("blob larger than 4 GiB")?;
+    let mut put = |at: usize, v: u32| blob[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    let flags = precision.code() << 8
+        | if net.spherical {
+            format::FLAG_SPHERICAL
+        } else {
+            0
+        }
+        | if net.attention {
+            format::FLAG_ATTENTION
+        } else {
+            0
+        };
+    put(field::VERSION, format::VERSION);
+    put(field::TOTAL_BYTES, total);
+    put(field::BRANCH, net.branch.code());
+    put(field::FLAGS, flags);
+    put(field::SECTION_COUNT, sections.list.len() as u32);
+    put(field::ARENA_BYTES, p.arena_bytes as u32);
+    put(field::INPUT_OFFSET, offset(net.input));
+    for (i, d) in net.input_dims.iter().enumerate() {
+        put(field::INPUT_DIMS + 4 * i, *d as u32);
+    }
+    put(field::OUTPUT_OFFSET, offset(net.output));
+    put(field::DESCRIPTOR_LEN, net.descriptor_len() as u32);
+    put(field::RESERVED, 0);
+    blob[..8].copy_from_slice(&format::MAGIC);
+    let crc = format::crc32_skipping(&blob, field::CRC);
+    blob[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
+    let stats = BlobStats {
+        arena_bytes: p.arena_bytes,
+        peak_live_bytes: peak_live_bytes(&buffers),
+        blob_bytes: blob.len(),
+    };
+    Ok((blob, stats))
+}
