@@ -43,6 +43,11 @@
 //!   everywhere, e.g. from a NaN coordinate, is written as `y0 = -1, wy = 0`).
 //! * Column: `xq = p - 2^(Q-1)` (that is `px - 0.5`), `x0 = xq >> Q` (floor, may be
 //!   -1), `wx = (xq mod 2^Q) / 2^Q` (see [`bilinear_column`]).
+//!   This differs from the reference's float32 `((gx + 1) * w - 1) / 2` by about
+//!   1e-5 px (weight differences up to ~1.5e-5). Where the rounded `off_q` would put
+//!   the one column that lies within 2^-17 px of the wrap seam on the other side
+//!   than the reference (`px` rounding to exactly `w`), weights-tool moves `off_q` by
+//!   one unit.
 //! * Neighbours `(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)` with
 //!   weights `(1-wx)(1-wy), wx(1-wy), (1-wx)wy, wx wy`; a neighbour outside the map
 //!   has index [`OUTSIDE`] and weight 0 (no longitude wrap in this step).
@@ -797,5 +802,69 @@ mod tests {
         assert!(BilinearTable::new(g, &bad).is_err());
         assert!(t.fill_row(2, &mut out).is_err());
         assert!(t.fill_row(0, &mut out[..3]).is_err());
+    }
+
+    /// Random tables and geometries never panic (overflow checks are on in tests).
+    #[test]
+    fn random_tables_never_panic() {
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut words = [0u32; 64];
+        let mut halves = [0u16; 16];
+        let mut idx = [0u32; 64];
+        let mut taps = [BilinearTap::default(); 64];
+        for round in 0..20000 {
+            let pick = |v: u64| -> usize {
+                match v % 4 {
+                    0 => (v >> 8) as usize % 4,
+                    1 => (v >> 8) as usize % 40,
+                    2 => usize::MAX - (v >> 8) as usize % 3,
+                    _ => 32766 + (v >> 8) as usize % 3,
+                }
+            };
+            let g = geom(pick(next()), pick(next()), pick(next()), pick(next()));
+            let g = if round % 2 == 0 {
+                geom(
+                    1 + next() as usize % 3,
+                    1 + next() as usize % 9,
+                    1,
+                    1 + next() as usize % 4,
+                )
+            } else {
+                g
+            };
+            for w in words.iter_mut() {
+                *w = match next() % 4 {
+                    0 => u32::MAX,
+                    1 => next() as u32 % 8,
+                    2 => next() as u32 % (9 << SPHERE_Q),
+                    _ => next() as u32,
+                };
+            }
+            for x in halves.iter_mut() {
+                *x = next() as u16 % 10;
+            }
+            let nw = next() as usize % 65;
+            let nh = next() as usize % 17;
+            if let Ok(t) = NearestTable::new(g, &words[..nw], &halves[..nh]) {
+                for ho in 0..3 {
+                    let n = next() as usize % 65;
+                    let _ = t.fill_row(ho, &mut idx[..n]);
+                }
+            }
+            if let Ok(t) = BilinearTable::new(g, &words[..nw]) {
+                for ho in 0..3 {
+                    let n = next() as usize % 65;
+                    let _ = t.fill_row(ho, &mut taps[..n]);
+                }
+            }
+            let _ = nearest_column(pick(next()), pick(next()), next() as u32, pick(next()));
+            let _ = bilinear_column(pick(next()), pick(next()), next() as u32, pick(next()));
+        }
     }
 }

@@ -954,7 +954,7 @@ def main():
     x_test = preprocess(test_imgs)
     x_calib = preprocess(calib_imgs)
     np.save(P("images.npy"), test_imgs)
-    np.save(P("image_inputs.npy"), x_test.numpy())
+    np.save(P("image_inputs.npy"), x_test[:2].numpy())  # two suffice to pin preprocessing
     np.save(P("points.npy"), test_pts)
     bin_pts.astype("<f4").tofile(P("points.bin"))
     p_test = torch.from_numpy(test_pts).view(len(test_pts), 1, pc["N"], 3)
@@ -969,7 +969,7 @@ def main():
         "image_std": IMAGE_STD,
         "inputs": {
             "images.npy": f"u8 {list(test_imgs.shape)} RGB HWC",
-            "image_inputs.npy": f"f32 {list(x_test.shape)} preprocessed network input",
+            "image_inputs.npy": f"f32 {list(x_test[:2].shape)} preprocessed network input of the first two images",
             "points.npy": f"f32 {list(test_pts.shape)} metres",
             "points.bin": "KITTI float32 x,y,z,intensity, 1000 points, no expected output",
         },
@@ -1054,7 +1054,7 @@ def main():
         dTf = float(np.mean([np.linalg.norm(t - eyef) for t in Tf]))
         condT = float(max(np.linalg.cond(t) for t in T))
         condTf = float(max(np.linalg.cond(t) for t in Tf))
-        full = name == "ae"
+        full = False  # image_ae_spherical carries the full Adam state; keep goldens small
         opt = adam_state(model, full, p_test[:1], 5e-5)
         ckpt = {"epoch": 20, "state_dict": clean_state_dict(model), "optimizer": opt}
         fn = f"point_{name}.ckpt"

@@ -94,7 +94,7 @@ golden_tests! {
 #[test]
 fn preprocessing_matches_the_reference_bit_for_bit() {
     let (shape, want) = read_f32(&golden("image_inputs.npy")).unwrap();
-    let got: Vec<f32> = image_inputs().concat();
+    let got: Vec<f32> = image_inputs()[..shape[0]].concat();
     assert_eq!(shape[1..], [3, 64, 128]);
     assert_eq!(got.len(), want.len());
     let differing = got

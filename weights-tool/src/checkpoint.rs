@@ -1165,6 +1165,8 @@ mod tests {
         assert_same(&sd, &expected("bare_module.expected.json"));
         assert!(sd.keys().all(|k| !k.starts_with("module.")));
         assert_eq!(sd["param"].data, vec![0.25, -1.0, 2.0, 4.5]);
+        // Pickle protocol 5 (FRAME, MEMOIZE, STACK_GLOBAL, SHORT_BINUNICODE) reads the same.
+        assert_eq!(load(&fixture("bare_module_proto5.pt")).unwrap(), sd);
     }
 
     #[test]
@@ -1346,7 +1348,12 @@ mod tests {
 
     #[test]
     fn checkpoint_fuzz_truncated_and_flipped_files() {
-        for name in ["ckpt_dict.pth.tar", "bare_module.pt", "tiny.safetensors"] {
+        for name in [
+            "ckpt_dict.pth.tar",
+            "bare_module.pt",
+            "bare_module_proto5.pt",
+            "tiny.safetensors",
+        ] {
             let bytes = std::fs::read(fixture(name)).unwrap();
             for cut in 0..bytes.len() {
                 survives(&bytes[..cut]);
