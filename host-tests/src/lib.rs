@@ -70,3 +70,33 @@ pub fn agreement(got: &[f32], want: &[f32], d: usize) -> Agreement {
     }
     a
 }
+
+/// The folder of the on-demand paper-size set (`generate.py --paper --out
+/// DIR`): `$PANOLOC_PAPER_DIR`, or `target/paper` in the workspace.
+pub fn paper_dir() -> PathBuf {
+    std::env::var_os("PANOLOC_PAPER_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/paper"))
+}
+
+/// Normalised image inputs `[3][h][w]` from a u8 `[m, h, w, 3]` `.npy` file.
+pub fn image_inputs(path: &Path) -> Result<Vec<Vec<f32>>> {
+    let (shape, rgb) = read_u8(path)?;
+    let [m, h, w, 3] = shape[..] else {
+        anyhow::bail!("{}: shape {shape:?} is not [m, h, w, 3]", path.display())
+    };
+    Ok((0..m)
+        .map(|i| {
+            weights_tool::inputs::normalize_rgb(&rgb[i * h * w * 3..(i + 1) * h * w * 3], h, w)
+        })
+        .collect())
+}
+
+/// Point inputs `[n][3]` from an f32 `[m, n, 3]` `.npy` file.
+pub fn point_inputs(path: &Path) -> Result<Vec<Vec<f32>>> {
+    let (shape, data) = read_f32(path)?;
+    let [_, n, 3] = shape[..] else {
+        anyhow::bail!("{}: shape {shape:?} is not [m, n, 3]", path.display())
+    };
+    Ok(data.chunks_exact(n * 3).map(<[f32]>::to_vec).collect())
+}

@@ -1,9 +1,8 @@
 //! Golden tests: the committed reference checkpoints, converted by the real
 //! weights-tool code and run by panoloc, must reproduce PyTorch's descriptors.
 
-use host_tests::{agreement, golden, read_f32, read_u8, Agreement};
+use host_tests::{agreement, golden, read_f32, Agreement};
 use panoloc::format::Precision;
-use weights_tool::inputs::normalize_rgb;
 use weights_tool::{convert, embed_all, AlignedBytes, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
@@ -13,19 +12,11 @@ const OPTS: ImportOptions = ImportOptions {
 };
 
 fn image_inputs() -> Vec<Vec<f32>> {
-    let (shape, rgb) = read_u8(&golden("images.npy")).unwrap();
-    let [m, h, w, 3] = shape[..] else {
-        panic!("images.npy shape {shape:?}")
-    };
-    (0..m)
-        .map(|i| normalize_rgb(&rgb[i * h * w * 3..(i + 1) * h * w * 3], h, w))
-        .collect()
+    host_tests::image_inputs(&golden("images.npy")).unwrap()
 }
 
 fn point_inputs() -> Vec<Vec<f32>> {
-    let (shape, data) = read_f32(&golden("points.npy")).unwrap();
-    let per = shape[1] * shape[2];
-    data.chunks_exact(per).map(<[f32]>::to_vec).collect()
+    host_tests::point_inputs(&golden("points.npy")).unwrap()
 }
 
 fn check(

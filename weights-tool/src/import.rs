@@ -211,6 +211,7 @@ impl Builder {
         Ok((dst, oh, ow, cout))
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn dense(
         &mut self,
         name: &str,

@@ -161,7 +161,7 @@ fn run(cli: Cli) -> Result<()> {
                         inputs::load_image(path, h.input_dims[1], h.input_dims[2])?
                     }
                     panoloc::Branch::Points => {
-                        if !path.extension().is_some_and(|e| e == "npy") {
+                        if path.extension().is_none_or(|e| e != "npy") {
                             eprintln!(
                                 "{}: random subset of {} points, seed {seed}",
                                 path.display(),

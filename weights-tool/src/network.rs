@@ -8,7 +8,7 @@ use panoloc::kernels::gemm::Act;
 pub type Value = usize;
 
 /// How a conv or pool samples its input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Sampling {
     /// Zero padding of `pad` pixels (pools pad with -inf).
     Plain {
@@ -20,7 +20,7 @@ pub enum Sampling {
 }
 
 /// Geometry of a k x k conv or pool over an `h x w` input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Window {
     /// Input height.
     pub h: usize,

@@ -25,7 +25,7 @@ pub struct BlobStats {
 /// Collects sections, sharing identical spherical tables between layers.
 struct Sections {
     list: Vec<(DType, Vec<u8>, usize)>,
-    tables: HashMap<(usize, usize, usize, usize, bool), (u32, u32)>,
+    tables: HashMap<(Window, bool), (u32, u32)>,
     precision: Precision,
 }
 
@@ -62,7 +62,7 @@ impl Sections {
 
     /// (rows, exceptions) sections of a spherical layer (exceptions NONE for pools).
     fn tables(&mut self, win: &Window, nearest: bool) -> Result<(u32, u32)> {
-        let key = (win.h, win.w, win.k, win.stride, nearest);
+        let key = (*win, nearest);
         if let Some(&ids) = self.tables.get(&key) {
             return Ok(ids);
         }
