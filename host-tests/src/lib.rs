@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 
 /// The committed golden folder.
 pub fn golden(name: &str) -> PathBuf {
@@ -14,15 +14,12 @@ pub fn golden(name: &str) -> PathBuf {
 
 /// Reads an `.npy` file as f32 with its shape.
 pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
-    weights_tool::inputs::read_npy_f32(path)
+    weights_tool::inputs::read_npy(path)
 }
 
 /// Reads an `.npy` file of u8 with its shape.
 pub fn read_u8(path: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let npy = npyz::NpyFile::new(&bytes[..])?;
-    let shape = npy.shape().iter().map(|&d| d as usize).collect();
-    Ok((shape, npy.into_vec::<u8>()?))
+    weights_tool::inputs::read_npy(path)
 }
 
 /// Euclidean distance.

@@ -12,16 +12,25 @@ pub const MEAN: [f32; 3] = [0.396197, 0.452953, 0.490031];
 /// Per-channel standard deviation of the reference's image normalisation (RGB).
 pub const STD: [f32; 3] = [0.315778, 0.343629, 0.369563];
 
-/// Reads an `.npy` file of f32 values with its shape.
-pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+/// Reads an `.npy` file of `T` values (e.g. `f32`, `u8`) with its shape.
+pub fn read_npy<T: npyz::Deserialize>(path: &Path) -> Result<(Vec<usize>, Vec<T>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let npy = npyz::NpyFile::new(&bytes[..])
         .with_context(|| format!("{}: not an .npy file", path.display()))?;
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
-    let data = npy
-        .into_vec::<f32>()
-        .with_context(|| format!("{}: expected float32 data", path.display()))?;
+    let data = npy.into_vec::<T>().with_context(|| {
+        format!(
+            "{}: expected {} data",
+            path.display(),
+            std::any::type_name::<T>()
+        )
+    })?;
     Ok((shape, data))
+}
+
+/// Reads an `.npy` file of f32 values with its shape.
+pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    read_npy(path)
 }
 
 /// Writes `rows x cols` f32 values as an `.npy` file.

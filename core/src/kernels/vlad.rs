@@ -18,9 +18,14 @@ pub struct VladWeights<'a> {
 }
 
 /// NetVLAD over `x` (`[n][c]`, overwritten when `normalize_input`):
-/// `a = softmax(x . assign + bias)` per row; `V[k][c] = sum_n a[n][k] x[n][c]
-/// - (sum_n a[n][k]) centroids[k][c]`; each row of `V` L2-normalised, then all
-/// of it. `out` is `V`, `[k][c]`. `scratch` holds `2 * n * k + k` floats.
+///
+/// ```text
+/// a = softmax(x . assign + bias)          per row
+/// V[k][c] = sum_n a[n][k] x[n][c] - (sum_n a[n][k]) centroids[k][c]
+/// ```
+///
+/// then each row of `V` L2-normalised, then all of it. `out` is `V`,
+/// `[k][c]`. `scratch` holds `2 * n * k + k` floats.
 #[allow(clippy::too_many_arguments)]
 pub fn netvlad(
     x: &mut [f32],
