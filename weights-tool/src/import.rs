@@ -164,21 +164,14 @@ impl Builder {
         weight: &str,
         bn: &str,
         src: (Value, usize, usize),
-        stride: usize,
+        (k, stride): (usize, usize),
         sampling: Sampling,
         relu: bool,
         residual: Option<Value>,
     ) -> Result<(Value, usize, usize, usize)> {
         let (value, h, w) = src;
         let cout = t.dim(weight, 4, 0)?;
-        let cin = t.dim(weight, 4, 1)?;
-        let k = t.dim(weight, 4, 2)?;
-        ensure!(
-            self.net.values[value] == h * w * cin,
-            "tensor `{weight}`: expected {} input channels, found shape {:?}",
-            self.net.values[value] / (h * w),
-            t.shape(weight)?
-        );
+        let cin = self.net.values[value] / (h * w);
         let raw = t.get(weight, &[cout, cin, k, k])?;
         let (wt, bias) = fold_conv(raw, None, cout, cin, k, &t.bn(bn, cout)?);
         let sampling = match sampling {
@@ -323,7 +316,17 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
     // descriptor error (layer1.0.conv1), ten times a layer4 conv; they hold
     // under 2 % of the backbone's parameters.
     b.net.precise = true;
-    let (v, oh, ow, c) = b.conv(t, "stem", stem, stem_bn, (0, h, w), 2, sampling, true, None)?;
+    let (v, oh, ow, c) = b.conv(
+        t,
+        "stem",
+        stem,
+        stem_bn,
+        (0, h, w),
+        (7, 2),
+        sampling,
+        true,
+        None,
+    )?;
     let pool = Window {
         h: oh,
         w: ow,
@@ -361,13 +364,18 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
             let stride = if l > 1 && block == 0 { 2 } else { 1 };
             let cout = t.dim(&format!("{p}.conv1.weight"), 4, 0)?;
             let shortcut = if stride != 1 || cout != channels {
+                ensure!(
+                    t.0.contains_key(&format!("{p}.downsample.0.weight")),
+                    "block `{p}`: stride {stride}, {channels} -> {cout} channels needs \
+                     `{p}.downsample.0.weight` (1x1 conv), which is missing"
+                );
                 let (ds, _, _, _) = b.conv(
                     t,
                     &format!("{p}.downsample"),
                     &format!("{p}.downsample.0.weight"),
                     &format!("{p}.downsample.1"),
                     x,
-                    stride,
+                    (1, stride),
                     sampling,
                     false,
                     None,
@@ -382,7 +390,7 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
                 &format!("{p}.conv1.weight"),
                 &format!("{p}.bn1"),
                 x,
-                stride,
+                (3, stride),
                 sampling,
                 true,
                 None,
@@ -393,7 +401,7 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
                 &format!("{p}.conv2.weight"),
                 &format!("{p}.bn2"),
                 (h1, oh, ow),
-                1,
+                (3, 1),
                 sampling,
                 true,
                 Some(shortcut),
@@ -412,7 +420,7 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
     if attention {
         b.squeeze_excite(t, n, channels)?;
     }
-    let k = t.dim("pool.centroids", 2, 0)?;
+    let k = t.dim("pool.conv.weight", 4, 0)?;
     let centroids = t.get("pool.centroids", &[k, channels])?.to_vec();
     let assign = transpose(
         t.get("pool.conv.weight", &[k, channels, 1, 1])?,
@@ -435,7 +443,7 @@ fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) 
         },
     );
     b.cur = vlad;
-    let d = t.dim("pool.hidden1_weights", 2, 1)?;
+    let d = t.dim("pool.bn2.weight", 1, 0)?;
     let hidden1 = t.get("pool.hidden1_weights", &[k * channels, d])?.to_vec();
     b.head(t, "pool", hidden1, k * channels, Some("pool.bn2"))?;
     Ok(b.net)
@@ -607,7 +615,7 @@ fn points(t: &Tensors, attention: bool, n: usize) -> Result<Network> {
     b.cur = vlad;
     // The Loupe flattens c-major (c * K + k); the kernel yields k-major, so
     // permute hidden1's rows once here.
-    let d = t.dim("net_vlad.hidden1_weights", 2, 1)?;
+    let d = t.dim("net_vlad.context_gating.gating_weights", 2, 0)?;
     let raw = t.get("net_vlad.hidden1_weights", &[c * k, d])?;
     let mut hidden1 = vec![0.0; c * k * d];
     for ci in 0..c {

@@ -140,6 +140,11 @@ pub fn load_points(path: &Path, n: usize, seed: u64) -> Result<Vec<f32>> {
     let chosen: Vec<usize> = if records.len() == n {
         (0..n).collect()
     } else {
+        eprintln!(
+            "{}: random subset of {n} of {} points, seed {seed}",
+            path.display(),
+            records.len()
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         sample(&mut rng, records.len(), n).into_vec()
     };

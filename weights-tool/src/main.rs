@@ -119,13 +119,13 @@ fn run(cli: Cli) -> Result<()> {
             {
                 eprintln!("warning: --no-attention leaves out the squeeze-and-excitation weights this checkpoint carries; if they were trained, the descriptors change completely");
             }
+            let report = inspect::inspect(AlignedBytes::new(&blob).bytes())?;
             std::fs::write(&output, &blob)
                 .with_context(|| format!("writing {}", output.display()))?;
-            let report = inspect::inspect(AlignedBytes::new(&blob).bytes())?;
             println!(
                 "{}: {} -> {} ({} bytes flash, {} bytes arena; live peak {} bytes)",
                 checkpoint.display(),
-                variant.name(),
+                report.variant,
                 output.display(),
                 stats.blob_bytes,
                 stats.arena_bytes,
@@ -160,16 +160,7 @@ fn run(cli: Cli) -> Result<()> {
                     panoloc::Branch::Image => {
                         inputs::load_image(path, h.input_dims[1], h.input_dims[2])?
                     }
-                    panoloc::Branch::Points => {
-                        if path.extension().is_none_or(|e| e != "npy") {
-                            eprintln!(
-                                "{}: random subset of {} points, seed {seed}",
-                                path.display(),
-                                h.input_dims[0]
-                            );
-                        }
-                        inputs::load_points(path, h.input_dims[0], seed)?
-                    }
+                    panoloc::Branch::Points => inputs::load_points(path, h.input_dims[0], seed)?,
                 });
             }
             if tensors.is_empty() {
@@ -178,8 +169,9 @@ fn run(cli: Cli) -> Result<()> {
             let out = embed_all(&bytes, &tensors)?;
             inputs::write_npy_f32(&output, tensors.len(), model.descriptor_len(), &out)?;
             println!(
-                "wrote {} descriptors of {} floats to {}",
+                "wrote {} descriptor{} of {} floats to {}",
                 tensors.len(),
+                if tensors.len() == 1 { "" } else { "s" },
                 model.descriptor_len(),
                 output.display()
             );

@@ -127,7 +127,7 @@ fn write_npy(path: &Path, shape: &[u64], data: &[f32]) {
 /// Runs `embed` on `inputs` and returns the descriptors `[rows, cols]` and
 /// the tool's output.
 fn embed(dir: &Path, blob: &Path, inputs: &[&Path], extra: &[&str]) -> (Vec<Vec<f32>>, Output) {
-    let out = dir.join(format!("desc_{}.npy", rand_suffix()));
+    let out = dir.join(format!("desc_{}.npy", next_id()));
     let mut args = vec!["embed", s(blob)];
     args.extend(inputs.iter().map(|p| s(p)));
     args.extend(["-o", s(&out)]);
@@ -138,8 +138,8 @@ fn embed(dir: &Path, blob: &Path, inputs: &[&Path], extra: &[&str]) -> (Vec<Vec<
     (data.chunks(64).map(<[f32]>::to_vec).collect(), o)
 }
 
-/// A fresh suffix for output file names within one test.
-fn rand_suffix() -> u64 {
+/// A number unique within the test binary, for output file names.
+fn next_id() -> u64 {
     use std::sync::atomic::{AtomicU64, Ordering};
     static N: AtomicU64 = AtomicU64::new(0);
     N.fetch_add(1, Ordering::Relaxed)
@@ -300,7 +300,7 @@ fn write_safetensors(path: &Path, tensors: &Tensors) {
     std::fs::write(path, bytes).unwrap();
 }
 
-/// Writes `n` KITTI records (x, y, z, intensity) as `dir/name`.
+/// Writes `n` KITTI records (x, y, z, intensity) to `path`.
 fn write_kitti(path: &Path, n: usize) {
     let bytes: Vec<u8> = (0..n)
         .flat_map(|i| {
@@ -323,7 +323,11 @@ fn write_kitti(path: &Path, n: usize) {
 fn convert_prints_summary_and_emits_rust_constants() {
     let dir = TempDir::new().unwrap();
     for (checkpoint, variant, input_shape) in [
-        ("image_ae_spherical.pth.tar", "AE-Spherical", vec![3, 64, 128]),
+        (
+            "image_ae_spherical.pth.tar",
+            "AE-Spherical",
+            vec![3, 64, 128],
+        ),
         ("point_ae.ckpt", "AE-PointNetVLAD", vec![512, 3]),
     ] {
         let rs = dir.path().join(format!("{checkpoint}.rs"));
@@ -354,7 +358,11 @@ fn convert_prints_summary_and_emits_rust_constants() {
         let src = std::fs::read_to_string(&rs).unwrap();
         assert!(src.contains(&format!("pub const ARENA_BYTES: usize = {};", arena + 15)));
         let consts = parse_consts(&src);
-        let get = |name: &str| consts.get(name).unwrap_or_else(|| panic!("no {name}: {src}"));
+        let get = |name: &str| {
+            consts
+                .get(name)
+                .unwrap_or_else(|| panic!("no {name}: {src}"))
+        };
         assert_eq!(get("ARENA_BYTES").0, "usize");
         assert_eq!(get("ARENA_BYTES").1, (arena + 15).to_string());
         assert_eq!(
@@ -389,7 +397,10 @@ fn inspect_table_has_one_row_per_op() {
         lines[0].starts_with("image branch, AE-Spherical, f32 weights"),
         "{table}"
     );
-    assert!(lines[1].contains("input [3, 64, 128], descriptor 64"), "{table}");
+    assert!(
+        lines[1].contains("input [3, 64, 128], descriptor 64"),
+        "{table}"
+    );
     let header = lines
         .iter()
         .position(|l| l.contains("op") && l.contains("MACs"))
@@ -492,7 +503,10 @@ fn embed_image_npy_matches_reference() {
         ("image_resnet.pth.tar", "expected_image_resnet.npy"),
         ("image_scnn.pth.tar", "expected_image_scnn.npy"),
         ("image_ae_resnet.pth.tar", "expected_image_ae_resnet.npy"),
-        ("image_ae_spherical.pth.tar", "expected_image_ae_spherical.npy"),
+        (
+            "image_ae_spherical.pth.tar",
+            "expected_image_ae_spherical.npy",
+        ),
     ] {
         let blob = convert(dir.path(), checkpoint, &format!("{checkpoint}.blob"));
         let (desc, o) = embed(dir.path(), &blob, &inputs, &[]);
@@ -531,12 +545,18 @@ fn embed_image_files() {
     assert!(!stderr(&o).contains("resizing"), "{}", stderr(&o));
 
     let jpg = dir.path().join("image0.jpg");
-    golden_image(0).save(&jpg).unwrap();
-    let (from_jpg, _) = embed(dir.path(), &blob, &[&jpg], &[]);
+    let file = std::io::BufWriter::new(std::fs::File::create(&jpg).unwrap());
+    golden_image(0)
+        .write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(file, 95))
+        .unwrap();
+    let (from_jpg, o) = embed(dir.path(), &blob, &[&jpg], &[]);
+    assert!(!stderr(&o).contains("resizing"), "{}", stderr(&o));
     assert!(from_jpg[0].iter().all(|v| v.is_finite()));
-    // Lossy, but still the same picture.
-    let err = rel_l2(&from_jpg[0], &from_npy[0]);
-    assert!(err < 0.5, "JPEG descriptor far off: {err}");
+    // Lossy, but still closer to its own picture than to the other one.
+    let own = rel_l2(&from_jpg[0], &from_npy[0]);
+    let other = rel_l2(&from_jpg[0], &from_npy[1]);
+    println!("JPEG q95: relative L2 {own} to its PNG, {other} to the other image");
+    assert!(own < other, "JPEG descriptor: {own} vs {other}");
 
     let big = dir.path().join("big.png");
     image::imageops::resize(
@@ -591,7 +611,7 @@ fn embed_kitti_scan_seeded_subset() {
     let (default_seed, o) = embed(dir.path(), &blob, &[&scan], &[]);
     let note = stderr(&o);
     assert!(
-        note.contains("random subset of 512 points, seed 0"),
+        note.contains("random subset of 512 of 1000 points, seed 0"),
         "{note}"
     );
     let (a, o) = embed(dir.path(), &blob, &[&scan], &["--seed", "7"]);
@@ -643,7 +663,7 @@ fn embed_rejects_wrong_shapes() {
 
     let u8_batch = golden("images.npy");
     let err = run_err(&["embed", s(&image_blob), s(&u8_batch), "-o", s(&out)]);
-    assert!(err.contains("float32"), "{err}");
+    assert!(err.contains("images.npy") && err.contains("f32"), "{err}");
 
     let point_blob = convert(dir.path(), "point_plain.ckpt", "p.blob");
     let few = dir.path().join("few.npy");
@@ -686,7 +706,14 @@ fn convert_rejects_broken_checkpoints() {
 
     let convert_err = |checkpoint: &Path| {
         let out = dir.path().join("broken.blob");
-        let err = run_err(&["convert", s(checkpoint), "-o", s(&out), "--input-size", SIZE]);
+        let err = run_err(&[
+            "convert",
+            s(checkpoint),
+            "-o",
+            s(&out),
+            "--input-size",
+            SIZE,
+        ]);
         assert!(!out.exists(), "a blob was written despite: {err}");
         assert!(err.starts_with("error: "), "{err}");
         err
@@ -769,7 +796,10 @@ fn convert_no_attention() {
             "{checkpoint}: {warning}"
         );
         let r = inspect_json(&blob);
-        assert!(!ops(&r).iter().any(|o| o == "squeeze_excite"), "{checkpoint}");
+        assert!(
+            !ops(&r).iter().any(|o| o == "squeeze_excite"),
+            "{checkpoint}"
+        );
         assert_eq!(r["variant"], plain_variant, "{checkpoint}");
         assert!(!r["variant"].as_str().unwrap().starts_with("AE-"));
     }
@@ -791,6 +821,17 @@ fn convert_no_attention() {
     }
 }
 
+/// The summary line of `convert --no-attention` names the variant of the blob
+/// written (no AE-*), not the checkpoint's.
+#[test]
+fn convert_no_attention_summary_names_blob_variant() {
+    let dir = TempDir::new().unwrap();
+    let (blob, o) = convert_in(dir.path(), "point_ae.ckpt", "p.blob", &["--no-attention"]);
+    let summary = stdout(&o);
+    let variant = inspect_json(&blob)["variant"].as_str().unwrap().to_string();
+    assert!(summary.contains(&format!(": {variant} -> ")), "{summary}");
+}
+
 // ---------------------------------------------------------------------------
 // 5. determinism
 
@@ -801,8 +842,20 @@ fn conversions_are_deterministic() {
     let dir = TempDir::new().unwrap();
     for checkpoint in ["image_ae_spherical.pth.tar", "point_ae.ckpt"] {
         for precision in ["f32", "f16"] {
-            let a = convert_in(dir.path(), checkpoint, "a.blob", &["--precision", precision]).0;
-            let b = convert_in(dir.path(), checkpoint, "b.blob", &["--precision", precision]).0;
+            let a = convert_in(
+                dir.path(),
+                checkpoint,
+                "a.blob",
+                &["--precision", precision],
+            )
+            .0;
+            let b = convert_in(
+                dir.path(),
+                checkpoint,
+                "b.blob",
+                &["--precision", precision],
+            )
+            .0;
             assert_eq!(
                 std::fs::read(a).unwrap(),
                 std::fs::read(b).unwrap(),
