@@ -118,6 +118,8 @@ pub enum Precision {
     F32,
     /// 16-bit float weights, computed in f32.
     F16,
+    /// Int8 weights and activations, integer arithmetic in the backbone.
+    Int8,
 }
 
 impl Precision {
@@ -126,6 +128,7 @@ impl Precision {
         match self {
             Precision::F32 => 0,
             Precision::F16 => 1,
+            Precision::Int8 => 2,
         }
     }
     /// From the flags code.
@@ -133,6 +136,7 @@ impl Precision {
         match code {
             0 => Some(Precision::F32),
             1 => Some(Precision::F16),
+            2 => Some(Precision::Int8),
             _ => None,
         }
     }
@@ -151,6 +155,10 @@ pub enum DType {
     U32,
     /// `u16`
     U16,
+    /// `i8`
+    I8,
+    /// `i32`
+    I32,
 }
 
 impl DType {
@@ -162,6 +170,8 @@ impl DType {
             DType::F16 => 3,
             DType::U32 => 4,
             DType::U16 => 5,
+            DType::I8 => 6,
+            DType::I32 => 7,
         }
     }
     /// From the section-table code.
@@ -172,6 +182,8 @@ impl DType {
             3 => Some(DType::F16),
             4 => Some(DType::U32),
             5 => Some(DType::U16),
+            6 => Some(DType::I8),
+            7 => Some(DType::I32),
             _ => None,
         }
     }
@@ -179,8 +191,9 @@ impl DType {
     pub const fn size(self) -> usize {
         match self {
             DType::Ops => OP_RECORD_BYTES,
-            DType::F32 | DType::U32 => 4,
+            DType::F32 | DType::U32 | DType::I32 => 4,
             DType::F16 | DType::U16 => 2,
+            DType::I8 => 1,
         }
     }
 }

@@ -39,6 +39,9 @@ use crate::kernels::vector::{max_rows, mean_rows, scale_rows};
 use crate::kernels::vlad::{netvlad, VladWeights};
 use crate::sphere::{BilinearTable, BilinearTap, NearestTable, SphereGeom};
 
+mod int8;
+pub use int8::QPARAM_HEAD;
+
 /// Word value meaning "no offset" / "no section".
 pub const NONE: u32 = u32::MAX;
 /// Largest dimension accepted in an op record (keeps all products in range).
@@ -62,6 +65,20 @@ pub mod opcode {
     pub const NETVLAD: u32 = 7;
     /// Context gating.
     pub const GATING: u32 = 8;
+    /// Int8 convolution.
+    pub const CONV_I8: u32 = 9;
+    /// Int8 max-pool.
+    pub const MAX_POOL_I8: u32 = 10;
+    /// Int8 per-row dense layer.
+    pub const DENSE_I8: u32 = 11;
+    /// Int8 max over rows.
+    pub const MAX_ROWS_I8: u32 = 12;
+    /// f32 to int8.
+    pub const QUANTIZE: u32 = 13;
+    /// int8 to f32.
+    pub const DEQUANTIZE: u32 = 14;
+    /// Context gating with int8 weights.
+    pub const GATING_I8: u32 = 15;
 }
 
 /// Flag bits (word 1).
@@ -76,6 +93,8 @@ pub mod flag {
     pub const RESIDUAL: u32 = 8;
     /// L2-normalise each input row first (NETVLAD).
     pub const NORMALIZE_INPUT: u32 = 16;
+    /// f32 output from int8 inputs (DENSE_I8).
+    pub const OUTPUT_F32: u32 = 32;
 }
 
 /// One op record as 16 words; the writer builds these, the loader reads them.
@@ -224,6 +243,7 @@ enum Op<'a> {
         weight: Weights<'a>,
         bias: &'a [f32],
     },
+    Int8(int8::QOp<'a>),
 }
 
 /// The validated op list of a blob.
@@ -235,6 +255,14 @@ pub struct Graph<'a> {
 
 fn f32_bytes(elems: usize) -> Result<usize> {
     elems.checked_mul(4).ok_or(Error::BadGraph)
+}
+
+/// The product of `dims`, or `BadGraph` on overflow (usize is 32 bits on
+/// Cortex-M).
+fn prod(dims: &[usize]) -> Result<usize> {
+    dims.iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or(Error::BadGraph)
 }
 
 fn align_up(bytes: usize) -> usize {
@@ -249,8 +277,23 @@ impl<'a> Graph<'a> {
             return Err(Error::BadGraph);
         }
         let graph = Graph { blob, ops };
+        let mut first_src = None;
+        let mut last_dst = None;
         for i in 0..ops.elems {
-            graph.op(i)?;
+            let (src, dst) = graph.op(i)?.io();
+            first_src = first_src.or(Some(src));
+            last_dst = Some(dst);
+        }
+        // The header's input and output must be what the first op reads and
+        // the last op writes.
+        let h = blob.header();
+        let input = (
+            h.input_offset,
+            prod(&[h.input_dims[0], h.input_dims[1], h.input_dims[2].max(1), 4])?,
+        );
+        let output = (h.output_offset, prod(&[h.descriptor_len, 4])?);
+        if first_src != Some(input) || last_dst != Some(output) {
+            return Err(Error::BadHeader);
         }
         Ok(graph)
     }
@@ -273,9 +316,14 @@ impl<'a> Graph<'a> {
     /// Runs every op on `arena` (16-byte aligned, at least the plan's size).
     pub fn run(&self, arena: &mut [u8]) -> Result<()> {
         for i in 0..self.len() {
-            run_op(self.op(i)?, arena)?;
+            self.run_op(i, arena)?;
         }
         Ok(())
+    }
+
+    /// Runs op `index` alone (for calibration and per-layer checks on the host).
+    pub fn run_op(&self, index: usize, arena: &mut [u8]) -> Result<()> {
+        run_op(self.op(index)?, arena)
     }
 
     fn region(&self, offset: u32, bytes: usize) -> Result<Region> {
@@ -368,7 +416,7 @@ impl<'a> Graph<'a> {
     fn op(&self, index: usize) -> Result<Op<'a>> {
         let r = self.record(index)?;
         let [code, flags, src, dst, scratch, aux, ..] = r.0;
-        if r.0[15] != 0 {
+        if code <= opcode::GATING && r.0[15] != 0 {
             return Err(Error::BadGraph);
         }
         let act = match flags & (flag::RELU | flag::SIGMOID) {
@@ -387,11 +435,11 @@ impl<'a> Graph<'a> {
                     _ => (geom.out_h(), geom.out_w()),
                 };
                 let taps = geom.taps();
-                let idx_bytes = align_up(f32_bytes(taps * ow)?);
+                let idx_bytes = align_up(f32_bytes(prod(&[taps, ow])?)?);
                 let scratch = self.region(scratch, scratch_bytes(&r)?)?;
                 let patch_bytes = scratch.1 - idx_bytes;
                 let residual = if flags & flag::RESIDUAL != 0 {
-                    Some(self.region(aux, f32_bytes(oh * ow * cout)?)?)
+                    Some(self.region(aux, f32_bytes(prod(&[oh, ow, cout])?)?)?)
                 } else if aux != NONE {
                     return Err(Error::BadGraph);
                 } else {
@@ -401,8 +449,8 @@ impl<'a> Graph<'a> {
                     return Err(Error::BadGraph);
                 }
                 Op::Conv {
-                    src: self.region(src, f32_bytes(geom.h * geom.w * cin)?)?,
-                    dst: self.region(dst, f32_bytes(oh * ow * cout)?)?,
+                    src: self.region(src, f32_bytes(prod(&[geom.h, geom.w, cin])?)?)?,
+                    dst: self.region(dst, f32_bytes(prod(&[oh, ow, cout])?)?)?,
                     idx: (scratch.0, idx_bytes),
                     patch: (scratch.0 + idx_bytes, patch_bytes),
                     residual,
@@ -410,7 +458,7 @@ impl<'a> Graph<'a> {
                     cin,
                     cout,
                     sampler,
-                    weight: self.weights(r.0[11], taps * cin * cout)?,
+                    weight: self.weights(r.0[11], prod(&[taps, cin, cout])?)?,
                     bias: self.f32s(r.0[12], cout)?,
                     act,
                 }
@@ -427,8 +475,8 @@ impl<'a> Graph<'a> {
                     return Err(Error::BadGraph);
                 }
                 Op::MaxPool {
-                    src: self.region(src, f32_bytes(geom.h * geom.w * c)?)?,
-                    dst: self.region(dst, f32_bytes(oh * ow * c)?)?,
+                    src: self.region(src, f32_bytes(prod(&[geom.h, geom.w, c])?)?)?,
+                    dst: self.region(dst, f32_bytes(prod(&[oh, ow, c])?)?)?,
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     geom,
                     c,
@@ -438,12 +486,12 @@ impl<'a> Graph<'a> {
             opcode::DENSE => {
                 let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
                 Op::Dense {
-                    src: self.region(src, f32_bytes(rows * inp)?)?,
-                    dst: self.region(dst, f32_bytes(rows * out)?)?,
+                    src: self.region(src, f32_bytes(prod(&[rows, inp])?)?)?,
+                    dst: self.region(dst, f32_bytes(prod(&[rows, out])?)?)?,
                     rows,
                     inp,
                     out,
-                    weight: self.weights(r.0[11], inp * out)?,
+                    weight: self.weights(r.0[11], prod(&[inp, out])?)?,
                     bias: self.opt_f32s(r.0[12], out)?,
                     act,
                 }
@@ -451,9 +499,9 @@ impl<'a> Graph<'a> {
             opcode::TRANSFORM => {
                 let (rows, d) = (r.dim(0)?, r.dim(1)?);
                 Op::Transform {
-                    src: self.region(src, f32_bytes(rows * d)?)?,
-                    matrix: self.region(aux, f32_bytes(d * d)?)?,
-                    dst: self.region(dst, f32_bytes(rows * d)?)?,
+                    src: self.region(src, f32_bytes(prod(&[rows, d])?)?)?,
+                    matrix: self.region(aux, f32_bytes(prod(&[d, d])?)?)?,
+                    dst: self.region(dst, f32_bytes(prod(&[rows, d])?)?)?,
                     rows,
                     d,
                 }
@@ -461,7 +509,7 @@ impl<'a> Graph<'a> {
             opcode::MAX_ROWS => {
                 let (rows, c) = (r.dim(0)?, r.dim(1)?);
                 Op::MaxRows {
-                    src: self.region(src, f32_bytes(rows * c)?)?,
+                    src: self.region(src, f32_bytes(prod(&[rows, c])?)?)?,
                     dst: self.region(dst, f32_bytes(c)?)?,
                     c,
                 }
@@ -472,28 +520,28 @@ impl<'a> Graph<'a> {
                     return Err(Error::BadGraph);
                 }
                 Op::SqueezeExcite {
-                    x: self.region(src, f32_bytes(rows * c)?)?,
+                    x: self.region(src, f32_bytes(prod(&[rows, c])?)?)?,
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     c,
                     hidden,
-                    fc1: self.weights(r.0[11], c * hidden)?,
-                    fc2: self.weights(r.0[12], hidden * c)?,
+                    fc1: self.weights(r.0[11], prod(&[c, hidden])?)?,
+                    fc2: self.weights(r.0[12], prod(&[hidden, c])?)?,
                 }
             }
             opcode::NETVLAD => {
                 let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
                 Op::NetVlad {
-                    src: self.region(src, f32_bytes(n * c)?)?,
-                    dst: self.region(dst, f32_bytes(k * c)?)?,
+                    src: self.region(src, f32_bytes(prod(&[n, c])?)?)?,
+                    dst: self.region(dst, f32_bytes(prod(&[k, c])?)?)?,
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     n,
                     c,
                     k,
                     normalize: flags & flag::NORMALIZE_INPUT != 0,
                     weights: VladWeights {
-                        assign: self.f32s(r.0[11], c * k)?,
+                        assign: self.f32s(r.0[11], prod(&[c, k])?)?,
                         assign_bias: self.opt_f32s(r.0[12], k)?,
-                        centroids: self.f32s(r.0[13], k * c)?,
+                        centroids: self.f32s(r.0[13], prod(&[k, c])?)?,
                     },
                 }
             }
@@ -504,11 +552,11 @@ impl<'a> Graph<'a> {
                     dst: self.region(dst, f32_bytes(d)?)?,
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     d,
-                    weight: self.weights(r.0[11], d * d)?,
+                    weight: self.weights(r.0[11], prod(&[d, d])?)?,
                     bias: self.f32s(r.0[12], d)?,
                 }
             }
-            _ => return Err(Error::BadGraph),
+            _ => Op::Int8(self.int8_op(&r, act)?),
         };
         check_disjoint(&op)?;
         Ok(op)
@@ -540,7 +588,8 @@ pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
     match words[0] {
         opcode::CONV => {
             let (taps, out_w) = geom()?;
-            Ok(align_up(f32_bytes(taps * out_w)?) + f32_bytes(out_w * taps * r.dim(2)?)?)
+            Ok(align_up(f32_bytes(prod(&[taps, out_w])?)?)
+                + f32_bytes(prod(&[out_w, taps, r.dim(2)?])?)?)
         }
         opcode::MAX_POOL => {
             let (taps, out_w) = geom()?;
@@ -549,13 +598,30 @@ pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
             } else {
                 4
             };
-            Ok(taps * out_w * per_tap)
+            prod(&[taps, out_w, per_tap])
         }
         opcode::SQUEEZE_EXCITE => f32_bytes(r.dim(1)? + r.dim(2)?),
-        opcode::NETVLAD => f32_bytes(2 * r.dim(0)? * r.dim(2)? + r.dim(2)?),
+        opcode::NETVLAD => f32_bytes(prod(&[2 * r.dim(0)? + 1, r.dim(2)?])?),
         opcode::GATING => f32_bytes(r.dim(0)?),
         opcode::DENSE | opcode::TRANSFORM | opcode::MAX_ROWS => Ok(0),
-        _ => Err(Error::BadGraph),
+        _ => int8::scratch_bytes(r, geom),
+    }
+}
+
+impl Op<'_> {
+    /// The regions of the op's main input and output.
+    fn io(&self) -> (Region, Region) {
+        match *self {
+            Op::Conv { src, dst, .. }
+            | Op::MaxPool { src, dst, .. }
+            | Op::Dense { src, dst, .. }
+            | Op::Transform { src, dst, .. }
+            | Op::MaxRows { src, dst, .. }
+            | Op::NetVlad { src, dst, .. }
+            | Op::Gating { src, dst, .. } => (src, dst),
+            Op::SqueezeExcite { x, .. } => (x, x),
+            Op::Int8(q) => q.io(),
+        }
     }
 }
 
@@ -618,6 +684,11 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
             push(matrix)?;
             push(dst)?;
         }
+        Op::Int8(q) => {
+            for r in q.regions() {
+                push(r)?;
+            }
+        }
         Op::SqueezeExcite { x, scratch, .. } => {
             push(x)?;
             push(scratch)?;
@@ -633,6 +704,7 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
 
 fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
     match op {
+        Op::Int8(q) => q.run(arena),
         Op::Conv {
             src,
             dst,

@@ -54,15 +54,7 @@ impl<'a> Model<'a> {
         if self.header().branch != Branch::Image {
             return Err(Error::WrongBranch);
         }
-        let [_, h, w] = self.header().input_dims;
-        self.embed(chw, arena, out, |src, dst| {
-            for (p, pixel) in dst.chunks_exact_mut(3).enumerate() {
-                for (ch, v) in pixel.iter_mut().enumerate() {
-                    *v = *src.get(ch * h * w + p).ok_or(Error::WrongInputSize)?;
-                }
-            }
-            Ok(())
-        })
+        self.embed_traced(chw, arena, out, |_, _| {})
     }
 
     /// Embeds one point cloud given as `[N][3]` (x, y, z in metres) into `out`.
@@ -70,18 +62,19 @@ impl<'a> Model<'a> {
         if self.header().branch != Branch::Points {
             return Err(Error::WrongBranch);
         }
-        self.embed(xyz, arena, out, |src, dst| {
-            dst.copy_from_slice(src);
-            Ok(())
-        })
+        self.embed_traced(xyz, arena, out, |_, _| {})
     }
 
-    fn embed(
+    /// Embeds `input` (as [`Model::embed_image`] or [`Model::embed_points`],
+    /// whichever the blob's branch is), calling `after_op(index, arena)` after
+    /// every op with the aligned arena whose offsets the plan uses: how host
+    /// tools calibrate and compare layers.
+    pub fn embed_traced(
         &self,
         input: &[f32],
         arena: &mut [u8],
         out: &mut [f32],
-        load: impl FnOnce(&[f32], &mut [f32]) -> Result<()>,
+        mut after_op: impl FnMut(usize, &[u8]),
     ) -> Result<()> {
         let header = *self.header();
         if input.len() != self.input_len() {
@@ -94,12 +87,26 @@ impl<'a> Model<'a> {
             return Err(Error::NonFiniteInput);
         }
         let arena = aligned(arena, header.arena_bytes)?;
-        let input_bytes = input.len() * 4;
         let dst = arena
-            .get_mut(header.input_offset..header.input_offset + input_bytes)
+            .get_mut(header.input_offset..header.input_offset + input.len() * 4)
             .ok_or(Error::BadHeader)?;
-        load(input, cast_mut(dst)?)?;
-        self.graph.run(arena)?;
+        let dst: &mut [f32] = cast_mut(dst)?;
+        match header.branch {
+            Branch::Image => {
+                // CHW (the reference's layout) to HWC (the kernels').
+                let plane = header.input_dims[1] * header.input_dims[2];
+                for (p, pixel) in dst.chunks_exact_mut(3).enumerate() {
+                    for (ch, v) in pixel.iter_mut().enumerate() {
+                        *v = *input.get(ch * plane + p).ok_or(Error::WrongInputSize)?;
+                    }
+                }
+            }
+            Branch::Points => dst.copy_from_slice(input),
+        }
+        for i in 0..self.graph.len() {
+            self.graph.run_op(i, arena)?;
+            after_op(i, arena);
+        }
         let result = arena
             .get(header.output_offset..header.output_offset + out.len() * 4)
             .ok_or(Error::BadHeader)?;

@@ -379,7 +379,7 @@ fn bad_branch_flags_precision_are_bad_header() {
             let b = edit(blob, |b| put(b, field::FLAGS, flags | 1 << bit));
             expect(&b, Error::BadHeader, &format!("{name} flag bit {bit}"));
         }
-        for code in [2, 9, 0xFF] {
+        for code in [3, 9, 0xFF] {
             let b = edit(blob, |b| {
                 put(b, field::FLAGS, (flags & !0xFF00) | code << 8)
             });
@@ -473,7 +473,6 @@ fn bad_offsets_dims_descriptor_reserved_are_bad_header() {
 /// op graph, so a blob whose header disagrees with its ops loads and runs,
 /// silently computing a wrong descriptor. These should be `BadHeader`.
 #[test]
-#[ignore = "core gap: header input/output fields are not cross-checked against the graph"]
 fn header_inconsistent_with_graph_is_bad_header() {
     let mut wrong = Vec::new();
     for (name, blob) in all_blobs() {
@@ -549,7 +548,7 @@ fn bad_section_entries_are_bad_section() {
             let at = entry_at(i);
             let mut cases: Vec<(&str, usize, u32)> = vec![
                 ("dtype 0", at, 0),
-                ("dtype 6", at, 6),
+                ("dtype 8", at, 8),
                 ("dtype max", at, u32::MAX),
                 ("offset + 8", at + 4, s.offset as u32 + 8),
                 ("offset + 4", at + 4, s.offset as u32 + 4),
@@ -743,6 +742,8 @@ fn section_of_wrong_dtype_is_bad_graph() {
                 DType::U32 => DType::F32,
                 DType::F16 => DType::U16,
                 DType::U16 => DType::F16,
+                DType::I32 => DType::U32,
+                DType::I8 => DType::I8,
                 DType::Ops => unreachable!(),
             };
             let b = edit(blob, |b| put(b, entry_at(index), swapped.code()));

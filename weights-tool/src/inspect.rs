@@ -20,6 +20,13 @@ pub struct OpInfo {
     pub params: usize,
     /// Multiply-accumulates per inference.
     pub macs: u64,
+    /// Int8 ops: scale of the int8 tensor the op writes (or reads, for
+    /// dequantize).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scale: Option<f32>,
+    /// Int8 ops: zero point of that tensor.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub zero_point: Option<i32>,
 }
 
 /// A whole blob.
@@ -153,8 +160,43 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
                 vec![d(0)],
                 (d(0) * d(0)) as u64,
             ),
+            opcode::CONV_I8 => {
+                let (oh, ow) = (out_hw(d(0)), out_hw(d(1)));
+                let macs = (oh * ow * d(3) * d(2) * k * k) as u64;
+                (
+                    format!("{spherical}conv_i8 {k}x{k}/{stride}"),
+                    vec![d(0), d(1), d(2)],
+                    vec![oh, ow, d(3)],
+                    macs,
+                )
+            }
+            opcode::MAX_POOL_I8 => {
+                let (oh, ow) = (out_hw(d(0)), out_hw(d(1)));
+                (
+                    format!("{spherical}max_pool_i8 {k}x{k}/{stride}"),
+                    vec![d(0), d(1), d(2)],
+                    vec![oh, ow, d(2)],
+                    0,
+                )
+            }
+            opcode::DENSE_I8 => (
+                "dense_i8".into(),
+                vec![d(0), d(1)],
+                vec![d(0), d(2)],
+                (d(0) * d(1) * d(2)) as u64,
+            ),
+            opcode::MAX_ROWS_I8 => ("max_rows_i8".into(), vec![d(0), d(1)], vec![d(1)], 0),
+            opcode::QUANTIZE => ("quantize".into(), vec![d(0)], vec![d(0)], 0),
+            opcode::DEQUANTIZE => ("dequantize".into(), vec![d(0)], vec![d(0)], 0),
+            opcode::GATING_I8 => (
+                "context_gating_i8".into(),
+                vec![d(0)],
+                vec![d(0)],
+                (d(0) * d(0)) as u64,
+            ),
             other => (format!("op {other}"), vec![], vec![], 0),
         };
+        let (scale, zero_point) = int8_output(&blob, &r);
         ops.push(OpInfo {
             index,
             op,
@@ -162,6 +204,8 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
             output,
             params,
             macs,
+            scale,
+            zero_point,
         });
     }
     let variant = match (h.branch, h.spherical, h.attention) {
@@ -193,21 +237,48 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
     })
 }
 
+/// Scale and zero point of the int8 tensor an int8 op writes (or, for
+/// dequantize, reads), from its parameter section.
+fn int8_output(blob: &Blob<'_>, r: &[u32; 16]) -> (Option<f32>, Option<i32>) {
+    let head = |i: usize| -> Option<i32> {
+        let s = blob.section(r[15] as usize).ok()?;
+        (s.dtype == DType::I32)
+            .then(|| i32::from_le_bytes(s.bytes[4 * i..4 * i + 4].try_into().expect("4 bytes")))
+    };
+    let scale = |i: usize| {
+        head(i)
+            .map(|b| f32::from_bits(b as u32))
+            .filter(|s| *s > 0.0)
+    };
+    match r[0] {
+        opcode::CONV_I8 => (scale(7), head(1)),
+        opcode::DENSE_I8 if r[1] & flag::OUTPUT_F32 == 0 => (scale(4), head(1)),
+        opcode::QUANTIZE | opcode::DEQUANTIZE => (scale(1), head(0)),
+        opcode::MAX_POOL_I8 => (None, head(0)),
+        _ => (None, None),
+    }
+}
+
 /// The report as an aligned text table.
 pub fn render(r: &Report) -> String {
     let mut s = format!(
-        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}\n",
-        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, "#", "op", "input", "output", "params", "MACs"
+        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
+        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, "#", "op", "input", "output", "params", "MACs", "int8 scale / zp"
     );
     for o in &r.ops {
         s += &format!(
-            "{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}\n",
+            "{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
             o.index,
             o.op,
             format!("{:?}", o.input),
             format!("{:?}", o.output),
             o.params,
-            o.macs
+            o.macs,
+            match (o.scale, o.zero_point) {
+                (Some(s), Some(z)) => format!("{s:.4e} / {z}"),
+                (None, Some(z)) => format!("zp {z}"),
+                _ => String::new(),
+            }
         );
     }
     s += &format!(

@@ -2,6 +2,7 @@
 //! inspects blobs and runs them on the host.
 
 pub mod blob_file;
+pub mod calibrate;
 pub mod checkpoint;
 pub mod fold;
 pub mod import;
@@ -9,6 +10,8 @@ pub mod inputs;
 pub mod inspect;
 pub mod network;
 pub mod plan;
+pub mod quantize;
+pub mod quantize_net;
 pub mod sphere_grid;
 pub mod write;
 
@@ -31,6 +34,22 @@ pub fn convert(
     let variant = Variant::detect(&sd)?;
     let net = import::import(&sd, opts)?;
     let (blob, stats) = write::write_blob(&net, precision)?;
+    Ok((blob, stats, variant))
+}
+
+/// Reads a checkpoint and converts it to an int8 blob, with activation scales
+/// calibrated by running the float network on `calibration` inputs.
+pub fn convert_int8(
+    checkpoint: &Path,
+    opts: &ImportOptions,
+    calibration: &[Vec<f32>],
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    let sd = checkpoint::load(checkpoint)?;
+    let variant = Variant::detect(&sd)?;
+    let net = import::import(&sd, opts)?;
+    let ranges = calibrate::calibrate(&net, calibration)?;
+    let qnet = quantize_net::quantize_network(&net, &ranges)?;
+    let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
 }
 

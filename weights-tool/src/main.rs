@@ -6,7 +6,9 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use panoloc::format::Precision;
-use weights_tool::{convert, embed_all, inputs, inspect, AlignedBytes, ImportOptions};
+use weights_tool::{
+    convert, convert_int8, embed_all, inputs, inspect, AlignedBytes, ImportOptions,
+};
 
 /// Converts AE-CrossModal PyTorch checkpoints into panoloc flash blobs,
 /// inspects blobs and runs them on the host.
@@ -24,6 +26,8 @@ enum PrecisionArg {
     F32,
     /// 16-bit floats.
     F16,
+    /// Int8 weights and activations (needs --calib).
+    Int8,
 }
 
 #[derive(Subcommand, Debug)]
@@ -44,6 +48,9 @@ enum Command {
         /// Weight precision.
         #[arg(long, value_enum, default_value = "f32")]
         precision: PrecisionArg,
+        /// Calibration inputs for --precision int8 (the inputs `embed` takes).
+        #[arg(long, num_args = 1..)]
+        calib: Vec<PathBuf>,
         /// Leave out the squeeze-and-excitation attention even if present.
         #[arg(long)]
         no_attention: bool,
@@ -94,20 +101,36 @@ fn run(cli: Cli) -> Result<()> {
             input_size,
             points,
             precision,
+            calib,
             no_attention,
             emit_rs,
         } => {
             let precision = match precision {
                 PrecisionArg::F32 => Precision::F32,
                 PrecisionArg::F16 => Precision::F16,
+                PrecisionArg::Int8 => Precision::Int8,
             };
             let opts = ImportOptions {
                 input_size,
                 points,
                 no_attention,
             };
-            let (blob, stats, variant) = convert(&checkpoint, &opts, precision)
-                .with_context(|| format!("converting {}", checkpoint.display()))?;
+            let converted = if precision == Precision::Int8 {
+                if calib.is_empty() {
+                    bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
+                }
+                let sd = weights_tool::checkpoint::load(&checkpoint)?;
+                let branch = match weights_tool::Variant::detect(&sd)? {
+                    weights_tool::Variant::Image { .. } => panoloc::Branch::Image,
+                    weights_tool::Variant::Points { .. } => panoloc::Branch::Points,
+                };
+                let inputs = load_inputs(&calib, branch, [input_size.0, input_size.1], points, 0)?;
+                convert_int8(&checkpoint, &opts, &inputs)
+            } else {
+                convert(&checkpoint, &opts, precision)
+            };
+            let (blob, stats, variant) =
+                converted.with_context(|| format!("converting {}", checkpoint.display()))?;
             if no_attention
                 && matches!(
                     variant,
@@ -154,18 +177,13 @@ fn run(cli: Cli) -> Result<()> {
             let model = panoloc::Model::from_blob(bytes.bytes())
                 .map_err(|e| anyhow::anyhow!("{}: {e}", blob.display()))?;
             let h = *model.header();
-            let mut tensors = Vec::new();
-            for path in &paths {
-                tensors.push(match h.branch {
-                    panoloc::Branch::Image => {
-                        inputs::load_image(path, h.input_dims[1], h.input_dims[2])?
-                    }
-                    panoloc::Branch::Points => inputs::load_points(path, h.input_dims[0], seed)?,
-                });
-            }
-            if tensors.is_empty() {
-                bail!("no inputs");
-            }
+            let tensors = load_inputs(
+                &paths,
+                h.branch,
+                [h.input_dims[1], h.input_dims[2]],
+                h.input_dims[0],
+                seed,
+            )?;
             let out = embed_all(&bytes, &tensors)?;
             inputs::write_npy_f32(&output, tensors.len(), model.descriptor_len(), &out)?;
             println!(
@@ -178,6 +196,26 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Loads the inputs of `branch`: images of `hw`, or clouds of `points` points.
+fn load_inputs(
+    paths: &[PathBuf],
+    branch: panoloc::Branch,
+    hw: [usize; 2],
+    points: usize,
+    seed: u64,
+) -> Result<Vec<Vec<f32>>> {
+    if paths.is_empty() {
+        bail!("no inputs");
+    }
+    paths
+        .iter()
+        .map(|path| match branch {
+            panoloc::Branch::Image => inputs::load_image(path, hw[0], hw[1]),
+            panoloc::Branch::Points => inputs::load_points(path, points, seed),
+        })
+        .collect()
 }
 
 /// The Rust source written by `convert --emit-rs`.

@@ -47,6 +47,25 @@ impl Window {
     }
 }
 
+/// The int8 quantization of a tensor: `x = scale * (q - zero_point)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QParams {
+    /// Step between adjacent int8 values.
+    pub scale: f32,
+    /// The int8 value of real 0.
+    pub zero_point: i32,
+}
+
+/// Int8 weights of a layer: `[out][inp]` (each output channel contiguous)
+/// with per-output-channel scales.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QWeights {
+    /// Quantized weights, `[out][inp]`.
+    pub values: Vec<i8>,
+    /// Per-output-channel scales.
+    pub scales: Vec<f32>,
+}
+
 /// One layer of the host graph.
 #[derive(Clone, Debug)]
 pub enum Layer {
@@ -124,6 +143,71 @@ pub enum Layer {
         weight: Vec<f32>,
         bias: Vec<f32>,
     },
+    /// f32 to int8.
+    Quantize {
+        src: Value,
+        dst: Value,
+        len: usize,
+        q: QParams,
+    },
+    /// int8 to f32.
+    Dequantize {
+        src: Value,
+        dst: Value,
+        len: usize,
+        q: QParams,
+    },
+    /// Int8 convolution (+ int8 residual) (+ ReLU); weights `[cout][k*k*cin]`.
+    ConvI8 {
+        src: Value,
+        dst: Value,
+        residual: Option<(Value, QParams)>,
+        win: Window,
+        cin: usize,
+        cout: usize,
+        weight: QWeights,
+        bias: Vec<f32>,
+        input: QParams,
+        output: QParams,
+        relu: bool,
+    },
+    /// Int8 max-pool (same quantization in and out).
+    MaxPoolI8 {
+        src: Value,
+        dst: Value,
+        win: Window,
+        c: usize,
+        q: QParams,
+    },
+    /// Int8 per-row dense layer; int8 output, or f32 when `output` is `None`.
+    DenseI8 {
+        src: Value,
+        dst: Value,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        weight: QWeights,
+        bias: Option<Vec<f32>>,
+        input: QParams,
+        output: Option<QParams>,
+        act: Act,
+    },
+    /// Int8 max over rows.
+    MaxRowsI8 {
+        src: Value,
+        dst: Value,
+        rows: usize,
+        c: usize,
+    },
+    /// Context gating with int8 weights; `y` (f32) is quantized with `input`.
+    GatingI8 {
+        src: Value,
+        dst: Value,
+        d: usize,
+        weight: QWeights,
+        bias: Vec<f32>,
+        input: QParams,
+    },
 }
 
 impl Layer {
@@ -131,13 +215,22 @@ impl Layer {
     pub fn reads(&self) -> Vec<Value> {
         match self {
             Layer::Conv { src, residual, .. } => std::iter::once(*src).chain(*residual).collect(),
+            Layer::ConvI8 { src, residual, .. } => {
+                std::iter::once(*src).chain(residual.map(|r| r.0)).collect()
+            }
             Layer::Transform { src, matrix, .. } => vec![*src, *matrix],
             Layer::SqueezeExcite { x, .. } => vec![*x],
             Layer::MaxPool { src, .. }
             | Layer::Dense { src, .. }
             | Layer::MaxRows { src, .. }
             | Layer::NetVlad { src, .. }
-            | Layer::Gating { src, .. } => vec![*src],
+            | Layer::Gating { src, .. }
+            | Layer::Quantize { src, .. }
+            | Layer::Dequantize { src, .. }
+            | Layer::MaxPoolI8 { src, .. }
+            | Layer::DenseI8 { src, .. }
+            | Layer::MaxRowsI8 { src, .. }
+            | Layer::GatingI8 { src, .. } => vec![*src],
         }
     }
 
@@ -151,7 +244,14 @@ impl Layer {
             | Layer::Transform { dst, .. }
             | Layer::MaxRows { dst, .. }
             | Layer::NetVlad { dst, .. }
-            | Layer::Gating { dst, .. } => *dst,
+            | Layer::Gating { dst, .. }
+            | Layer::Quantize { dst, .. }
+            | Layer::Dequantize { dst, .. }
+            | Layer::ConvI8 { dst, .. }
+            | Layer::MaxPoolI8 { dst, .. }
+            | Layer::DenseI8 { dst, .. }
+            | Layer::MaxRowsI8 { dst, .. }
+            | Layer::GatingI8 { dst, .. } => *dst,
         }
     }
 
@@ -166,6 +266,13 @@ impl Layer {
             Layer::SqueezeExcite { .. } => "squeeze_excite",
             Layer::NetVlad { .. } => "netvlad",
             Layer::Gating { .. } => "gating",
+            Layer::Quantize { .. } => "quantize",
+            Layer::Dequantize { .. } => "dequantize",
+            Layer::ConvI8 { .. } => "conv_i8",
+            Layer::MaxPoolI8 { .. } => "max_pool_i8",
+            Layer::DenseI8 { .. } => "dense_i8",
+            Layer::MaxRowsI8 { .. } => "max_rows_i8",
+            Layer::GatingI8 { .. } => "gating_i8",
         }
     }
 }
@@ -181,8 +288,10 @@ pub struct Network {
     pub attention: bool,
     /// Input dims as in the blob header.
     pub input_dims: [usize; 3],
-    /// Number of f32 in each value.
+    /// Number of elements in each value.
     pub values: Vec<usize>,
+    /// Whether each value holds int8 (else f32) elements.
+    pub int8: Vec<bool>,
     /// The input value.
     pub input: Value,
     /// The descriptor value.
@@ -214,6 +323,7 @@ impl Network {
             attention: false,
             input_dims,
             values: vec![input_len],
+            int8: vec![false],
             input: 0,
             output: 0,
             layers: Vec::new(),
@@ -224,7 +334,20 @@ impl Network {
     /// A new value of `len` floats.
     pub fn value(&mut self, len: usize) -> Value {
         self.values.push(len);
+        self.int8.push(false);
         self.values.len() - 1
+    }
+
+    /// A new int8 value of `len` elements.
+    pub fn value_i8(&mut self, len: usize) -> Value {
+        self.values.push(len);
+        self.int8.push(true);
+        self.values.len() - 1
+    }
+
+    /// Bytes of value `v`.
+    pub fn value_bytes(&self, v: Value) -> usize {
+        self.values[v] * if self.int8[v] { 1 } else { 4 }
     }
 
     /// Appends a layer.

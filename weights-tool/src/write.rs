@@ -4,16 +4,19 @@ use std::collections::HashMap;
 
 use anyhow::{Context, Result};
 use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTION_ENTRY_BYTES};
-use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE};
+use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
 
-use crate::network::{Layer, Network, Sampling, Window};
+use crate::network::{Layer, Network, QParams, QWeights, Sampling, Window};
 use crate::plan::{peak_live_bytes, plan, Buffer};
+use crate::quantize::quantize_multiplier;
 use crate::sphere_grid::{build_bilinear, build_nearest};
 
-/// Sizes of a written blob, for reports.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// Sizes and layout of a written blob.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct BlobStats {
+    /// Arena byte offset of every value of the network.
+    pub value_offsets: Vec<usize>,
     /// Arena bytes of the plan.
     pub arena_bytes: usize,
     /// Largest sum of buffers alive during one op (a lower bound of the plan).
@@ -45,7 +48,8 @@ impl Sections {
 
     fn weights(&mut self, v: &[f32]) -> u32 {
         match self.precision {
-            Precision::F32 => self.f32s(v),
+            // Int8 blobs keep the weights of their float layers (the tail) in f32.
+            Precision::F32 | Precision::Int8 => self.f32s(v),
             Precision::F16 => {
                 let bytes = v
                     .iter()
@@ -54,6 +58,27 @@ impl Sections {
                 self.add(DType::F16, bytes, v.len())
             }
         }
+    }
+
+    fn i8s(&mut self, v: &[i8]) -> u32 {
+        self.add(DType::I8, v.iter().map(|&x| x as u8).collect(), v.len())
+    }
+
+    fn i32s(&mut self, v: &[i32]) -> u32 {
+        self.add(
+            DType::I32,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            v.len(),
+        )
+    }
+
+    /// The parameter section of an int8 op: 8 header words, then one
+    /// `(multiplier, shift)` (or `(scale bits, 0)`) pair per channel.
+    fn params(&mut self, head: &[i32], channels: &[(i32, i32)]) -> u32 {
+        let mut words = [0i32; QPARAM_HEAD].to_vec();
+        words[..head.len()].copy_from_slice(head);
+        words.extend(channels.iter().flat_map(|&(a, b)| [a, b]));
+        self.i32s(&words)
     }
 
     fn opt_f32s(&mut self, v: &Option<Vec<f32>>) -> u32 {
@@ -93,6 +118,39 @@ impl Sections {
         self.tables.insert(key, ids);
         Ok(ids)
     }
+}
+
+/// Clamp bounds of an int8 output: ReLU clamps at the zero point.
+fn clamp(relu: bool, q: &QParams) -> (i32, i32) {
+    (if relu { q.zero_point.max(-128) } else { -128 }, 127)
+}
+
+/// Per-channel output stage: requantization `s_in * s_w / s_out` for int8
+/// outputs, or the dequantization scale `s_in * s_w` (as f32 bits, shift 0)
+/// for f32 outputs.
+fn requants(input: QParams, weight: &QWeights, output: Option<QParams>) -> Vec<(i32, i32)> {
+    weight
+        .scales
+        .iter()
+        .map(|&sw| {
+            let acc_scale = input.scale as f64 * sw as f64;
+            match output {
+                Some(o) => quantize_multiplier(acc_scale / o.scale as f64),
+                None => ((acc_scale as f32).to_bits() as i32, 0),
+            }
+        })
+        .collect()
+}
+
+fn quantize_bias(bias: &[f32], input: QParams, weight: &QWeights, inp: usize) -> Vec<i32> {
+    crate::quantize::quantize_bias(
+        bias,
+        input.scale,
+        input.zero_point,
+        &weight.scales,
+        &weight.values,
+        inp,
+    )
 }
 
 fn act_flags(act: Act) -> u32 {
@@ -232,6 +290,130 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
             w[11] = s.weights(weight);
             w[12] = s.f32s(bias);
         }
+        Layer::Quantize { len, q, .. } | Layer::Dequantize { len, q, .. } => {
+            w[0] = if matches!(layer, Layer::Quantize { .. }) {
+                opcode::QUANTIZE
+            } else {
+                opcode::DEQUANTIZE
+            };
+            w[1] = 0;
+            dims(&mut w, &[*len]);
+            w[15] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
+        }
+        Layer::ConvI8 {
+            win,
+            cin,
+            cout,
+            weight,
+            bias,
+            input,
+            output,
+            relu,
+            residual,
+            ..
+        } => {
+            w[0] = opcode::CONV_I8;
+            w[1] = if *relu { flag::RELU } else { 0 }
+                | if residual.is_some() {
+                    flag::RESIDUAL
+                } else {
+                    0
+                };
+            dims(&mut w, &[win.h, win.w, *cin, *cout]);
+            w[10] = geometry(win);
+            w[11] = s.i8s(&weight.values);
+            w[12] = s.i32s(&quantize_bias(bias, *input, weight, win.k * win.k * cin));
+            if spherical(win) {
+                w[1] |= flag::SPHERICAL;
+                (w[13], w[14]) = s.tables(win, true)?;
+            }
+            let (rz, rm, rs) = residual.map_or((0, 0, 0), |(_, r)| {
+                let (m, shift) = quantize_multiplier(r.scale as f64 / output.scale as f64);
+                (r.zero_point, m, shift)
+            });
+            let (min, max) = clamp(*relu, output);
+            let requant = requants(*input, weight, Some(*output));
+            // Word 7 (the output scale) is for `inspect`; the kernels do not read it.
+            let out_scale = output.scale.to_bits() as i32;
+            w[15] = s.params(
+                &[
+                    input.zero_point,
+                    output.zero_point,
+                    min,
+                    max,
+                    rz,
+                    rm,
+                    rs,
+                    out_scale,
+                ],
+                &requant,
+            );
+        }
+        Layer::MaxPoolI8 { win, c, q, .. } => {
+            w[0] = opcode::MAX_POOL_I8;
+            w[1] = 0;
+            dims(&mut w, &[win.h, win.w, *c]);
+            w[10] = geometry(win);
+            if spherical(win) {
+                w[1] |= flag::SPHERICAL;
+                (w[13], _) = s.tables(win, false)?;
+            }
+            w[15] = s.params(&[q.zero_point], &[]);
+        }
+        Layer::DenseI8 {
+            rows,
+            inp,
+            out,
+            weight,
+            bias,
+            input,
+            output,
+            act,
+            ..
+        } => {
+            w[0] = opcode::DENSE_I8;
+            w[1] = act_flags(*act)
+                | if output.is_none() {
+                    flag::OUTPUT_F32
+                } else {
+                    0
+                };
+            dims(&mut w, &[*rows, *inp, *out]);
+            w[11] = s.i8s(&weight.values);
+            let zeros = vec![0.0; *out];
+            w[12] = s.i32s(&quantize_bias(
+                bias.as_deref().unwrap_or(&zeros),
+                *input,
+                weight,
+                *inp,
+            ));
+            let (out_zp, (min, max)) = output.map_or((0, (-128, 127)), |o| {
+                (o.zero_point, clamp(*act == Act::Relu, &o))
+            });
+            let requant = requants(*input, weight, *output);
+            let out_scale = output.map_or(0, |o| o.scale.to_bits() as i32); // for `inspect`
+            w[15] = s.params(&[input.zero_point, out_zp, min, max, out_scale], &requant);
+        }
+        Layer::MaxRowsI8 { rows, c, .. } => {
+            w[0] = opcode::MAX_ROWS_I8;
+            w[1] = 0;
+            dims(&mut w, &[*rows, *c]);
+        }
+        Layer::GatingI8 {
+            d,
+            weight,
+            bias,
+            input,
+            ..
+        } => {
+            w[0] = opcode::GATING_I8;
+            w[1] = 0;
+            dims(&mut w, &[*d]);
+            w[11] = s.i8s(&weight.values);
+            w[12] = s.i32s(&quantize_bias(bias, *input, weight, *d));
+            let requant = requants(*input, weight, None);
+            w[15] = s.params(&[input.zero_point, input.scale.to_bits() as i32], &requant);
+        }
     }
     Ok(OpRecord(w))
 }
@@ -303,6 +485,7 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         let (src, aux) = match layer {
             Layer::Conv { src, residual, .. } => (*src, *residual),
             Layer::Transform { src, matrix, .. } => (*src, Some(*matrix)),
+            Layer::ConvI8 { src, residual, .. } => (*src, residual.map(|r| r.0)),
             other => (other.reads()[0], None),
         };
         r.0[2] = offset(src);
@@ -361,6 +544,7 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     let crc = format::crc32_skipping(&blob, field::CRC);
     blob[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
     let stats = BlobStats {
+        value_offsets: p.offsets[..net.values.len()].to_vec(),
         arena_bytes: p.arena_bytes,
         peak_live_bytes: peak_live_bytes(&buffers),
         blob_bytes: blob.len(),

@@ -4,6 +4,7 @@
 
 pub mod gather;
 pub mod gemm;
+pub mod int8;
 pub mod pool;
 pub mod vector;
 pub mod vlad;

@@ -1,0 +1,140 @@
+//! GMAC/s of `panoloc::kernels::int8::gemm_i8` (and `gemm_i8_i32`) on the
+//! shapes of the int8 models.
+//!
+//! `cargo bench -p panoloc --bench int8` (add
+//! `RUSTFLAGS="-C target-cpu=native"` for the host's full vector ISA, which
+//! selects the AVX-512 VNNI kernel where available). Optional argument: a
+//! substring of the shape label to run only those. GMAC/s = m * n * k / time,
+//! best of several timed batches.
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use panoloc::kernels::int8::{gemm_i8, gemm_i8_i32, OutputStage, Requant, Residual, GEMM_KERNEL};
+
+fn fill(v: &mut [i8], seed: &mut u32) {
+    for x in v {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 17;
+        *seed ^= *seed << 5;
+        *x = (*seed >> 8) as i8;
+    }
+}
+
+/// Best seconds per call of `f`.
+fn time(mut f: impl FnMut()) -> f64 {
+    f();
+    let mut iters = 1u32;
+    loop {
+        let t = Instant::now();
+        for _ in 0..iters {
+            f();
+        }
+        if t.elapsed() > Duration::from_millis(20) {
+            break;
+        }
+        iters *= 2;
+    }
+    let mut best = f64::INFINITY;
+    for _ in 0..7 {
+        let t = Instant::now();
+        for _ in 0..iters {
+            f();
+        }
+        best = best.min(t.elapsed().as_secs_f64() / iters as f64);
+    }
+    best
+}
+
+fn report(label: &str, m: usize, k: usize, n: usize, secs: f64) {
+    let gmacs = (m * n * k) as f64 / secs / 1e9;
+    println!(
+        "{label:<8} m={m:<5} k={k:<6} n={n:<5} {:>9.1} us {gmacs:>7.1} GMAC/s",
+        secs * 1e6
+    );
+}
+
+fn main() {
+    let filter = std::env::args()
+        .skip(1)
+        .find(|a| !a.starts_with("--"))
+        .unwrap_or_default();
+    println!("kernel: {GEMM_KERNEL}");
+    let shapes: &[(usize, usize, usize)] = &[
+        (512, 147, 64),
+        (256, 576, 64),
+        (128, 576, 128),
+        (128, 1152, 128),
+        (128, 1152, 256),
+        (64, 2304, 256),
+        (64, 2304, 512),
+        (32, 4608, 512),
+        (512, 4608, 512),
+        (4096, 64, 64),
+        (4096, 64, 128),
+        (4096, 128, 1024),
+        (1, 65536, 256),
+    ];
+    let mut seed = 0x1234_5678u32;
+    for &(m, k, n) in shapes {
+        let tag = format!("{m}x{k}x{n}");
+        if !tag.contains(filter.as_str()) {
+            continue;
+        }
+        let mut a = vec![0i8; m * k];
+        let mut b = vec![0i8; k * n];
+        let mut r = vec![0i8; m * n];
+        fill(&mut a, &mut seed);
+        fill(&mut b, &mut seed);
+        fill(&mut r, &mut seed);
+        let bias: Vec<i32> = (0..n as i32).map(|j| j * 37 - 1000).collect();
+        let requant: Vec<Requant> = (0..n as i32)
+            .map(|j| Requant {
+                multiplier: (1 << 30) + j * 4099,
+                shift: -9 - j % 3,
+            })
+            .collect();
+        let stage = OutputStage {
+            bias: &bias,
+            requant: &requant,
+            zero_point: -3,
+            min: -3,
+            max: 127,
+        };
+        let mut c = vec![0i8; m * n];
+        let secs = time(|| {
+            gemm_i8(m, k, n, black_box(&a), black_box(&b), &stage, None, &mut c).unwrap();
+            black_box(&mut c);
+        });
+        report("i8", m, k, n, secs);
+        let res = Residual {
+            values: &r,
+            zero_point: 5,
+            requant: Requant {
+                multiplier: 1 << 30,
+                shift: 1,
+            },
+        };
+        let secs = time(|| {
+            gemm_i8(
+                m,
+                k,
+                n,
+                black_box(&a),
+                black_box(&b),
+                &stage,
+                Some(res),
+                &mut c,
+            )
+            .unwrap();
+            black_box(&mut c);
+        });
+        report("i8+res", m, k, n, secs);
+        let mut c32 = vec![0i32; m * n];
+        let secs = time(|| {
+            gemm_i8_i32(m, k, n, black_box(&a), black_box(&b), &bias, &mut c32).unwrap();
+            black_box(&mut c32);
+        });
+        report("i32", m, k, n, secs);
+    }
+}

@@ -1,0 +1,587 @@
+//! The int8 ops of the op list: decoding, validation and execution.
+//!
+//! Every int8 op's word 15 names a parameter section (i32) of
+//! [`QPARAM_HEAD`] header words followed by one `(multiplier, shift)` pair per
+//! output channel (for f32 outputs: `(f32 scale bits, 0)`):
+//!
+//! | opcode | dims | sections | header words |
+//! | --- | --- | --- | --- |
+//! | CONV_I8 | h, w, cin, cout | weight i8 `[cout][k*k*cin]`, bias i32, rows table, exceptions | in zp, out zp, min, max, residual zp, residual multiplier, residual shift |
+//! | MAX_POOL_I8 | h, w, c | -, -, rows table | zp |
+//! | DENSE_I8 | rows, in, out | weight i8 `[out][in]`, bias i32 | in zp, out zp, min, max (flag OUTPUT_F32: f32 output, then the activation in f32) |
+//! | MAX_ROWS_I8 | rows, c | - | (no parameter section) |
+//! | QUANTIZE, DEQUANTIZE | len | - | zp, scale bits |
+//! | GATING_I8 | d | weight i8 `[d][d]`, bias i32 | zp, scale bits of the quantized `y` |
+
+use super::{align_up, carve, flag, opcode, out_rows, prod, Graph, Region, Sampler, NONE};
+use crate::bytes::{cast, cast_mut};
+use crate::error::{Error, Result};
+use crate::format::DType;
+use crate::kernels::gather::plain_row_indices;
+use crate::kernels::gemm::Act;
+use crate::kernels::int8::{
+    bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
+    quantize, OutputStage, Requant, Residual,
+};
+use crate::kernels::vector::sigmoid;
+use crate::sphere::{BilinearTap, SphereGeom};
+
+/// Header words of an int8 parameter section.
+pub const QPARAM_HEAD: usize = 8;
+
+/// A decoded parameter section.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Params<'a> {
+    head: [i32; QPARAM_HEAD],
+    channels: &'a [Requant],
+}
+
+impl Params<'_> {
+    fn zp(&self, i: usize) -> Result<i32> {
+        let z = self.head[i];
+        if (-128..=127).contains(&z) {
+            Ok(z)
+        } else {
+            Err(Error::BadGraph)
+        }
+    }
+
+    fn scale(&self, i: usize) -> Result<f32> {
+        let s = f32::from_bits(self.head[i] as u32);
+        if s.is_finite() && s > 0.0 {
+            Ok(s)
+        } else {
+            Err(Error::BadGraph)
+        }
+    }
+
+    fn clamp(&self) -> Result<(i8, i8)> {
+        let (lo, hi) = (self.zp(2)?, self.zp(3)?);
+        if lo > hi {
+            return Err(Error::BadGraph);
+        }
+        Ok((lo as i8, hi as i8))
+    }
+
+    /// The per-channel dequantization scales of an f32 output.
+    fn scales(&self) -> impl Iterator<Item = f32> + '_ {
+        self.channels
+            .iter()
+            .map(|r| f32::from_bits(r.multiplier as u32))
+    }
+}
+
+/// A decoded int8 op.
+#[derive(Clone, Copy, Debug)]
+pub(super) enum QOp<'a> {
+    Conv {
+        src: Region,
+        dst: Region,
+        idx: Region,
+        patch: Region,
+        residual: Option<Region>,
+        geom: SphereGeom,
+        cin: usize,
+        cout: usize,
+        sampler: Sampler<'a>,
+        weight: &'a [i8],
+        bias: &'a [i32],
+        params: Params<'a>,
+    },
+    MaxPool {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        geom: SphereGeom,
+        c: usize,
+        sampler: Sampler<'a>,
+        zero_point: i32,
+    },
+    Dense {
+        src: Region,
+        dst: Region,
+        rows: usize,
+        inp: usize,
+        out: usize,
+        weight: &'a [i8],
+        bias: &'a [i32],
+        params: Params<'a>,
+        f32_out: bool,
+        act: Act,
+    },
+    MaxRows {
+        src: Region,
+        dst: Region,
+        c: usize,
+    },
+    Quantize {
+        src: Region,
+        dst: Region,
+        scale: f32,
+        zero_point: i32,
+    },
+    Dequantize {
+        src: Region,
+        dst: Region,
+        scale: f32,
+        zero_point: i32,
+    },
+    Gating {
+        src: Region,
+        dst: Region,
+        yq: Region,
+        acc: Region,
+        d: usize,
+        weight: &'a [i8],
+        bias: &'a [i32],
+        params: Params<'a>,
+    },
+}
+
+/// Scratch bytes of an int8 op (see [`super::scratch_bytes`]).
+pub(super) fn scratch_bytes(
+    r: &super::OpRecord,
+    taps_out_w: impl Fn() -> Result<(usize, usize)>,
+) -> Result<usize> {
+    match r.0[0] {
+        opcode::CONV_I8 => {
+            let (taps, out_w) = taps_out_w()?;
+            Ok(align_up(prod(&[taps, out_w, 4])?) + prod(&[out_w, taps, r.dim(2)?])?)
+        }
+        opcode::MAX_POOL_I8 => {
+            let (taps, out_w) = taps_out_w()?;
+            let per_tap = if r.0[1] & flag::SPHERICAL != 0 {
+                core::mem::size_of::<BilinearTap>()
+            } else {
+                4
+            };
+            prod(&[taps, out_w, per_tap])
+        }
+        opcode::GATING_I8 => Ok(align_up(r.dim(0)?) + prod(&[r.dim(0)?, 4])?),
+        opcode::DENSE_I8 | opcode::MAX_ROWS_I8 | opcode::QUANTIZE | opcode::DEQUANTIZE => Ok(0),
+        _ => Err(Error::BadGraph),
+    }
+}
+
+impl<'a> Graph<'a> {
+    fn params(&self, index: u32, channels: usize) -> Result<Params<'a>> {
+        let words = self.typed::<i32>(index, DType::I32)?;
+        if words.len() != QPARAM_HEAD + 2 * channels {
+            return Err(Error::BadGraph);
+        }
+        let (head, rest) = words.split_at_checked(QPARAM_HEAD).ok_or(Error::BadGraph)?;
+        let mut h = [0i32; QPARAM_HEAD];
+        h.copy_from_slice(head);
+        // SAFETY-free: re-view the remaining words as (multiplier, shift) pairs.
+        let s = self.section(index)?;
+        let channels: &[Requant] = cast(s.bytes.get(QPARAM_HEAD * 4..).ok_or(Error::BadGraph)?)?;
+        if channels.len() != rest.len() / 2 {
+            return Err(Error::BadGraph);
+        }
+        Ok(Params { head: h, channels })
+    }
+
+    fn i8s(&self, index: u32, elems: usize) -> Result<&'a [i8]> {
+        let w = self.typed::<i8>(index, DType::I8)?;
+        if w.len() != elems {
+            return Err(Error::BadGraph);
+        }
+        Ok(w)
+    }
+
+    fn i32s(&self, index: u32, elems: usize) -> Result<&'a [i32]> {
+        let w = self.typed::<i32>(index, DType::I32)?;
+        if w.len() != elems {
+            return Err(Error::BadGraph);
+        }
+        Ok(w)
+    }
+
+    /// Decodes the int8 op of record `r`.
+    pub(super) fn int8_op(&self, r: &super::OpRecord, act: Act) -> Result<QOp<'a>> {
+        let [code, flags, src, dst, scratch, aux, ..] = r.0;
+        let op = match code {
+            opcode::CONV_I8 => {
+                let geom = self.geom(r)?;
+                let (cin, cout) = (r.dim(2)?, r.dim(3)?);
+                let sampler = self.sampler(r, geom, true)?;
+                let (oh, ow) = match sampler {
+                    Sampler::Plain { pad } => super::plain_out(geom, pad)?,
+                    _ => (geom.out_h(), geom.out_w()),
+                };
+                let taps = geom.taps();
+                let idx_bytes = align_up(prod(&[taps, ow, 4])?);
+                let scratch = self.region(scratch, super::scratch_bytes(r)?)?;
+                let residual = if flags & flag::RESIDUAL != 0 {
+                    Some(self.region(aux, prod(&[oh, ow, cout])?)?)
+                } else if aux != NONE {
+                    return Err(Error::BadGraph);
+                } else {
+                    None
+                };
+                if act == Act::Sigmoid {
+                    return Err(Error::BadGraph);
+                }
+                QOp::Conv {
+                    src: self.region(src, prod(&[geom.h, geom.w, cin])?)?,
+                    dst: self.region(dst, prod(&[oh, ow, cout])?)?,
+                    idx: (scratch.0, idx_bytes),
+                    patch: (scratch.0 + idx_bytes, scratch.1 - idx_bytes),
+                    residual,
+                    geom,
+                    cin,
+                    cout,
+                    sampler,
+                    weight: self.i8s(r.0[11], prod(&[taps, cin, cout])?)?,
+                    bias: self.i32s(r.0[12], cout)?,
+                    params: self.params(r.0[15], cout)?,
+                }
+            }
+            opcode::MAX_POOL_I8 => {
+                let geom = self.geom(r)?;
+                let c = r.dim(2)?;
+                let sampler = self.sampler(r, geom, false)?;
+                let (oh, ow) = match sampler {
+                    Sampler::Plain { pad } => super::plain_out(geom, pad)?,
+                    _ => (geom.out_h(), geom.out_w()),
+                };
+                if flags & !flag::SPHERICAL != 0 || aux != NONE {
+                    return Err(Error::BadGraph);
+                }
+                QOp::MaxPool {
+                    src: self.region(src, prod(&[geom.h, geom.w, c])?)?,
+                    dst: self.region(dst, prod(&[oh, ow, c])?)?,
+                    scratch: self.region(scratch, super::scratch_bytes(r)?)?,
+                    geom,
+                    c,
+                    sampler,
+                    zero_point: self.params(r.0[15], 0)?.zp(0)?,
+                }
+            }
+            opcode::DENSE_I8 => {
+                let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                let f32_out = flags & flag::OUTPUT_F32 != 0;
+                let params = self.params(r.0[15], out)?;
+                params.zp(0)?;
+                if !f32_out && act == Act::Sigmoid {
+                    return Err(Error::BadGraph);
+                }
+                let out_bytes = prod(&[rows, out, if f32_out { 4 } else { 1 }])?;
+                QOp::Dense {
+                    src: self.region(src, prod(&[rows, inp])?)?,
+                    dst: self.region(dst, out_bytes)?,
+                    rows,
+                    inp,
+                    out,
+                    weight: self.i8s(r.0[11], prod(&[inp, out])?)?,
+                    bias: self.i32s(r.0[12], out)?,
+                    params,
+                    f32_out,
+                    act,
+                }
+            }
+            opcode::MAX_ROWS_I8 => {
+                let (rows, c) = (r.dim(0)?, r.dim(1)?);
+                QOp::MaxRows {
+                    src: self.region(src, prod(&[rows, c])?)?,
+                    dst: self.region(dst, c)?,
+                    c,
+                }
+            }
+            opcode::QUANTIZE | opcode::DEQUANTIZE => {
+                let len = r.dim(0)?;
+                let p = self.params(r.0[15], 0)?;
+                let (scale, zero_point) = (p.scale(1)?, p.zp(0)?);
+                let (f, q) = (prod(&[len, 4])?, len);
+                if code == opcode::QUANTIZE {
+                    QOp::Quantize {
+                        src: self.region(src, f)?,
+                        dst: self.region(dst, q)?,
+                        scale,
+                        zero_point,
+                    }
+                } else {
+                    QOp::Dequantize {
+                        src: self.region(src, q)?,
+                        dst: self.region(dst, f)?,
+                        scale,
+                        zero_point,
+                    }
+                }
+            }
+            opcode::GATING_I8 => {
+                let d = r.dim(0)?;
+                let params = self.params(r.0[15], d)?;
+                params.zp(0)?;
+                params.scale(1)?;
+                let scratch = self.region(scratch, super::scratch_bytes(r)?)?;
+                QOp::Gating {
+                    src: self.region(src, prod(&[d, 4])?)?,
+                    dst: self.region(dst, prod(&[d, 4])?)?,
+                    yq: (scratch.0, align_up(d)),
+                    acc: (scratch.0 + align_up(d), d * 4),
+                    d,
+                    weight: self.i8s(r.0[11], prod(&[d, d])?)?,
+                    bias: self.i32s(r.0[12], d)?,
+                    params,
+                }
+            }
+            _ => return Err(Error::BadGraph),
+        };
+        Ok(op)
+    }
+}
+
+impl QOp<'_> {
+    /// The regions of the op's main input and output.
+    pub(super) fn io(&self) -> (Region, Region) {
+        match *self {
+            QOp::Conv { src, dst, .. }
+            | QOp::MaxPool { src, dst, .. }
+            | QOp::Dense { src, dst, .. }
+            | QOp::MaxRows { src, dst, .. }
+            | QOp::Quantize { src, dst, .. }
+            | QOp::Dequantize { src, dst, .. }
+            | QOp::Gating { src, dst, .. } => (src, dst),
+        }
+    }
+
+    /// The arena regions the op touches (they must be disjoint).
+    pub(super) fn regions(&self) -> heapless::Vec<Region, 5> {
+        let mut v = heapless::Vec::new();
+        let list: &[Region] = match *self {
+            QOp::Conv {
+                src,
+                dst,
+                idx,
+                patch,
+                residual,
+                ..
+            } => match residual {
+                Some(r) => &[src, dst, idx, patch, r],
+                None => &[src, dst, idx, patch],
+            },
+            QOp::MaxPool {
+                src, dst, scratch, ..
+            } => &[src, dst, scratch],
+            QOp::Gating {
+                src, dst, yq, acc, ..
+            } => &[src, dst, yq, acc],
+            QOp::Dense { src, dst, .. }
+            | QOp::MaxRows { src, dst, .. }
+            | QOp::Quantize { src, dst, .. }
+            | QOp::Dequantize { src, dst, .. } => &[src, dst],
+        };
+        for &r in list {
+            let _ = v.push(r);
+        }
+        v
+    }
+
+    /// Runs the op on `arena`.
+    pub(super) fn run(self, arena: &mut [u8]) -> Result<()> {
+        match self {
+            QOp::Conv {
+                src,
+                dst,
+                idx,
+                patch,
+                residual,
+                geom,
+                cin,
+                cout,
+                sampler,
+                weight,
+                bias,
+                params,
+            } => {
+                let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
+                let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+                let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
+                let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
+                let res: &[i8] = cast(res)?;
+                let taps = geom.taps();
+                let out_w = dst.len() / cout / out_rows(geom, sampler)?;
+                let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+                let (min, max) = params.clamp()?;
+                let stage = OutputStage {
+                    bias,
+                    requant: params.channels,
+                    zero_point: params.zp(1)?,
+                    min,
+                    max,
+                };
+                let fill = params.zp(0)? as i8;
+                let res_requant = Requant {
+                    multiplier: params.head[5],
+                    shift: params.head[6],
+                };
+                for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
+                    match sampler {
+                        Sampler::Plain { pad } => plain_row_indices(
+                            geom.h,
+                            geom.w,
+                            geom.k,
+                            geom.stride,
+                            pad,
+                            ho,
+                            out_w,
+                            idx,
+                        )?,
+                        Sampler::Nearest(table) => table.fill_row(ho, idx)?,
+                        Sampler::Bilinear(_) => return Err(Error::BadGraph),
+                    }
+                    gather_patches_i8(src, cin, idx, taps, fill, patch)?;
+                    let residual = match residual {
+                        Some(_) => Some(Residual {
+                            values: res
+                                .get(ho * out_w * cout..(ho + 1) * out_w * cout)
+                                .ok_or(Error::BadGraph)?,
+                            zero_point: params.zp(4)?,
+                            requant: res_requant,
+                        }),
+                        None => None,
+                    };
+                    gemm_i8(
+                        out_w,
+                        taps * cin,
+                        cout,
+                        patch,
+                        weight,
+                        &stage,
+                        residual,
+                        out_row,
+                    )?;
+                }
+                Ok(())
+            }
+            QOp::MaxPool {
+                src,
+                dst,
+                scratch,
+                geom,
+                c,
+                sampler,
+                zero_point,
+            } => {
+                let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
+                let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
+                let taps = geom.taps();
+                let out_w = dst.len() / c / out_rows(geom, sampler)?;
+                for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
+                    match sampler {
+                        Sampler::Plain { pad } => {
+                            let idx: &mut [u32] = cast_mut(scratch)?;
+                            plain_row_indices(
+                                geom.h,
+                                geom.w,
+                                geom.k,
+                                geom.stride,
+                                pad,
+                                ho,
+                                out_w,
+                                idx,
+                            )?;
+                            max_pool_row_i8(src, c, idx, taps, out_row)?;
+                        }
+                        Sampler::Bilinear(table) => {
+                            let samples: &mut [BilinearTap] = cast_mut(scratch)?;
+                            table.fill_row(ho, samples)?;
+                            bilinear_max_pool_row_i8(src, c, zero_point, samples, taps, out_row)?;
+                        }
+                        Sampler::Nearest(_) => return Err(Error::BadGraph),
+                    }
+                }
+                Ok(())
+            }
+            QOp::Dense {
+                src,
+                dst,
+                rows,
+                inp,
+                out,
+                weight,
+                bias,
+                params,
+                f32_out,
+                act,
+            } => {
+                let [src, dst] = carve(arena, [src, dst])?;
+                let src: &[i8] = cast(src)?;
+                if !f32_out {
+                    let (min, max) = params.clamp()?;
+                    let stage = OutputStage {
+                        bias,
+                        requant: params.channels,
+                        zero_point: params.zp(1)?,
+                        min,
+                        max,
+                    };
+                    return gemm_i8(rows, inp, out, src, weight, &stage, None, cast_mut(dst)?);
+                }
+                gemm_i8_i32(rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
+                let dst: &mut [f32] = cast_mut(dst)?;
+                for row in dst.chunks_exact_mut(out) {
+                    for (v, s) in row.iter_mut().zip(params.scales()) {
+                        let x = v.to_bits() as i32 as f32 * s;
+                        *v = match act {
+                            Act::None => x,
+                            Act::Relu => x.max(0.0),
+                            Act::Sigmoid => sigmoid(x),
+                        };
+                    }
+                }
+                Ok(())
+            }
+            QOp::MaxRows { src, dst, c } => {
+                let [src, dst] = carve(arena, [src, dst])?;
+                let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
+                dst.fill(i8::MIN);
+                for row in src.chunks_exact(c) {
+                    dst.iter_mut().zip(row).for_each(|(o, &x)| *o = (*o).max(x));
+                }
+                Ok(())
+            }
+            QOp::Quantize {
+                src,
+                dst,
+                scale,
+                zero_point,
+            } => {
+                let [src, dst] = carve(arena, [src, dst])?;
+                quantize(cast(src)?, scale, zero_point, cast_mut(dst)?)
+            }
+            QOp::Dequantize {
+                src,
+                dst,
+                scale,
+                zero_point,
+            } => {
+                let [src, dst] = carve(arena, [src, dst])?;
+                dequantize(cast(src)?, scale, zero_point, cast_mut(dst)?)
+            }
+            QOp::Gating {
+                src,
+                dst,
+                yq,
+                acc,
+                d,
+                weight,
+                bias,
+                params,
+            } => {
+                let [src, dst, yq, acc] = carve(arena, [src, dst, yq, acc])?;
+                let (y, out): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
+                let yq: &mut [i8] = cast_mut::<i8>(yq)?.get_mut(..d).ok_or(Error::BadGraph)?;
+                let acc: &mut [i32] = cast_mut(acc)?;
+                quantize(y, params.scale(1)?, params.zp(0)?, yq)?;
+                gemm_i8_i32(1, d, d, yq, weight, bias, acc)?;
+                for (((o, &v), &a), s) in out.iter_mut().zip(y).zip(acc.iter()).zip(params.scales())
+                {
+                    *o = v * sigmoid(a as f32 * s);
+                }
+                Ok(())
+            }
+        }
+    }
+}

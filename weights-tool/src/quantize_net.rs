@@ -1,0 +1,335 @@
+//! Building the int8 network from the float one and its calibration ranges:
+//! the backbone and the per-point layers become int8 ops, the large matrices
+//! (hidden1, gating, transform-net FCs) int8 weights, and the small,
+//! precision-sensitive tail (normalisations, softmax, SE, the transforms)
+//! stays f32, with quantize / dequantize ops where the two meet.
+
+use std::collections::{HashMap, HashSet};
+
+use anyhow::{ensure, Result};
+use panoloc::kernels::gemm::Act;
+
+use crate::network::{Layer, Network, QParams, QWeights, Value};
+use crate::quantize::{quantize_weights, Range};
+
+/// Maps values of the float network to their twins in the int8 one.
+struct Builder<'a> {
+    net: Network,
+    ranges: &'a [Range],
+    old: &'a Network,
+    int8: HashMap<Value, (Value, QParams)>,
+    float: HashMap<Value, Value>,
+}
+
+fn qweights(w: &[f32], inp: usize, out: usize) -> QWeights {
+    let (values, scales) = quantize_weights(w, inp, out);
+    QWeights { values, scales }
+}
+
+impl Builder<'_> {
+    fn params(&self, v: Value) -> QParams {
+        let (scale, zero_point) = self.ranges[v].params();
+        QParams { scale, zero_point }
+    }
+
+    /// The int8 twin of old value `v` and its quantization, quantizing its
+    /// f32 twin if needed.
+    fn int8_params(&mut self, v: Value) -> (Value, QParams) {
+        if let Some(&q) = self.int8.get(&v) {
+            return q;
+        }
+        let src = self.float[&v];
+        let q = self.params(v);
+        let len = self.old.values[v];
+        let dst = self.net.value_i8(len);
+        self.net
+            .push("quantize", Layer::Quantize { src, dst, len, q });
+        self.int8.insert(v, (dst, q));
+        (dst, q)
+    }
+
+    /// The f32 twin of old value `v`, dequantizing its int8 twin if needed.
+    fn float(&mut self, v: Value) -> Value {
+        if let Some(&f) = self.float.get(&v) {
+            return f;
+        }
+        let (src, q) = self.int8[&v];
+        let len = self.old.values[v];
+        let dst = self.net.value(len);
+        self.net
+            .push("dequantize", Layer::Dequantize { src, dst, len, q });
+        self.float.insert(v, dst);
+        dst
+    }
+
+    fn new_int8(&mut self, old: Value) -> (Value, QParams) {
+        let q = self.params(old);
+        let v = self.net.value_i8(self.old.values[old]);
+        self.int8.insert(old, (v, q));
+        (v, q)
+    }
+
+    fn new_float(&mut self, old: Value) -> Value {
+        let v = self.net.value(self.old.values[old]);
+        self.float.insert(old, v);
+        v
+    }
+}
+
+/// The int8 network of `net`, with activation scales from `ranges` (one per
+/// value of `net`, see [`crate::calibrate::calibrate`]).
+pub fn quantize_network(net: &Network, ranges: &[Range]) -> Result<Network> {
+    ensure!(
+        ranges.len() == net.values.len(),
+        "one calibration range per value needed"
+    );
+    // Values read by float ops: layers producing them give f32 outputs.
+    let mut float_readers: HashSet<Value> = HashSet::from([net.output]);
+    for node in &net.layers {
+        match &node.layer {
+            Layer::Transform { src, matrix, .. } => float_readers.extend([*src, *matrix]),
+            Layer::SqueezeExcite { x, .. } => {
+                float_readers.insert(*x);
+            }
+            Layer::NetVlad { src, .. } | Layer::Gating { src, .. } => {
+                float_readers.insert(*src);
+            }
+            _ => {}
+        }
+    }
+    let mut b = Builder {
+        net: Network::new(net.branch, net.input_dims, net.values[net.input]),
+        ranges,
+        old: net,
+        int8: HashMap::new(),
+        float: HashMap::from([(net.input, 0)]),
+    };
+    b.net.spherical = net.spherical;
+    b.net.attention = net.attention;
+    for node in &net.layers {
+        let name = node.name.clone();
+        match &node.layer {
+            Layer::Conv {
+                src,
+                dst,
+                residual,
+                win,
+                cin,
+                cout,
+                weight,
+                bias,
+                relu,
+            } => {
+                let (src, input) = b.int8_params(*src);
+                let residual = residual.map(|r| b.int8_params(r));
+                let (dst, output) = b.new_int8(*dst);
+                let weight = qweights(weight, win.k * win.k * cin, *cout);
+                let layer = Layer::ConvI8 {
+                    src,
+                    dst,
+                    residual,
+                    win: *win,
+                    cin: *cin,
+                    cout: *cout,
+                    weight,
+                    bias: bias.clone(),
+                    input,
+                    output,
+                    relu: *relu,
+                };
+                b.net.push(name, layer);
+            }
+            Layer::MaxPool { src, dst, win, c } => {
+                let (src, q) = b.int8_params(*src);
+                let out = b.net.value_i8(net.values[*dst]);
+                b.int8.insert(*dst, (out, q));
+                b.net.push(
+                    name,
+                    Layer::MaxPoolI8 {
+                        src,
+                        dst: out,
+                        win: *win,
+                        c: *c,
+                        q,
+                    },
+                );
+            }
+            Layer::Dense {
+                src,
+                dst,
+                rows,
+                inp,
+                out,
+                weight,
+                bias,
+                act,
+            } if *inp <= 3 => {
+                // Layers reading raw coordinates stay f32 (points come as f32).
+                let src = b.float(*src);
+                let dst = b.new_float(*dst);
+                let layer = Layer::Dense {
+                    src,
+                    dst,
+                    rows: *rows,
+                    inp: *inp,
+                    out: *out,
+                    weight: weight.clone(),
+                    bias: bias.clone(),
+                    act: *act,
+                };
+                b.net.push(name, layer);
+            }
+            Layer::Dense {
+                src,
+                dst,
+                rows,
+                inp,
+                out,
+                weight,
+                bias,
+                act,
+            } => {
+                let (src, input) = b.int8_params(*src);
+                let f32_out = float_readers.contains(dst) || *act == Act::Sigmoid;
+                let (new_dst, output) = if f32_out {
+                    (b.new_float(*dst), None)
+                } else {
+                    let (v, q) = b.new_int8(*dst);
+                    (v, Some(q))
+                };
+                let weight = qweights(weight, *inp, *out);
+                let layer = Layer::DenseI8 {
+                    src,
+                    dst: new_dst,
+                    rows: *rows,
+                    inp: *inp,
+                    out: *out,
+                    weight,
+                    bias: bias.clone(),
+                    input,
+                    output,
+                    act: *act,
+                };
+                b.net.push(name, layer);
+            }
+            Layer::Transform {
+                src,
+                matrix,
+                dst,
+                rows,
+                d,
+            } => {
+                let (src, matrix) = (b.float(*src), b.float(*matrix));
+                let dst = b.new_float(*dst);
+                b.net.push(
+                    name,
+                    Layer::Transform {
+                        src,
+                        matrix,
+                        dst,
+                        rows: *rows,
+                        d: *d,
+                    },
+                );
+            }
+            Layer::MaxRows { src, dst, rows, c } => {
+                if let Some(&(src, q)) = b.int8.get(src) {
+                    let out = b.net.value_i8(*c);
+                    b.int8.insert(*dst, (out, q));
+                    b.net.push(
+                        name,
+                        Layer::MaxRowsI8 {
+                            src,
+                            dst: out,
+                            rows: *rows,
+                            c: *c,
+                        },
+                    );
+                } else {
+                    let src = b.float(*src);
+                    let dst = b.new_float(*dst);
+                    b.net.push(
+                        name,
+                        Layer::MaxRows {
+                            src,
+                            dst,
+                            rows: *rows,
+                            c: *c,
+                        },
+                    );
+                }
+            }
+            Layer::SqueezeExcite {
+                x,
+                rows,
+                c,
+                hidden,
+                fc1,
+                fc2,
+            } => {
+                let fx = b.float(*x);
+                b.int8.remove(x); // the SE rescales x in place: its int8 twin is stale
+                b.net.push(
+                    name,
+                    Layer::SqueezeExcite {
+                        x: fx,
+                        rows: *rows,
+                        c: *c,
+                        hidden: *hidden,
+                        fc1: fc1.clone(),
+                        fc2: fc2.clone(),
+                    },
+                );
+            }
+            Layer::NetVlad {
+                src,
+                dst,
+                n,
+                c,
+                k,
+                normalize,
+                assign,
+                bias,
+                centroids,
+            } => {
+                let src = b.float(*src);
+                let dst = b.new_float(*dst);
+                let layer = Layer::NetVlad {
+                    src,
+                    dst,
+                    n: *n,
+                    c: *c,
+                    k: *k,
+                    normalize: *normalize,
+                    assign: assign.clone(),
+                    bias: bias.clone(),
+                    centroids: centroids.clone(),
+                };
+                b.net.push(name, layer);
+            }
+            Layer::Gating {
+                src,
+                dst,
+                d,
+                weight,
+                bias,
+            } => {
+                let input = b.params(*src);
+                let src = b.float(*src);
+                let dst = b.new_float(*dst);
+                let layer = Layer::GatingI8 {
+                    src,
+                    dst,
+                    d: *d,
+                    weight: qweights(weight, *d, *d),
+                    bias: bias.clone(),
+                    input,
+                };
+                b.net.push(name, layer);
+            }
+            other => anyhow::bail!("layer `{name}` ({}) is already quantized", other.kind()),
+        }
+    }
+    b.net.output = b.float(net.output);
+    Ok(b.net)
+}
