@@ -44,8 +44,8 @@ pub use int8::QPARAM_HEAD;
 
 /// Word value meaning "no offset" / "no section".
 pub const NONE: u32 = u32::MAX;
-/// Largest dimension accepted in an op record (keeps all products in range).
-pub const MAX_DIM: usize = 1 << 20;
+/// Largest dimension accepted in an op record (products are checked too).
+pub const MAX_DIM: usize = 1 << 26;
 
 /// Op codes (word 0).
 pub mod opcode {

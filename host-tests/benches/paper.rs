@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use host_tests::{image_inputs, paper_dir, point_inputs};
 use panoloc::format::Precision;
-use weights_tool::{convert, AlignedBytes, ImportOptions};
+use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
@@ -48,8 +48,21 @@ fn main() {
         ("point_ae", "point_ae.ckpt"),
     ];
     for (name, ckpt) in cases {
-        for precision in [Precision::F32, Precision::F16] {
-            let (blob, _, _) = convert(&dir.join(ckpt), &OPTS, precision).unwrap();
+        for precision in [Precision::F32, Precision::F16, Precision::Int8] {
+            let ckpt = dir.join(ckpt);
+            let blob = if precision == Precision::Int8 {
+                // Calibrated on the benchmark's own input: enough for timing.
+                let calib = if name.starts_with("image") {
+                    &image
+                } else {
+                    &points
+                };
+                convert_int8(&ckpt, &OPTS, std::slice::from_ref(calib))
+                    .unwrap()
+                    .0
+            } else {
+                convert(&ckpt, &OPTS, precision).unwrap().0
+            };
             let blob = AlignedBytes::new(&blob);
             let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
             let mut arena = vec![0u8; model.arena_bytes()];

@@ -56,6 +56,12 @@ IMAGE_VARIANTS = [  # (name, spherical, attention)
 ]
 POINT_VARIANTS = [("plain", False), ("ae", True)]
 
+# Extra inputs for the int8 work (small set only): calibration + self-retrieval, no expected outputs.
+# Drawn from their own Generator so no existing random draw changes.
+EXTRA_SEED = SEED + 7
+EXTRA_N = 80
+EXTRA_N_CALIB = 24  # the first EXTRA_N_CALIB are for calibration, the rest for retrieval tests
+
 
 # ----------------------------------------------------------------------------
 # Spherical sampling grid (reference-model.md 2.2), float64 numpy
@@ -976,6 +982,26 @@ def main():
         "checkpoints": {},
         "expected": {},
     }
+
+    # ---------------- extra data (int8 calibration / retrieval) ----------------
+    if not args.paper:
+        extra_rng = np.random.default_rng(EXTRA_SEED)  # independent of rng, data_rng and torch
+        extra_imgs = np.stack([make_panorama(extra_rng, H, W) for _ in range(EXTRA_N)])
+        extra_pts = np.stack([make_scene(extra_rng, pc["N"]) for _ in range(EXTRA_N)])
+        seen_imgs = {a.tobytes() for a in np.concatenate([test_imgs, calib_imgs])}
+        seen_pts = {a.tobytes() for a in np.concatenate([test_pts, calib_pts])}
+        assert len({a.tobytes() for a in extra_imgs} - seen_imgs) == EXTRA_N, "extra images not distinct"
+        assert len({a.tobytes() for a in extra_pts} - seen_pts) == EXTRA_N, "extra scenes not distinct"
+        np.save(P("extra_images.npy"), extra_imgs)
+        np.save(P("extra_points.npy"), extra_pts)
+        nc, nr = EXTRA_N_CALIB, EXTRA_N - EXTRA_N_CALIB
+        manifest["inputs"]["extra_images.npy"] = (
+            f"u8 {list(extra_imgs.shape)} RGB HWC, seed {EXTRA_SEED}; [0:{nc}] calibration, "
+            f"[{nc}:{EXTRA_N}] retrieval tests ({nr}); no expected output")
+        manifest["inputs"]["extra_points.npy"] = (
+            f"f32 {list(extra_pts.shape)} metres, seed {EXTRA_SEED}; [0:{nc}] calibration, "
+            f"[{nc}:{EXTRA_N}] retrieval tests ({nr}); no expected output")
+        manifest["extra_splits"] = {"calibration": [0, nc], "retrieval": [nc, EXTRA_N]}
     report = {}
     timing = {}
     models = {}

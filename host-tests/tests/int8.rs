@@ -1,7 +1,7 @@
 //! Int8 blobs against the f32 blobs of the same checkpoints.
 //!
-//! Calibration uses the first six golden inputs; agreement is measured on all
-//! twelve.
+//! Calibration uses `extra_*.npy[0..24]`; agreement is measured on the twelve
+//! golden inputs, self-retrieval on `extra_*.npy[24..80]` and on near-duplicates.
 
 use host_tests::{distance, golden, image_inputs, norm, point_inputs};
 use panoloc::format::Precision;
@@ -19,41 +19,147 @@ const IMAGES: [&str; 4] = [
     "image_ae_spherical.pth.tar",
 ];
 const POINTS: [&str; 2] = ["point_plain.ckpt", "point_ae.ckpt"];
+const CALIBRATION: usize = 24;
 
-fn inputs_of(checkpoint: &str) -> Vec<Vec<f32>> {
-    if checkpoint.starts_with("image") {
+fn is_image(checkpoint: &str) -> bool {
+    checkpoint.starts_with("image")
+}
+
+/// The twelve golden inputs of the checkpoint's branch.
+fn test_inputs(checkpoint: &str) -> Vec<Vec<f32>> {
+    if is_image(checkpoint) {
         image_inputs(&golden("images.npy")).unwrap()
     } else {
         point_inputs(&golden("points.npy")).unwrap()
     }
 }
 
-fn int8_blob(checkpoint: &str, inputs: &[Vec<f32>]) -> Vec<u8> {
-    convert_int8(&golden(checkpoint), &OPTS, &inputs[..6])
-        .unwrap()
-        .0
+/// The 80 extra inputs: 24 for calibration, 56 for retrieval.
+fn extra_inputs(checkpoint: &str) -> Vec<Vec<f32>> {
+    if is_image(checkpoint) {
+        image_inputs(&golden("extra_images.npy")).unwrap()
+    } else {
+        point_inputs(&golden("extra_points.npy")).unwrap()
+    }
+}
+
+/// Sixteen near-duplicates of one input: small seeded perturbations, like a
+/// frame captured again (pixel noise of up to +-3 grey levels; 2 cm of
+/// jitter per coordinate).
+fn near_duplicates(checkpoint: &str) -> Vec<Vec<f32>> {
+    let mut seed = 0x9E37_79B9_7F4A_7C15u64;
+    let mut noise = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
+    };
+    if is_image(checkpoint) {
+        let (shape, rgb) = host_tests::read_u8(&golden("extra_images.npy")).unwrap();
+        let (h, w) = (shape[1], shape[2]);
+        let base = &rgb[CALIBRATION * h * w * 3..(CALIBRATION + 1) * h * w * 3];
+        (0..16)
+            .map(|_| {
+                let px: Vec<u8> = base
+                    .iter()
+                    .map(|&v| (v as f32 + 3.0 * noise()).round().clamp(0.0, 255.0) as u8)
+                    .collect();
+                weights_tool::inputs::normalize_rgb(&px, h, w)
+            })
+            .collect()
+    } else {
+        let base = extra_inputs(checkpoint).swap_remove(CALIBRATION);
+        (0..16)
+            .map(|_| base.iter().map(|&v| v + 0.02 * noise()).collect())
+            .collect()
+    }
+}
+
+/// Mean over `inputs` of the distance from each f32 descriptor to the
+/// nearest other one, divided by its norm: how far apart the int8 error must
+/// stay for retrieval to work.
+fn separation(fblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
+    let f = embed_all(fblob, inputs).unwrap();
+    let d = f.len() / inputs.len();
+    let all: Vec<&[f32]> = f.chunks_exact(d).collect();
+    let nearest = |i: usize| {
+        all.iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, b)| distance(all[i], b))
+            .fold(f32::INFINITY, f32::min)
+    };
+    (0..all.len())
+        .map(|i| nearest(i) / norm(all[i]))
+        .sum::<f32>()
+        / all.len() as f32
+}
+
+fn blobs(checkpoint: &str) -> (AlignedBytes, AlignedBytes) {
+    let calib = &extra_inputs(checkpoint)[..CALIBRATION];
+    let (f, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
+    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib).unwrap();
+    (AlignedBytes::new(&f), AlignedBytes::new(&q))
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() / (norm(a) * norm(b))
 }
 
 /// Cosine similarity (mean, min) and largest relative L2 error of the int8
-/// descriptors against the f32 ones.
+/// descriptors against the f32 ones on the twelve golden inputs.
 fn agreement(checkpoint: &str) -> (f32, f32, f32) {
-    let inputs = inputs_of(checkpoint);
-    let (fblob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
-    let qblob = int8_blob(checkpoint, &inputs);
-    let f = embed_all(&AlignedBytes::new(&fblob), &inputs).unwrap();
-    let q = embed_all(&AlignedBytes::new(&qblob), &inputs).unwrap();
+    let inputs = test_inputs(checkpoint);
+    let (fblob, qblob) = blobs(checkpoint);
+    let f = embed_all(&fblob, &inputs).unwrap();
+    let q = embed_all(&qblob, &inputs).unwrap();
     let d = f.len() / inputs.len();
     let pairs = || f.chunks_exact(d).zip(q.chunks_exact(d));
-    let cos: Vec<f32> = pairs()
-        .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() / (norm(a) * norm(b)))
-        .collect();
+    let cos: Vec<f32> = pairs().map(|(a, b)| cosine(a, b)).collect();
     let rel = pairs()
         .map(|(a, b)| distance(a, b) / norm(a))
         .fold(0.0, f32::max);
     let mean = cos.iter().sum::<f32>() / cos.len() as f32;
     let min = cos.iter().copied().fold(1.0, f32::min);
-    println!("{checkpoint}: int8 {} B vs f32 {} B; cosine mean {mean:.4} min {min:.4}; max relative L2 {rel:.3}", qblob.len(), fblob.len());
+    println!("{checkpoint}: int8 {} B vs f32 {} B; cosine mean {mean:.4} min {min:.4}; max relative L2 {rel:.3}", qblob.bytes().len(), fblob.bytes().len());
     (mean, min, rel)
+}
+
+/// Fraction of int8 queries whose nearest f32 database entry (Euclidean, as
+/// the reference evaluates) is their own, over `inputs`.
+fn self_retrieval(fblob: &AlignedBytes, qblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
+    let db = embed_all(fblob, inputs).unwrap();
+    let queries = embed_all(qblob, inputs).unwrap();
+    let d = db.len() / inputs.len();
+    let hits = queries
+        .chunks_exact(d)
+        .enumerate()
+        .filter(|(i, q)| {
+            let nearest = db
+                .chunks_exact(d)
+                .map(|e| distance(q, e))
+                .enumerate()
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            nearest.map(|(j, _)| j) == Some(*i)
+        })
+        .count();
+    hits as f32 / inputs.len() as f32
+}
+
+/// Self-retrieval rates (distinct inputs, near-duplicates) of a checkpoint.
+fn retrieval(checkpoint: &str) -> (f32, f32) {
+    let (fblob, qblob) = blobs(checkpoint);
+    let distinct = self_retrieval(&fblob, &qblob, &extra_inputs(checkpoint)[CALIBRATION..]);
+    let dups = near_duplicates(checkpoint);
+    let near = self_retrieval(&fblob, &qblob, &dups);
+    println!(
+        "{checkpoint}: int8 self-retrieval {:.1} % of 56 distinct inputs, {:.1} % of 16 near-duplicates \
+         (f32 nearest-other distance / norm among them {:.4})",
+        100.0 * distinct,
+        100.0 * near,
+        separation(&fblob, &dups)
+    );
+    (distinct, near)
 }
 
 /// The same checkpoint and calibration give the same blob, and the same int8
@@ -61,11 +167,12 @@ fn agreement(checkpoint: &str) -> (f32, f32, f32) {
 #[test]
 fn int8_is_deterministic() {
     for checkpoint in [IMAGES[3], POINTS[1]] {
-        let inputs = inputs_of(checkpoint);
-        let blob = int8_blob(checkpoint, &inputs);
+        let inputs = test_inputs(checkpoint);
+        let calib = &extra_inputs(checkpoint)[..CALIBRATION];
+        let blob = convert_int8(&golden(checkpoint), &OPTS, calib).unwrap().0;
         assert_eq!(
             blob,
-            int8_blob(checkpoint, &inputs),
+            convert_int8(&golden(checkpoint), &OPTS, calib).unwrap().0,
             "{checkpoint}: conversion differs"
         );
         let blob = AlignedBytes::new(&blob);
@@ -83,8 +190,8 @@ fn int8_is_deterministic() {
 }
 
 /// Int8 descriptors point the same way as the f32 ones (cosine > 0.75 for
-/// every input): a broken int8 op would give unrelated descriptors. This is a
-/// sanity floor, not the accuracy target (see `int8_meets_the_accuracy_target`).
+/// every input): a broken int8 op gives unrelated descriptors. A sanity floor
+/// only; the accuracy target is `*_meet_the_accuracy_target`.
 #[test]
 fn int8_descriptors_follow_f32() {
     for checkpoint in IMAGES.iter().chain(&POINTS) {
@@ -93,17 +200,54 @@ fn int8_descriptors_follow_f32() {
     }
 }
 
-/// The accuracy target of the int8 issue: cosine mean >= 0.99 and min >= 0.98
-/// for every variant. Not met yet by the image variants (measured mean 0.92 to
-/// 0.97): run with `--ignored` to see the current figures.
+/// The int8 issue's agreement target, met by the point branch: cosine mean
+/// >= 0.99 and min >= 0.98 against f32.
 #[test]
-#[ignore = "int8 image accuracy is below the target (see the note on the int8 issue)"]
-fn int8_meets_the_accuracy_target() {
-    for checkpoint in IMAGES.iter().chain(&POINTS) {
+fn int8_points_agree_with_f32() {
+    for checkpoint in POINTS {
         let (mean, min, _) = agreement(checkpoint);
         assert!(
             mean >= 0.99 && min >= 0.98,
             "{checkpoint}: cosine mean {mean} min {min}"
+        );
+    }
+}
+
+/// Each int8 query of 56 distinct inputs finds its own f32 entry first in
+/// >= 99 % of cases, for every variant.
+#[test]
+fn int8_distinct_inputs_retrieve_themselves() {
+    for checkpoint in IMAGES.iter().chain(&POINTS) {
+        let (fblob, qblob) = blobs(checkpoint);
+        let rate = self_retrieval(&fblob, &qblob, &extra_inputs(checkpoint)[CALIBRATION..]);
+        assert!(rate >= 0.99, "{checkpoint}: self-retrieval {rate}");
+    }
+}
+
+/// The agreement target for the image branch: not met yet (cosine mean 0.93
+/// to 0.98); `--ignored` shows the figures.
+#[test]
+#[ignore = "int8 image accuracy is below the target (see the note on the int8 issue)"]
+fn int8_images_agree_with_f32() {
+    for checkpoint in IMAGES {
+        let (mean, min, _) = agreement(checkpoint);
+        assert!(
+            mean >= 0.99 && min >= 0.98,
+            "{checkpoint}: cosine mean {mean} min {min}"
+        );
+    }
+}
+
+/// Self-retrieval >= 99 % among near-duplicates: not met yet by any variant;
+/// `--ignored` shows the figures.
+#[test]
+#[ignore = "int8 near-duplicate retrieval is below the target (see the note on the int8 issue)"]
+fn int8_near_duplicates_retrieve_themselves() {
+    for checkpoint in IMAGES.iter().chain(&POINTS) {
+        let (_, near) = retrieval(checkpoint);
+        assert!(
+            near >= 0.99,
+            "{checkpoint}: near-duplicate self-retrieval {near}"
         );
     }
 }

@@ -5,7 +5,7 @@
 
 use host_tests::{agreement, image_inputs, paper_dir, point_inputs, read_f32};
 use panoloc::format::Precision;
-use weights_tool::{convert, embed_all, AlignedBytes, ImportOptions};
+use weights_tool::{convert, convert_int8, embed_all, AlignedBytes, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
@@ -47,5 +47,22 @@ fn paper_size_matches_pytorch() {
             );
             assert!(a.max_rel_l2 <= limit, "{ckpt} {precision:?}: {a:?}");
         }
+        // Int8, calibrated on the same inputs (the paper set has two): the
+        // figures for the int8 issue's note; its accuracy bar is not met yet.
+        let (blob, stats, _) = convert_int8(&dir.join(ckpt), &OPTS, inputs).unwrap();
+        let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
+        let d = want.len() / inputs.len();
+        let cos: Vec<f32> = got
+            .chunks_exact(d)
+            .zip(want.chunks_exact(d))
+            .map(|(g, w)| {
+                g.iter().zip(w).map(|(x, y)| x * y).sum::<f32>()
+                    / (host_tests::norm(g) * host_tests::norm(w))
+            })
+            .collect();
+        println!(
+            "{ckpt} Int8: cosine to PyTorch {cos:?}; blob {} B, arena {} B (live peak {} B)",
+            stats.blob_bytes, stats.arena_bytes, stats.peak_live_bytes
+        );
     }
 }

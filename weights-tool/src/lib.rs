@@ -13,6 +13,7 @@ pub mod plan;
 pub mod quantize;
 pub mod quantize_net;
 pub mod sphere_grid;
+pub mod verify;
 pub mod write;
 
 use std::path::Path;

@@ -66,6 +66,27 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Converts a checkpoint to int8 and compares it with its float original:
+    /// per-layer signal-to-quantization-noise ratio and descriptor agreement.
+    Verify {
+        /// The checkpoint.
+        checkpoint: PathBuf,
+        /// Calibration inputs.
+        #[arg(long, num_args = 1.., required = true)]
+        calib: Vec<PathBuf>,
+        /// Inputs to compare on.
+        #[arg(long, num_args = 1.., required = true)]
+        inputs: Vec<PathBuf>,
+        /// Image input size HxW.
+        #[arg(long, default_value = "512x1024", value_parser = parse_size)]
+        input_size: (usize, usize),
+        /// Number of points of the point branch.
+        #[arg(long, default_value_t = 4096)]
+        points: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Runs a blob on inputs and writes the descriptors as `.npy` `[inputs, D]`.
     Embed {
         /// The blob.
@@ -157,6 +178,40 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(path) = emit_rs {
                 std::fs::write(&path, constants_rs(&report, stats.arena_bytes + 15))
                     .with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+        Command::Verify {
+            checkpoint,
+            calib,
+            inputs: paths,
+            input_size,
+            points,
+            json,
+        } => {
+            let sd = weights_tool::checkpoint::load(&checkpoint)?;
+            let opts = ImportOptions {
+                input_size,
+                points,
+                no_attention: false,
+            };
+            let net = weights_tool::import::import(&sd, &opts)?;
+            let hw = [input_size.0, input_size.1];
+            let calib = load_inputs(&calib, net.branch, hw, points, 0)?;
+            let inputs = load_inputs(&paths, net.branch, hw, points, 0)?;
+            let ranges = weights_tool::calibrate::calibrate(&net, &calib)?;
+            let qnet = weights_tool::quantize_net::quantize_network(&net, &ranges)?;
+            let v = weights_tool::verify::verify(&net, &qnet, &inputs)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!("{:<40} {:<16} {:>9}", "layer", "op", "SQNR dB");
+                for l in &v.layers {
+                    println!("{:<40} {:<16} {:>9.2}", l.name, l.kind, l.sqnr_db);
+                }
+                println!(
+                    "descriptor: cosine mean {:.4}, min {:.4}; max relative L2 {:.4}",
+                    v.cosine_mean, v.cosine_min, v.max_rel_l2
+                );
             }
         }
         Command::Inspect { blob, json } => {

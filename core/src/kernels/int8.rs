@@ -640,11 +640,14 @@ mod portable {
 /// accumulator over 64-byte chunks of the two rows (the last chunk a masked
 /// load), and the `R * C = 16` accumulators are reduced together by a
 /// shuffle tree into one vector.
+// The AVX-512 intrinsics are stable since Rust 1.89; this module only
+// exists in builds that enable AVX-512 VNNI, which need that toolchain.
 #[cfg(all(
     target_arch = "x86_64",
     target_feature = "avx512vnni",
     target_feature = "avx512bw"
 ))]
+#[allow(clippy::incompatible_msrv)]
 mod vnni {
     use core::arch::x86_64::{
         __m512i, _mm512_add_epi32, _mm512_castps_si512, _mm512_castsi512_ps, _mm512_dpbusd_epi32,

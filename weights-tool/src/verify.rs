@@ -1,0 +1,173 @@
+//! `verify`: how far an int8 network is from its float original, layer by
+//! layer (signal-to-quantization-noise ratio) and at the descriptor.
+
+use std::collections::HashMap;
+
+use anyhow::{anyhow, Result};
+use panoloc::format::Precision;
+use serde::Serialize;
+
+use crate::blob_file::AlignedBytes;
+use crate::network::{Layer, Network, QParams, Value};
+use crate::write::{write_blob, BlobStats};
+
+/// Agreement of one layer's output.
+#[derive(Clone, Debug, Serialize)]
+pub struct LayerAgreement {
+    /// Layer name (the reference's module path).
+    pub name: String,
+    /// Op kind in the int8 network.
+    pub kind: String,
+    /// `10 log10(sum x^2 / sum (x - x_int8)^2)` over all inputs, in dB.
+    pub sqnr_db: f64,
+}
+
+/// The whole comparison.
+#[derive(Clone, Debug, Serialize)]
+pub struct Verification {
+    /// Per layer, in execution order.
+    pub layers: Vec<LayerAgreement>,
+    /// Mean cosine similarity of the descriptors.
+    pub cosine_mean: f32,
+    /// Smallest cosine similarity of the descriptors.
+    pub cosine_min: f32,
+    /// Largest relative L2 error of the descriptors.
+    pub max_rel_l2: f32,
+}
+
+fn read_f32(arena: &[u8], at: usize, len: usize) -> Vec<f32> {
+    arena[at..at + 4 * len]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+        .collect()
+}
+
+/// The quantization of every int8 value of `net`.
+fn int8_params(net: &Network) -> HashMap<Value, QParams> {
+    let mut q = HashMap::new();
+    for node in &net.layers {
+        match &node.layer {
+            Layer::Quantize { dst, q: p, .. } | Layer::MaxPoolI8 { dst, q: p, .. } => {
+                q.insert(*dst, *p);
+            }
+            Layer::ConvI8 { dst, output, .. }
+            | Layer::DenseI8 {
+                dst,
+                output: Some(output),
+                ..
+            } => {
+                q.insert(*dst, *output);
+            }
+            Layer::MaxRowsI8 { src, dst, .. } => {
+                if let Some(&p) = q.get(src) {
+                    q.insert(*dst, p);
+                }
+            }
+            _ => {}
+        }
+    }
+    q
+}
+
+struct Runner {
+    blob: AlignedBytes,
+    stats: BlobStats,
+}
+
+impl Runner {
+    fn new(net: &Network, precision: Precision) -> Result<Self> {
+        let (blob, stats) = write_blob(net, precision)?;
+        Ok(Runner {
+            blob: AlignedBytes::new(&blob),
+            stats,
+        })
+    }
+
+    /// Runs `input`, calling `seen(op, arena)` after each op; returns the descriptor.
+    fn run(
+        &self,
+        input: &[f32],
+        mut seen: impl FnMut(usize, &[u8], &BlobStats),
+    ) -> Result<Vec<f32>> {
+        let model = panoloc::Model::from_blob(self.blob.bytes()).map_err(|e| anyhow!("{e}"))?;
+        let mut arena = vec![0u8; model.arena_bytes()];
+        let mut out = vec![0.0; model.descriptor_len()];
+        model
+            .embed_traced(input, &mut arena, &mut out, |i, a| seen(i, a, &self.stats))
+            .map_err(|e| anyhow!("{e}"))?;
+        Ok(out)
+    }
+}
+
+/// Compares `int8` (built by [`crate::quantize_net::quantize_network`] from
+/// `float`) with `float` on `inputs`. Layers are matched by name.
+pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Verification> {
+    let (fr, qr) = (
+        Runner::new(float, Precision::F32)?,
+        Runner::new(int8, Precision::Int8)?,
+    );
+    let qparams = int8_params(int8);
+    let mut energy: HashMap<&str, (f64, f64)> = HashMap::new();
+    let (mut cos_sum, mut cos_min, mut max_rel) = (0.0f32, f32::INFINITY, 0.0f32);
+    for input in inputs {
+        let mut reference: HashMap<&str, Vec<f32>> = HashMap::new();
+        let want = fr.run(input, |i, arena, stats| {
+            let node = &float.layers[i];
+            let v = node.layer.writes();
+            reference.insert(
+                node.name.as_str(),
+                read_f32(arena, stats.value_offsets[v], float.values[v]),
+            );
+        })?;
+        let got = qr.run(input, |i, arena, stats| {
+            let node = &int8.layers[i];
+            let Some(want) = reference.get(node.name.as_str()) else {
+                return;
+            };
+            let v = node.layer.writes();
+            let at = stats.value_offsets[v];
+            let have: Vec<f32> = match qparams.get(&v) {
+                Some(q) if int8.int8[v] => arena[at..at + int8.values[v]]
+                    .iter()
+                    .map(|&b| q.scale * (b as i8 as i32 - q.zero_point) as f32)
+                    .collect(),
+                _ => read_f32(arena, at, int8.values[v]),
+            };
+            let e = energy.entry(node.name.as_str()).or_default();
+            for (x, y) in want.iter().zip(&have) {
+                e.0 += (*x as f64).powi(2);
+                e.1 += (*x as f64 - *y as f64).powi(2);
+            }
+        })?;
+        let dot: f32 = want.iter().zip(&got).map(|(a, b)| a * b).sum();
+        let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        let cos = dot / (norm(&want) * norm(&got));
+        let err: f32 = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
+        cos_sum += cos;
+        cos_min = cos_min.min(cos);
+        max_rel = max_rel.max(err / norm(&want));
+    }
+    let layers = int8
+        .layers
+        .iter()
+        .filter_map(|n| {
+            let (s, e) = energy.get(n.name.as_str())?;
+            Some(LayerAgreement {
+                name: n.name.clone(),
+                kind: n.layer.kind().into(),
+                sqnr_db: 10.0 * (s / e.max(1e-30)).log10(),
+            })
+        })
+        .collect();
+    Ok(Verification {
+        layers,
+        cosine_mean: cos_sum / inputs.len() as f32,
+        cosine_min: cos_min,
+        max_rel_l2: max_rel,
+    })
+}
