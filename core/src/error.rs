@@ -41,6 +41,8 @@ pub enum Error {
     ArenaTooSmall,
     /// The model is for the other branch (image vs point cloud).
     WrongBranch,
+    /// The model takes the other input type (u8 RGB vs normalised f32).
+    WrongInputType,
 }
 
 impl Error {
@@ -63,6 +65,7 @@ impl Error {
             Error::NonFiniteInput => "input contains NaN or infinity",
             Error::ArenaTooSmall => "arena smaller than the model needs",
             Error::WrongBranch => "model is for the other branch",
+            Error::WrongInputType => "model takes the other input type (u8 RGB or f32)",
         }
     }
 }

@@ -10,7 +10,8 @@
 //! 12      4     total_bytes: length of the whole blob
 //! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
 //! 20      4     branch: 1 = image, 2 = point cloud
-//! 24      4     flags: bit 0 spherical backbone, bit 1 attention, bits 8..15 precision
+//! 24      4     flags: bit 0 spherical backbone, bit 1 attention, bit 2 u8 RGB input,
+//!               bits 8..15 precision
 //! 28      4     section_count
 //! 32      4     arena_bytes: size of the activation arena the plan needs
 //! 36      4     input_offset: arena byte offset of the input tensor
@@ -83,6 +84,9 @@ pub mod field {
 pub const FLAG_SPHERICAL: u32 = 1;
 /// Header flag: the model applies squeeze-and-excitation attention.
 pub const FLAG_ATTENTION: u32 = 2;
+/// Header flag: the image input is raw u8 RGB, HWC (`H * W * 3` bytes), the
+/// reference's normalisation folded into the first layer (int8 blobs).
+pub const FLAG_U8_INPUT: u32 = 4;
 
 /// Which network a blob holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -220,6 +224,8 @@ pub struct Header {
     pub spherical: bool,
     /// Squeeze-and-excitation applied.
     pub attention: bool,
+    /// The image input is u8 RGB HWC (else normalised f32 CHW).
+    pub u8_input: bool,
     /// Number of sections.
     pub section_count: usize,
     /// Arena bytes the plan needs.
@@ -232,6 +238,14 @@ pub struct Header {
     pub output_offset: usize,
     /// Descriptor length.
     pub descriptor_len: usize,
+}
+
+impl Header {
+    /// Bytes of the input tensor in the arena.
+    pub fn input_bytes(&self) -> usize {
+        let [a, b, c] = self.input_dims;
+        a * b * c.max(1) * if self.u8_input { 1 } else { 4 }
+    }
 }
 
 /// Reads a little-endian `u32` at `at`, or `Truncated`.
@@ -393,7 +407,7 @@ impl<'a> Blob<'a> {
 fn parse_header(bytes: &[u8]) -> Result<Header> {
     let branch = Branch::from_code(read_u32(bytes, field::BRANCH)?).ok_or(Error::BadHeader)?;
     let flags = read_u32(bytes, field::FLAGS)?;
-    if flags & !(0xFF00 | FLAG_SPHERICAL | FLAG_ATTENTION) != 0 {
+    if flags & !(0xFF00 | FLAG_SPHERICAL | FLAG_ATTENTION | FLAG_U8_INPUT) != 0 {
         return Err(Error::BadHeader);
     }
     let precision = Precision::from_code((flags >> 8) & 0xFF).ok_or(Error::BadHeader)?;
@@ -415,6 +429,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         precision,
         spherical: flags & FLAG_SPHERICAL != 0,
         attention: flags & FLAG_ATTENTION != 0,
+        u8_input: flags & FLAG_U8_INPUT != 0,
         section_count,
         arena_bytes: read_usize(bytes, field::ARENA_BYTES)?,
         input_offset: read_usize(bytes, field::INPUT_OFFSET)?,
@@ -425,17 +440,19 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
     let input_len = dims[0]
         .checked_mul(dims[1])
         .and_then(|v| v.checked_mul(dims[2].max(1)));
-    let fits = |offset: usize, elems: Option<usize>| {
+    let elem_bytes = if header.u8_input { 1 } else { 4 };
+    let fits = |offset: usize, elems: Option<usize>, size: usize| {
         elems
-            .and_then(|e| e.checked_mul(4))
+            .and_then(|e| e.checked_mul(size))
             .and_then(|b| b.checked_add(offset))
             .is_some_and(|end| end <= header.arena_bytes && offset % ALIGN == 0)
     };
     if !dims_ok
         || header.descriptor_len == 0
         || read_u32(bytes, field::RESERVED)? != 0
-        || !fits(header.input_offset, input_len)
-        || !fits(header.output_offset, Some(header.descriptor_len))
+        || !fits(header.input_offset, input_len, elem_bytes)
+        || !fits(header.output_offset, Some(header.descriptor_len), 4)
+        || (header.u8_input && (branch != Branch::Image || precision != Precision::Int8))
     {
         return Err(Error::BadHeader);
     }

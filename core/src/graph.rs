@@ -287,10 +287,7 @@ impl<'a> Graph<'a> {
         // The header's input and output must be what the first op reads and
         // the last op writes.
         let h = blob.header();
-        let input = (
-            h.input_offset,
-            prod(&[h.input_dims[0], h.input_dims[1], h.input_dims[2].max(1), 4])?,
-        );
+        let input = (h.input_offset, h.input_bytes());
         let output = (h.output_offset, prod(&[h.descriptor_len, 4])?);
         if first_src != Some(input) || last_dst != Some(output) {
             return Err(Error::BadHeader);

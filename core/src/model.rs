@@ -57,6 +57,39 @@ impl<'a> Model<'a> {
         self.embed_traced(chw, arena, out, |_, _| {})
     }
 
+    /// Embeds one image given as raw u8 RGB pixels, HWC (`H * W * 3` bytes,
+    /// as a camera delivers them), for blobs converted with u8 input: the
+    /// reference's normalisation is folded into the first layer.
+    pub fn embed_image_u8(&self, rgb: &[u8], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
+        let header = *self.header();
+        if header.branch != Branch::Image {
+            return Err(Error::WrongBranch);
+        }
+        if !header.u8_input {
+            return Err(Error::WrongInputType);
+        }
+        if rgb.len() != self.input_len() {
+            return Err(Error::WrongInputSize);
+        }
+        if out.len() != header.descriptor_len {
+            return Err(Error::WrongOutputSize);
+        }
+        let arena = aligned(arena, header.arena_bytes)?;
+        let dst = arena
+            .get_mut(header.input_offset..header.input_offset + rgb.len())
+            .ok_or(Error::BadHeader)?;
+        // The int8 value of pixel v is v - 128 (scale 1/255, zero point -128).
+        for (d, &v) in dst.iter_mut().zip(rgb) {
+            *d = v ^ 0x80;
+        }
+        self.graph.run(arena)?;
+        let result = arena
+            .get(header.output_offset..header.output_offset + out.len() * 4)
+            .ok_or(Error::BadHeader)?;
+        out.copy_from_slice(cast(result)?);
+        Ok(())
+    }
+
     /// Embeds one point cloud given as `[N][3]` (x, y, z in metres) into `out`.
     pub fn embed_points(&self, xyz: &[f32], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
         if self.header().branch != Branch::Points {
@@ -77,6 +110,9 @@ impl<'a> Model<'a> {
         mut after_op: impl FnMut(usize, &[u8]),
     ) -> Result<()> {
         let header = *self.header();
+        if header.u8_input {
+            return Err(Error::WrongInputType);
+        }
         if input.len() != self.input_len() {
             return Err(Error::WrongInputSize);
         }

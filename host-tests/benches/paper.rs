@@ -57,9 +57,14 @@ fn main() {
                 } else {
                     &points
                 };
-                convert_int8(&ckpt, &OPTS, std::slice::from_ref(calib))
-                    .unwrap()
-                    .0
+                convert_int8(
+                    &ckpt,
+                    &OPTS,
+                    std::slice::from_ref(calib),
+                    name.starts_with("image"),
+                )
+                .unwrap()
+                .0
             } else {
                 convert(&ckpt, &OPTS, precision).unwrap().0
             };

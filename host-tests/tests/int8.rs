@@ -98,7 +98,7 @@ fn separation(fblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
 fn blobs(checkpoint: &str) -> (AlignedBytes, AlignedBytes) {
     let calib = &extra_inputs(checkpoint)[..CALIBRATION];
     let (f, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
-    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib).unwrap();
+    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, false).unwrap();
     (AlignedBytes::new(&f), AlignedBytes::new(&q))
 }
 
@@ -169,10 +169,14 @@ fn int8_is_deterministic() {
     for checkpoint in [IMAGES[3], POINTS[1]] {
         let inputs = test_inputs(checkpoint);
         let calib = &extra_inputs(checkpoint)[..CALIBRATION];
-        let blob = convert_int8(&golden(checkpoint), &OPTS, calib).unwrap().0;
+        let blob = convert_int8(&golden(checkpoint), &OPTS, calib, false)
+            .unwrap()
+            .0;
         assert_eq!(
             blob,
-            convert_int8(&golden(checkpoint), &OPTS, calib).unwrap().0,
+            convert_int8(&golden(checkpoint), &OPTS, calib, false)
+                .unwrap()
+                .0,
             "{checkpoint}: conversion differs"
         );
         let blob = AlignedBytes::new(&blob);
@@ -186,6 +190,38 @@ fn int8_is_deterministic() {
             "{checkpoint}: runs differ"
         );
         assert!(first.iter().all(|v| v.is_finite()));
+    }
+}
+
+/// A u8-input image blob takes raw RGB (normalisation folded into the stem,
+/// padding reading each channel's real zero) and refuses float input; its
+/// descriptors follow the f32 model's.
+#[test]
+fn int8_u8_input_blob_takes_raw_rgb() {
+    for checkpoint in [IMAGES[0], IMAGES[3]] {
+        let calib = &extra_inputs(checkpoint)[..CALIBRATION];
+        let (blob, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, true).unwrap();
+        let blob = AlignedBytes::new(&blob);
+        let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
+        assert!(model.header().u8_input);
+        let inputs = test_inputs(checkpoint);
+        let (mut arena, mut out) = (
+            vec![0u8; model.arena_bytes()],
+            vec![0.0; model.descriptor_len()],
+        );
+        assert_eq!(
+            model.embed_image(&inputs[0], &mut arena, &mut out),
+            Err(panoloc::Error::WrongInputType)
+        );
+        let (fblob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
+        let want = embed_all(&AlignedBytes::new(&fblob), &inputs).unwrap();
+        let d = model.descriptor_len();
+        for (input, want) in inputs.iter().zip(want.chunks_exact(d)) {
+            let rgb = weights_tool::inputs::denormalize_rgb(input);
+            model.embed_image_u8(&rgb, &mut arena, &mut out).unwrap();
+            let c = cosine(&out, want);
+            assert!(c > 0.6, "{checkpoint}: u8-input cosine {c}");
+        }
     }
 }
 

@@ -49,7 +49,8 @@ fn paper_size_matches_pytorch() {
         }
         // Int8, calibrated on the same inputs (the paper set has two): the
         // figures for the int8 issue's note; its accuracy bar is not met yet.
-        let (blob, stats, _) = convert_int8(&dir.join(ckpt), &OPTS, inputs).unwrap();
+        let (blob, stats, _) =
+            convert_int8(&dir.join(ckpt), &OPTS, inputs, ckpt.starts_with("image")).unwrap();
         let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
         let d = want.len() / inputs.len();
         let cos: Vec<f32> = got

@@ -60,6 +60,21 @@ pub fn normalize_rgb(rgb: &[u8], h: usize, w: usize) -> Vec<f32> {
     out
 }
 
+/// The inverse of [`normalize_rgb`]: CHW normalised floats back to u8 RGB,
+/// HWC (exact for tensors made from u8 pixels).
+pub fn denormalize_rgb(chw: &[f32]) -> Vec<u8> {
+    let plane = chw.len() / 3;
+    let mut out = vec![0u8; chw.len()];
+    for (p, px) in out.chunks_exact_mut(3).enumerate() {
+        for c in 0..3 {
+            px[c] = ((chw[c * plane + p] * STD[c] + MEAN[c]) * 255.0)
+                .round()
+                .clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
 /// One image as the network's input `[3][h][w]`: an `.npy` float32 tensor
 /// already normalised, or a PNG/JPEG decoded, resized to `h x w` if needed
 /// (bilinear) and normalised as the reference does.

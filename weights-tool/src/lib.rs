@@ -39,23 +39,27 @@ pub fn convert(
 }
 
 /// Reads a checkpoint and converts it to an int8 blob, with activation scales
-/// calibrated by running the float network on `calibration` inputs.
+/// calibrated by running the float network on `calibration` inputs; with
+/// `u8_input` an image blob takes raw u8 RGB.
 pub fn convert_int8(
     checkpoint: &Path,
     opts: &ImportOptions,
     calibration: &[Vec<f32>],
+    u8_input: bool,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
     let sd = checkpoint::load(checkpoint)?;
     let variant = Variant::detect(&sd)?;
     let net = import::import(&sd, opts)?;
     let ranges = calibrate::calibrate(&net, calibration)?;
-    let qnet = quantize_net::quantize_network(&net, &ranges)?;
+    let qnet = quantize_net::quantize_network(&net, &ranges, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
 }
 
 /// Runs a blob on each input with `panoloc` and returns the descriptors
-/// concatenated (`inputs.len() * descriptor_len` floats).
+/// concatenated (`inputs.len() * descriptor_len` floats). Images are given
+/// normalised (CHW f32); a u8-input blob gets them back as u8 RGB, which is
+/// exact for tensors that came from u8 pixels.
 pub fn embed_all(blob: &AlignedBytes, inputs: &[Vec<f32>]) -> Result<Vec<f32>> {
     let model =
         panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
@@ -66,6 +70,9 @@ pub fn embed_all(blob: &AlignedBytes, inputs: &[Vec<f32>]) -> Result<Vec<f32>> {
         .zip(out.chunks_exact_mut(model.descriptor_len()))
     {
         match model.header().branch {
+            panoloc::Branch::Image if model.header().u8_input => {
+                model.embed_image_u8(&inputs::denormalize_rgb(input), &mut arena, desc)
+            }
             panoloc::Branch::Image => model.embed_image(input, &mut arena, desc),
             panoloc::Branch::Points => model.embed_points(input, &mut arena, desc),
         }

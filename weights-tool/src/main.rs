@@ -51,6 +51,10 @@ enum Command {
         /// Calibration inputs for --precision int8 (the inputs `embed` takes).
         #[arg(long, num_args = 1..)]
         calib: Vec<PathBuf>,
+        /// Int8 image blobs: take raw u8 RGB (HWC) input, the normalisation
+        /// folded into the first layer.
+        #[arg(long)]
+        u8_input: bool,
         /// Leave out the squeeze-and-excitation attention even if present.
         #[arg(long)]
         no_attention: bool,
@@ -83,6 +87,9 @@ enum Command {
         /// Number of points of the point branch.
         #[arg(long, default_value_t = 4096)]
         points: usize,
+        /// Compare an int8 blob taking raw u8 RGB input.
+        #[arg(long)]
+        u8_input: bool,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -123,6 +130,7 @@ fn run(cli: Cli) -> Result<()> {
             points,
             precision,
             calib,
+            u8_input,
             no_attention,
             emit_rs,
         } => {
@@ -136,6 +144,9 @@ fn run(cli: Cli) -> Result<()> {
                 points,
                 no_attention,
             };
+            if u8_input && precision != Precision::Int8 {
+                bail!("--u8-input is for int8 image blobs (--precision int8)");
+            }
             let converted = if precision == Precision::Int8 {
                 if calib.is_empty() {
                     bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
@@ -146,7 +157,7 @@ fn run(cli: Cli) -> Result<()> {
                     weights_tool::Variant::Points { .. } => panoloc::Branch::Points,
                 };
                 let inputs = load_inputs(&calib, branch, [input_size.0, input_size.1], points, 0)?;
-                convert_int8(&checkpoint, &opts, &inputs)
+                convert_int8(&checkpoint, &opts, &inputs, u8_input)
             } else {
                 convert(&checkpoint, &opts, precision)
             };
@@ -186,6 +197,7 @@ fn run(cli: Cli) -> Result<()> {
             inputs: paths,
             input_size,
             points,
+            u8_input,
             json,
         } => {
             let sd = weights_tool::checkpoint::load(&checkpoint)?;
@@ -199,7 +211,7 @@ fn run(cli: Cli) -> Result<()> {
             let calib = load_inputs(&calib, net.branch, hw, points, 0)?;
             let inputs = load_inputs(&paths, net.branch, hw, points, 0)?;
             let ranges = weights_tool::calibrate::calibrate(&net, &calib)?;
-            let qnet = weights_tool::quantize_net::quantize_network(&net, &ranges)?;
+            let qnet = weights_tool::quantize_net::quantize_network(&net, &ranges, u8_input)?;
             let v = weights_tool::verify::verify(&net, &qnet, &inputs)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);

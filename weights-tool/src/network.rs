@@ -170,6 +170,9 @@ pub enum Layer {
         input: QParams,
         output: QParams,
         relu: bool,
+        /// Per-channel int8 value read by padding taps (plain convs whose
+        /// input's real zero differs per channel); `None`: the zero point.
+        fill: Option<Vec<i8>>,
     },
     /// Int8 max-pool (same quantization in and out).
     MaxPoolI8 {
@@ -286,6 +289,8 @@ pub struct Network {
     pub spherical: bool,
     /// Squeeze-and-excitation applied.
     pub attention: bool,
+    /// The image input is raw u8 RGB (int8 networks only).
+    pub u8_input: bool,
     /// Input dims as in the blob header.
     pub input_dims: [usize; 3],
     /// Number of elements in each value.
@@ -321,6 +326,7 @@ impl Network {
             branch,
             spherical: false,
             attention: false,
+            u8_input: false,
             input_dims,
             values: vec![input_len],
             int8: vec![false],

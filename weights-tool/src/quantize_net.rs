@@ -76,9 +76,41 @@ impl Builder<'_> {
     }
 }
 
+/// Folds the reference's normalisation `(x - mean) / std` of an input in
+/// [0, 1] into a conv weight `[taps * cin + c][cout]` and bias, and gives the
+/// int8 value (of `v - 128`) closest to each channel's real zero, which
+/// padding taps must read.
+fn fold_normalization(
+    weight: &[f32],
+    bias: &[f32],
+    cin: usize,
+    cout: usize,
+) -> (Vec<f32>, Vec<f32>, Option<Vec<i8>>) {
+    use crate::inputs::{MEAN, STD};
+    let mut w = weight.to_vec();
+    let mut b: Vec<f64> = bias.iter().map(|&v| v as f64).collect();
+    for (p, row) in w.chunks_exact_mut(cout).enumerate() {
+        let c = p % cin;
+        for (o, v) in row.iter_mut().enumerate() {
+            b[o] -= *v as f64 * MEAN[c] as f64 / STD[c] as f64;
+            *v = (*v as f64 / STD[c] as f64) as f32;
+        }
+    }
+    let fill = (0..cin)
+        .map(|c| ((255.0 * MEAN[c]).round() - 128.0) as i8)
+        .collect();
+    (w, b.iter().map(|&v| v as f32).collect(), Some(fill))
+}
+
 /// The int8 network of `net`, with activation scales from `ranges` (one per
-/// value of `net`, see [`crate::calibrate::calibrate`]).
-pub fn quantize_network(net: &Network, ranges: &[Range]) -> Result<Network> {
+/// value of `net`, see [`crate::calibrate::calibrate`]). With `u8_input` (image
+/// branch), the network takes raw u8 RGB and the reference's normalisation is
+/// folded into the first convolution.
+pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Result<Network> {
+    ensure!(
+        !u8_input || net.branch == panoloc::Branch::Image,
+        "u8 input is for the image branch"
+    );
     ensure!(
         ranges.len() == net.values.len(),
         "one calibration range per value needed"
@@ -106,6 +138,22 @@ pub fn quantize_network(net: &Network, ranges: &[Range]) -> Result<Network> {
     };
     b.net.spherical = net.spherical;
     b.net.attention = net.attention;
+    if u8_input {
+        // The input value holds u8 pixels as int8 (v - 128): real v / 255.
+        b.net.u8_input = true;
+        b.net.int8[0] = true;
+        b.float.clear();
+        b.int8.insert(
+            net.input,
+            (
+                0,
+                QParams {
+                    scale: 1.0 / 255.0,
+                    zero_point: -128,
+                },
+            ),
+        );
+    }
     for node in &net.layers {
         let name = node.name.clone();
         match &node.layer {
@@ -120,10 +168,17 @@ pub fn quantize_network(net: &Network, ranges: &[Range]) -> Result<Network> {
                 bias,
                 relu,
             } => {
+                let reads_rgb = b.net.u8_input && *src == net.input;
                 let (src, input) = b.int8_params(*src);
                 let residual = residual.map(|r| b.int8_params(r));
                 let (dst, output) = b.new_int8(*dst);
-                let weight = qweights(weight, win.k * win.k * cin, *cout);
+                let (weight, bias, fill) = if reads_rgb {
+                    fold_normalization(weight, bias, *cin, *cout)
+                } else {
+                    (weight.clone(), bias.clone(), None)
+                };
+                let fill = fill.filter(|_| win.sampling != crate::network::Sampling::Spherical);
+                let weight = qweights(&weight, win.k * win.k * cin, *cout);
                 let layer = Layer::ConvI8 {
                     src,
                     dst,
@@ -132,10 +187,11 @@ pub fn quantize_network(net: &Network, ranges: &[Range]) -> Result<Network> {
                     cin: *cin,
                     cout: *cout,
                     weight,
-                    bias: bias.clone(),
+                    bias,
                     input,
                     output,
                     relu: *relu,
+                    fill,
                 };
                 b.net.push(name, layer);
             }

@@ -301,6 +301,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
             w[15] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
         }
         Layer::ConvI8 {
+            fill,
             win,
             cin,
             cout,
@@ -326,6 +327,8 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
             if spherical(win) {
                 w[1] |= flag::SPHERICAL;
                 (w[13], w[14]) = s.tables(win, true)?;
+            } else if let Some(fill) = fill {
+                w[13] = s.i8s(fill);
             }
             let (rz, rm, rs) = residual.map_or((0, 0, 0), |(_, r)| {
                 let (m, shift) = quantize_multiplier(r.scale as f64 / output.scale as f64);
@@ -524,6 +527,11 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         }
         | if net.attention {
             format::FLAG_ATTENTION
+        } else {
+            0
+        }
+        | if net.u8_input {
+            format::FLAG_U8_INPUT
         } else {
             0
         };

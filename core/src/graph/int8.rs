@@ -6,7 +6,7 @@
 //!
 //! | opcode | dims | sections | header words |
 //! | --- | --- | --- | --- |
-//! | CONV_I8 | h, w, cin, cout | weight i8 `[cout][k*k*cin]`, bias i32, rows table, exceptions | in zp, out zp, min, max, residual zp, residual multiplier, residual shift |
+//! | CONV_I8 | h, w, cin, cout | weight i8 `[cout][k*k*cin]`, bias i32, rows table (plain: per-channel padding fill, i8 `[cin]`, optional), exceptions | in zp, out zp, min, max, residual zp, residual multiplier, residual shift |
 //! | MAX_POOL_I8 | h, w, c | -, -, rows table | zp |
 //! | DENSE_I8 | rows, in, out | weight i8 `[out][in]`, bias i32 | in zp, out zp, min, max (flag OUTPUT_F32: f32 output, then the activation in f32) |
 //! | MAX_ROWS_I8 | rows, c | - | (no parameter section) |
@@ -17,7 +17,7 @@ use super::{align_up, carve, flag, opcode, out_rows, prod, Graph, Region, Sample
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
-use crate::kernels::gather::plain_row_indices;
+use crate::kernels::gather::{gather_patches_filled, plain_row_indices};
 use crate::kernels::gemm::Act;
 use crate::kernels::int8::{
     bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
@@ -84,6 +84,7 @@ pub(super) enum QOp<'a> {
         cin: usize,
         cout: usize,
         sampler: Sampler<'a>,
+        fill: Option<&'a [i8]>,
         weight: &'a [i8],
         bias: &'a [i32],
         params: Params<'a>,
@@ -204,7 +205,15 @@ impl<'a> Graph<'a> {
             opcode::CONV_I8 => {
                 let geom = self.geom(r)?;
                 let (cin, cout) = (r.dim(2)?, r.dim(3)?);
-                let sampler = self.sampler(r, geom, true)?;
+                // A plain conv may name a per-channel padding fill in word 13.
+                let (fill, table_words) = if flags & flag::SPHERICAL == 0 && r.0[13] != NONE {
+                    let mut rec = *r;
+                    rec.0[13] = NONE;
+                    (Some(self.i8s(r.0[13], cin)?), rec)
+                } else {
+                    (None, *r)
+                };
+                let sampler = self.sampler(&table_words, geom, true)?;
                 let (oh, ow) = match sampler {
                     Sampler::Plain { pad } => super::plain_out(geom, pad)?,
                     _ => (geom.out_h(), geom.out_w()),
@@ -232,6 +241,7 @@ impl<'a> Graph<'a> {
                     cin,
                     cout,
                     sampler,
+                    fill,
                     weight: self.i8s(r.0[11], prod(&[taps, cin, cout])?)?,
                     bias: self.i32s(r.0[12], cout)?,
                     params: self.params(r.0[15], cout)?,
@@ -391,6 +401,7 @@ impl QOp<'_> {
                 cin,
                 cout,
                 sampler,
+                fill: channel_fill,
                 weight,
                 bias,
                 params,
@@ -431,7 +442,10 @@ impl QOp<'_> {
                         Sampler::Nearest(table) => table.fill_row(ho, idx)?,
                         Sampler::Bilinear(_) => return Err(Error::BadGraph),
                     }
-                    gather_patches_i8(src, cin, idx, taps, fill, patch)?;
+                    match channel_fill {
+                        Some(f) => gather_patches_filled(src, cin, idx, taps, f, patch)?,
+                        None => gather_patches_i8(src, cin, idx, taps, fill, patch)?,
+                    }
                     let residual = match residual {
                         Some(_) => Some(Residual {
                             values: res

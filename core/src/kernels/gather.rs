@@ -67,6 +67,38 @@ pub fn gather_patches(
     Ok(())
 }
 
+/// [`gather_patches`] for any element type, where a tap at [`OUTSIDE`] reads
+/// `fill[ch]` (one value per channel): for a first layer whose input's real
+/// zero differs per channel (u8 RGB with the normalisation folded in).
+pub fn gather_patches_filled<T: Copy>(
+    src: &[T],
+    c: usize,
+    idx: &[u32],
+    taps: usize,
+    fill: &[T],
+    patch: &mut [T],
+) -> Result<()> {
+    if taps == 0 || c == 0 || fill.len() != c || idx.len() % taps != 0 {
+        return Err(Error::BadGraph);
+    }
+    let out_w = idx.len() / taps;
+    if patch.len() != out_w * taps * c {
+        return Err(Error::BadGraph);
+    }
+    for (wo, row) in patch.chunks_exact_mut(taps * c).enumerate() {
+        for (t, dst) in row.chunks_exact_mut(c).enumerate() {
+            let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
+            if index == OUTSIDE {
+                dst.copy_from_slice(fill);
+            } else {
+                let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
+                dst.copy_from_slice(src.get(start..start + c).ok_or(Error::BadGraph)?);
+            }
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -89,5 +121,14 @@ mod tests {
         gather_patches(&src, 2, &idx, 2, &mut patch).unwrap();
         assert_eq!(patch, [3.0, 4.0, 1.0, 2.0, 0.0, 0.0, 3.0, 4.0]);
         assert!(gather_patches(&src, 2, &[7, 0], 1, &mut patch[..4]).is_err());
+    }
+
+    #[test]
+    fn filled_gather_uses_per_channel_fill() {
+        let src = [1i8, 2, 3, 4];
+        let mut patch = [0i8; 4];
+        gather_patches_filled(&src, 2, &[OUTSIDE, 1], 1, &[-7, 9], &mut patch).unwrap();
+        assert_eq!(patch, [-7, 9, 3, 4]);
+        assert!(gather_patches_filled(&src, 2, &[0], 1, &[0], &mut patch[..2]).is_err());
     }
 }

@@ -17,12 +17,25 @@ use crate::error::{Error, Result};
 pub trait Weight: Copy + 'static {
     /// The value as `f32` (exact for both implementations).
     fn to_f32(self) -> f32;
+
+    /// `s` itself if `Self` is `f32` (lets [`gemm`] read `b` in place
+    /// instead of converting it into a packed buffer), else `None`.
+    #[inline(always)]
+    fn as_f32_slice(s: &[Self]) -> Option<&[f32]> {
+        let _ = s;
+        None
+    }
 }
 
 impl Weight for f32 {
     #[inline(always)]
     fn to_f32(self) -> f32 {
         self
+    }
+
+    #[inline(always)]
+    fn as_f32_slice(s: &[Self]) -> Option<&[f32]> {
+        Some(s)
     }
 }
 
@@ -179,23 +192,54 @@ fn epilogue_in_place(
     residual: Option<&[f32]>,
     act: Act,
 ) {
-    let mut sum = [0.0f32; 64];
+    epilogue_rows(n, c, bias, residual, act);
+}
+
+/// [`epilogue_in_place`] on whole rows `c` (`n` wide) with the matching rows
+/// `res` of the residual (same length as `c` when given).
+#[inline(never)]
+fn epilogue_rows(n: usize, c: &mut [f32], bias: Option<&[f32]>, res: Option<&[f32]>, act: Act) {
+    if n == 0 {
+        return;
+    }
     for (i, row) in c.chunks_exact_mut(n).enumerate() {
-        let res = residual.and_then(|r| r.get(i * n..(i + 1) * n));
-        // `finish` reads the sums from a separate slice: go through a small
-        // copy, 64 columns at a time.
-        for (j0, part) in row.chunks_mut(64).enumerate() {
-            let w = part.len();
-            let Some(sum) = sum.get_mut(..w) else {
-                return;
-            };
-            for (d, s) in sum.iter_mut().zip(part.iter()) {
-                *d = *s;
+        let r = res.and_then(|r| r.get(i * n..(i + 1) * n));
+        match act {
+            Act::None => finish_in_place(row, bias, r, |x| x),
+            Act::Relu => finish_in_place(row, bias, r, relu),
+            Act::Sigmoid => finish_in_place(row, bias, r, sigmoid),
+        }
+    }
+}
+
+/// `dst = f(dst + bias + res)` element-wise, the operands decided once.
+#[inline(always)]
+fn finish_in_place(
+    dst: &mut [f32],
+    bias: Option<&[f32]>,
+    res: Option<&[f32]>,
+    f: impl Fn(f32) -> f32,
+) {
+    match (bias, res) {
+        (Some(b), Some(r)) => {
+            for ((d, b), r) in dst.iter_mut().zip(b).zip(r) {
+                *d = f(*d + *b + *r);
             }
-            let lo = j0 * 64;
-            let b = bias.and_then(|b| b.get(lo..lo + w));
-            let r = res.and_then(|r| r.get(lo..lo + w));
-            finish(part, sum, b, r, act);
+        }
+        (Some(b), None) => {
+            for (d, b) in dst.iter_mut().zip(b) {
+                *d = f(*d + *b);
+            }
+        }
+        (None, Some(r)) => {
+            for (d, r) in dst.iter_mut().zip(r) {
+                *d = f(*d + *r);
+            }
+        }
+        (None, None) => {
+            for d in dst.iter_mut() {
+                *d = f(*d);
+            }
         }
     }
 }
@@ -236,6 +280,14 @@ pub fn gemm<W: Weight>(
     if m == 1 {
         gemv(n, a, b, c);
         epilogue_in_place(n, c, bias, residual, act);
+        return Ok(());
+    }
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+    if let Some(b) = W::as_f32_slice(b) {
+        avx512_full::gemm_f32(m, k, n, a, b, c, |i0, rows: &mut [f32]| {
+            let res = residual.and_then(|r| r.get(i0 * n..i0 * n + rows.len()));
+            epilogue_rows(n, rows, bias, res, act);
+        });
         return Ok(());
     }
     let ctx = Ctx {
@@ -549,6 +601,210 @@ mod avx512 {
             for (tr, ar) in t.iter().zip(acc.iter_mut()) {
                 for (h, tv) in tr.iter().enumerate().take(v) {
                     _mm512_storeu_ps(ar.as_mut_ptr().add(16 * h), *tv);
+                }
+            }
+        }
+    }
+}
+
+/// The AVX-512 `f32` GEMM: `b` is read in place (no packing), `k` in blocks
+/// of `kc` rows (that block of `b`, `kc * n` floats, stays in L2), and for
+/// each block every `12`-row tile of `a` (in L1) sweeps all columns with a
+/// `12 x 32` micro-kernel (24 zmm accumulators, `b` rows loaded with a
+/// column mask at the right edge, `a` broadcast from memory). Partial sums
+/// of earlier `k` blocks are re-read from `c`.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+mod avx512_full {
+    use core::arch::x86_64::{
+        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
+        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+    };
+
+    extern crate std;
+    use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    const PF: usize = 32;
+    /// Rows per tile.
+    const MR: usize = 12;
+    /// Floats of `b` per `k` block, about (L2-resident).
+    const B_BLOCK_FLOATS: usize = 256 * 1024;
+
+    /// `c = a * b` (raw sums) for `m x k` `a`, `k x n` `b`, `m x n` `c`
+    /// (lengths checked by the caller, `m, k, n > 0`), calling
+    /// `finish(i0, rows)` on each finished group of whole rows of `c`
+    /// starting at row `i0`.
+    pub(super) fn gemm_f32(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        b: &[f32],
+        c: &mut [f32],
+        mut finish: impl FnMut(usize, &mut [f32]),
+    ) {
+        let blocks = k.div_ceil(kc_max());
+        let kc_step = k.div_ceil(blocks);
+        let mc = mc_rows(n);
+        let mut m_lo = 0;
+        while m_lo < m {
+            let m_hi = m.min(m_lo + mc);
+            let mut k0 = 0;
+            while k0 < k {
+                let kc = kc_step.min(k - k0);
+                let first = k0 == 0;
+                let b_blk = b.get(k0 * n..).unwrap_or(&[]);
+                let mut j0 = 0;
+                while j0 < n {
+                    let width = 32.min(n - j0);
+                    let b_t = b_blk.get(j0..).unwrap_or(&[]);
+                    let mut i0 = m_lo;
+                    while i0 < m_hi {
+                        let rows = MR.min(m_hi - i0);
+                        let a_t = a.get(i0 * k + k0..).unwrap_or(&[]);
+                        let Some(c_t) = c.get_mut(i0 * n + j0..) else {
+                            return;
+                        };
+                        let t = Tile {
+                            a: a_t,
+                            lda: k,
+                            rows,
+                            b: b_t,
+                            ldb: n,
+                            kc,
+                            ldc: n,
+                            width,
+                            load_c: !first,
+                        };
+                        match (rows.div_ceil(4), width > 16) {
+                            (3, true) => t.run::<12, 2>(c_t),
+                            (2, true) => t.run::<8, 2>(c_t),
+                            (1, true) => t.run::<4, 2>(c_t),
+                            (3, false) => t.run::<12, 1>(c_t),
+                            (2, false) => t.run::<8, 1>(c_t),
+                            _ => t.run::<4, 1>(c_t),
+                        }
+                        i0 += rows;
+                    }
+                    j0 += width;
+                }
+                k0 += kc;
+            }
+            if let Some(done) = c.get_mut(m_lo * n..m_hi * n) {
+                finish(m_lo, done);
+            }
+            m_lo = m_hi;
+        }
+    }
+
+    fn kc_max() -> usize {
+        std::env::var("KC")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(128)
+    }
+    fn mc_rows(n: usize) -> usize {
+        std::env::var("MC")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(if n >= 1024 { 12 } else { 96 })
+    }
+
+    /// One micro-kernel call: `c[r][j] (+)= sum_{p < kc} a[r * lda + p] *
+    /// b[p * ldb + j]` for `r < rows`, `j < width`.
+    struct Tile<'a> {
+        a: &'a [f32],
+        lda: usize,
+        rows: usize,
+        b: &'a [f32],
+        ldb: usize,
+        kc: usize,
+        ldc: usize,
+        width: usize,
+        /// Accumulate into `c` (else overwrite it).
+        load_c: bool,
+    }
+
+    impl Tile<'_> {
+        /// Runs the `R x 16 V` kernel (`rows <= R`, `16 (V - 1) < width <=
+        /// 16 V`, `V` 1 or 2); does nothing if a slice is too short.
+        #[inline(never)]
+        fn run<const R: usize, const V: usize>(&self, c: &mut [f32]) {
+            let (rows, kc, width) = (self.rows, self.kc, self.width);
+            let ok = rows >= 1
+                && rows <= R
+                && kc >= 1
+                && (V == 1 || V == 2)
+                && width > 16 * (V - 1)
+                && width <= 16 * V
+                && self.a.len() >= (rows - 1) * self.lda + kc
+                && self.b.len() >= (kc - 1) * self.ldb + width
+                && c.len() >= (rows - 1) * self.ldc + width;
+            if !ok {
+                return;
+            }
+            // Lanes of the last vector that are inside `width`.
+            let mask: u16 = (u32::MAX >> (32 - (width - 16 * (V - 1)))) as u16;
+            let (lda, ldb, ldc) = (self.lda, self.ldb, self.ldc);
+            // SAFETY: `avx512f` is enabled for the whole build (cfg on this
+            // module), so every intrinsic is supported. Row `r` of `a` is
+            // read at `min(r, rows - 1) * lda + p` for `p < kc`, at most
+            // `(rows - 1) * lda + kc - 1 < a.len()`; row `p` of `b` at
+            // `p * ldb + 16 v + l` for the lanes `l` a load reads (full
+            // vectors only below `16 (V - 1) < width`, the last one masked to
+            // `width`), at most `(kc - 1) * ldb + width - 1 < b.len()`; `c`
+            // likewise at `r * ldc + j`, `r < rows`, `j < width`, all checked
+            // above. Masked-off lanes are not accessed. The slices are
+            // borrowed (`c` mutably) for the whole block.
+            unsafe {
+                let ap = self.a.as_ptr();
+                let bp = self.b.as_ptr();
+                let cp = c.as_mut_ptr();
+                let a_rows: [*const f32; R] =
+                    core::array::from_fn(|r| ap.add(r.min(rows - 1) * lda));
+                let mut acc = [[_mm512_setzero_ps(); V]; R];
+                if self.load_c {
+                    for (r, acc_r) in acc.iter_mut().enumerate().take(rows) {
+                        let row = cp.add(r * ldc);
+                        for (v, t) in acc_r.iter_mut().enumerate() {
+                            *t = if v + 1 < V {
+                                _mm512_loadu_ps(row.add(16 * v))
+                            } else {
+                                _mm512_maskz_loadu_ps(mask, row.add(16 * v))
+                            };
+                        }
+                    }
+                }
+                for p in 0..kc {
+                    let brow = bp.add(p * ldb);
+                    if PF > 0 {
+                        let f = brow.wrapping_add(PF * ldb);
+                        _mm_prefetch::<_MM_HINT_T0>(f.cast());
+                        if V == 2 {
+                            _mm_prefetch::<_MM_HINT_T0>(f.wrapping_add(16).cast());
+                        }
+                    }
+                    let bv: [__m512; V] = core::array::from_fn(|v| {
+                        if v + 1 < V {
+                            _mm512_loadu_ps(brow.add(16 * v))
+                        } else {
+                            _mm512_maskz_loadu_ps(mask, brow.add(16 * v))
+                        }
+                    });
+                    for (acc_r, ar) in acc.iter_mut().zip(&a_rows) {
+                        let x = _mm512_set1_ps(*ar.add(p));
+                        for (t, bv) in acc_r.iter_mut().zip(&bv) {
+                            *t = _mm512_fmadd_ps(x, *bv, *t);
+                        }
+                    }
+                }
+                for (r, acc_r) in acc.iter().enumerate().take(rows) {
+                    let row = cp.add(r * ldc);
+                    for (v, t) in acc_r.iter().enumerate() {
+                        if v + 1 < V {
+                            _mm512_storeu_ps(row.add(16 * v), *t);
+                        } else {
+                            _mm512_mask_storeu_ps(row.add(16 * v), mask, *t);
+                        }
+                    }
                 }
             }
         }
