@@ -170,6 +170,56 @@ enum Sampler<'a> {
     Bilinear(BilinearTable<'a>),
 }
 
+impl Sampler<'_> {
+    /// Output height and width of a conv or pool over `geom`.
+    fn out_size(&self, geom: SphereGeom) -> Result<(usize, usize)> {
+        match *self {
+            Sampler::Plain { pad } => plain_out(geom, pad),
+            _ => Ok((geom.out_h(), geom.out_w())),
+        }
+    }
+
+    /// The input pixel of every tap of output row `ho` of a conv
+    /// (`idx[t * out_w + wo]`).
+    fn conv_row(&self, geom: SphereGeom, ho: usize, out_w: usize, idx: &mut [u32]) -> Result<()> {
+        match *self {
+            Sampler::Plain { pad } => {
+                plain_row_indices(geom.h, geom.w, geom.k, geom.stride, pad, ho, out_w, idx)
+            }
+            Sampler::Nearest(table) => table.fill_row(ho, idx),
+            Sampler::Bilinear(_) => Err(Error::BadGraph),
+        }
+    }
+
+    /// One output row of a max-pool: `plain` gets the tap indices, `bilinear`
+    /// the tap samples, both decoded into `scratch`.
+    #[allow(clippy::too_many_arguments)]
+    fn pool_row<T>(
+        &self,
+        geom: SphereGeom,
+        ho: usize,
+        out_w: usize,
+        scratch: &mut [u8],
+        out_row: &mut [T],
+        plain: impl FnOnce(&[u32], &mut [T]) -> Result<()>,
+        bilinear: impl FnOnce(&[BilinearTap], &mut [T]) -> Result<()>,
+    ) -> Result<()> {
+        match *self {
+            Sampler::Plain { pad } => {
+                let idx: &mut [u32] = cast_mut(scratch)?;
+                plain_row_indices(geom.h, geom.w, geom.k, geom.stride, pad, ho, out_w, idx)?;
+                plain(idx, out_row)
+            }
+            Sampler::Bilinear(table) => {
+                let samples: &mut [BilinearTap] = cast_mut(scratch)?;
+                table.fill_row(ho, samples)?;
+                bilinear(samples, out_row)
+            }
+            Sampler::Nearest(_) => Err(Error::BadGraph),
+        }
+    }
+}
+
 /// A decoded, validated op.
 #[derive(Clone, Copy, Debug)]
 enum Op<'a> {
@@ -427,10 +477,7 @@ impl<'a> Graph<'a> {
                 let geom = self.geom(&r)?;
                 let (cin, cout) = (r.dim(2)?, r.dim(3)?);
                 let sampler = self.sampler(&r, geom, true)?;
-                let (oh, ow) = match sampler {
-                    Sampler::Plain { pad } => plain_out(geom, pad)?,
-                    _ => (geom.out_h(), geom.out_w()),
-                };
+                let (oh, ow) = sampler.out_size(geom)?;
                 let taps = geom.taps();
                 let idx_bytes = align_up(f32_bytes(prod(&[taps, ow])?)?);
                 let scratch = self.region(scratch, scratch_bytes(&r)?)?;
@@ -464,10 +511,7 @@ impl<'a> Graph<'a> {
                 let geom = self.geom(&r)?;
                 let c = r.dim(2)?;
                 let sampler = self.sampler(&r, geom, false)?;
-                let (oh, ow) = match sampler {
-                    Sampler::Plain { pad } => plain_out(geom, pad)?,
-                    _ => (geom.out_h(), geom.out_w()),
-                };
+                let (oh, ow) = sampler.out_size(geom)?;
                 if flags & !flag::SPHERICAL != 0 || aux != NONE {
                     return Err(Error::BadGraph);
                 }
@@ -723,16 +767,10 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let patch: &mut [f32] = cast_mut(patch)?;
             let res: &[f32] = cast(res)?;
             let taps = geom.taps();
-            let out_w = dst.len() / cout / out_rows(geom, sampler)?;
+            let out_w = dst.len() / cout / sampler.out_size(geom)?.0;
             let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
             for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
-                match sampler {
-                    Sampler::Plain { pad } => {
-                        plain_row_indices(geom.h, geom.w, geom.k, geom.stride, pad, ho, out_w, idx)?
-                    }
-                    Sampler::Nearest(table) => table.fill_row(ho, idx)?,
-                    Sampler::Bilinear(_) => return Err(Error::BadGraph),
-                }
+                sampler.conv_row(geom, ho, out_w, idx)?;
                 gather_patches(src, cin, idx, taps, patch)?;
                 let residual = match residual {
                     Some(_) => Some(
@@ -756,30 +794,17 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
             let taps = geom.taps();
-            let out_w = dst.len() / c / out_rows(geom, sampler)?;
+            let out_w = dst.len() / c / sampler.out_size(geom)?.0;
             for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
-                match sampler {
-                    Sampler::Plain { pad } => {
-                        let idx: &mut [u32] = cast_mut(scratch)?;
-                        plain_row_indices(
-                            geom.h,
-                            geom.w,
-                            geom.k,
-                            geom.stride,
-                            pad,
-                            ho,
-                            out_w,
-                            idx,
-                        )?;
-                        max_pool_row(src, c, idx, taps, out_row)?;
-                    }
-                    Sampler::Bilinear(table) => {
-                        let samples: &mut [BilinearTap] = cast_mut(scratch)?;
-                        table.fill_row(ho, samples)?;
-                        bilinear_max_pool_row(src, c, samples, taps, out_row)?;
-                    }
-                    Sampler::Nearest(_) => return Err(Error::BadGraph),
-                }
+                sampler.pool_row(
+                    geom,
+                    ho,
+                    out_w,
+                    scratch,
+                    out_row,
+                    |idx, out| max_pool_row(src, c, idx, taps, out),
+                    |samples, out| bilinear_max_pool_row(src, c, samples, taps, out),
+                )?;
             }
             Ok(())
         }
@@ -870,12 +895,5 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             }
             Ok(())
         }
-    }
-}
-
-fn out_rows(geom: SphereGeom, sampler: Sampler<'_>) -> Result<usize> {
-    match sampler {
-        Sampler::Plain { pad } => plain_out(geom, pad).map(|(h, _)| h),
-        _ => Ok(geom.out_h()),
     }
 }

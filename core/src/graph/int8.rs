@@ -13,11 +13,11 @@
 //! | QUANTIZE, DEQUANTIZE | len | - | zp, scale bits |
 //! | GATING_I8 | d | weight i8 `[d][d]`, bias i32 | zp, scale bits of the quantized `y` |
 
-use super::{align_up, carve, flag, opcode, out_rows, prod, Graph, Region, Sampler, NONE};
+use super::{align_up, carve, flag, opcode, prod, Graph, Region, Sampler, NONE};
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
-use crate::kernels::gather::{gather_patches_filled, plain_row_indices};
+use crate::kernels::gather::gather_patches_filled;
 use crate::kernels::gemm::Act;
 use crate::kernels::int8::{
     bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
@@ -214,10 +214,7 @@ impl<'a> Graph<'a> {
                     (None, *r)
                 };
                 let sampler = self.sampler(&table_words, geom, true)?;
-                let (oh, ow) = match sampler {
-                    Sampler::Plain { pad } => super::plain_out(geom, pad)?,
-                    _ => (geom.out_h(), geom.out_w()),
-                };
+                let (oh, ow) = sampler.out_size(geom)?;
                 let taps = geom.taps();
                 let idx_bytes = align_up(prod(&[taps, ow, 4])?);
                 let scratch = self.region(scratch, super::scratch_bytes(r)?)?;
@@ -251,10 +248,7 @@ impl<'a> Graph<'a> {
                 let geom = self.geom(r)?;
                 let c = r.dim(2)?;
                 let sampler = self.sampler(r, geom, false)?;
-                let (oh, ow) = match sampler {
-                    Sampler::Plain { pad } => super::plain_out(geom, pad)?,
-                    _ => (geom.out_h(), geom.out_w()),
-                };
+                let (oh, ow) = sampler.out_size(geom)?;
                 if flags & !flag::SPHERICAL != 0 || aux != NONE {
                     return Err(Error::BadGraph);
                 }
@@ -412,7 +406,7 @@ impl QOp<'_> {
                 let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
                 let res: &[i8] = cast(res)?;
                 let taps = geom.taps();
-                let out_w = dst.len() / cout / out_rows(geom, sampler)?;
+                let out_w = dst.len() / cout / sampler.out_size(geom)?.0;
                 let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
                 let (min, max) = params.clamp()?;
                 let stage = OutputStage {
@@ -428,20 +422,7 @@ impl QOp<'_> {
                     shift: params.head[6],
                 };
                 for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
-                    match sampler {
-                        Sampler::Plain { pad } => plain_row_indices(
-                            geom.h,
-                            geom.w,
-                            geom.k,
-                            geom.stride,
-                            pad,
-                            ho,
-                            out_w,
-                            idx,
-                        )?,
-                        Sampler::Nearest(table) => table.fill_row(ho, idx)?,
-                        Sampler::Bilinear(_) => return Err(Error::BadGraph),
-                    }
+                    sampler.conv_row(geom, ho, out_w, idx)?;
                     match channel_fill {
                         Some(f) => gather_patches_filled(src, cin, idx, taps, f, patch)?,
                         None => gather_patches_i8(src, cin, idx, taps, fill, patch)?,
@@ -481,30 +462,19 @@ impl QOp<'_> {
                 let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
                 let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
                 let taps = geom.taps();
-                let out_w = dst.len() / c / out_rows(geom, sampler)?;
+                let out_w = dst.len() / c / sampler.out_size(geom)?.0;
                 for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
-                    match sampler {
-                        Sampler::Plain { pad } => {
-                            let idx: &mut [u32] = cast_mut(scratch)?;
-                            plain_row_indices(
-                                geom.h,
-                                geom.w,
-                                geom.k,
-                                geom.stride,
-                                pad,
-                                ho,
-                                out_w,
-                                idx,
-                            )?;
-                            max_pool_row_i8(src, c, idx, taps, out_row)?;
-                        }
-                        Sampler::Bilinear(table) => {
-                            let samples: &mut [BilinearTap] = cast_mut(scratch)?;
-                            table.fill_row(ho, samples)?;
-                            bilinear_max_pool_row_i8(src, c, zero_point, samples, taps, out_row)?;
-                        }
-                        Sampler::Nearest(_) => return Err(Error::BadGraph),
-                    }
+                    sampler.pool_row(
+                        geom,
+                        ho,
+                        out_w,
+                        scratch,
+                        out_row,
+                        |idx, out| max_pool_row_i8(src, c, idx, taps, out),
+                        |samples, out| {
+                            bilinear_max_pool_row_i8(src, c, zero_point, samples, taps, out)
+                        },
+                    )?;
                 }
                 Ok(())
             }

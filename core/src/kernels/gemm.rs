@@ -607,26 +607,43 @@ mod avx512 {
     }
 }
 
-/// The AVX-512 `f32` GEMM: `b` is read in place (no packing), `k` in blocks
-/// of `kc` rows (that block of `b`, `kc * n` floats, stays in L2), and for
-/// each block every `12`-row tile of `a` (in L1) sweeps all columns with a
-/// `12 x 32` micro-kernel (24 zmm accumulators, `b` rows loaded with a
-/// column mask at the right edge, `a` broadcast from memory). Partial sums
-/// of earlier `k` blocks are re-read from `c`.
+/// The AVX-512 `f32` GEMM (`f32` weights): `b` is read in place (no
+/// packing), rows of `a` in blocks of `mc`, `k` in blocks of at most `KC`,
+/// then 32-column panels of `b`, each swept by the `12 x 32` micro-kernel
+/// over the 12-row tiles of the block (24 zmm accumulators, `b` rows loaded
+/// with a column mask at the right edge and prefetched a few rows ahead,
+/// `a` broadcast from memory; narrow tiles use `4` / `8` rows or one
+/// vector). Partial sums of earlier `k` blocks are re-read from `c`; each
+/// `mc`-row block is finished (bias, residual, activation) while it is
+/// still in cache.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
 mod avx512_full {
     use core::arch::x86_64::{
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
-        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps, _mm_prefetch, _MM_HINT_T0,
     };
 
-    extern crate std;
-    use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-    const PF: usize = 32;
     /// Rows per tile.
     const MR: usize = 12;
-    /// Floats of `b` per `k` block, about (L2-resident).
-    const B_BLOCK_FLOATS: usize = 256 * 1024;
+    /// Rows of `b` per `k` block, at most: a `KC x 32` panel of `b` (16 KB)
+    /// stays in L1 while the tiles of an `mc`-row block of `a` pass over it.
+    const KC: usize = 128;
+    /// Rows of `b` ahead of the current one that the kernel prefetches.
+    const PF: usize = 8;
+
+    /// Rows of `a` per outer block: 96 (the `96 x KC` block of `a` stays in
+    /// L2 while each panel of `b` is reused 8 times from L1). With `n >=
+    /// 1024` the rows of a panel are 4 KB apart and alias in L1, so a panel
+    /// cannot stay there: then one tile per block, keeping its `12 x KC`
+    /// block of `a` in L1 while the whole `KC x n` block of `b` streams
+    /// from L2.
+    fn mc_rows(n: usize) -> usize {
+        if n >= 1024 {
+            MR
+        } else {
+            8 * MR
+        }
+    }
 
     /// `c = a * b` (raw sums) for `m x k` `a`, `k x n` `b`, `m x n` `c`
     /// (lengths checked by the caller, `m, k, n > 0`), calling
@@ -641,7 +658,7 @@ mod avx512_full {
         c: &mut [f32],
         mut finish: impl FnMut(usize, &mut [f32]),
     ) {
-        let blocks = k.div_ceil(kc_max());
+        let blocks = k.div_ceil(KC);
         let kc_step = k.div_ceil(blocks);
         let mc = mc_rows(n);
         let mut m_lo = 0;
@@ -693,19 +710,6 @@ mod avx512_full {
             }
             m_lo = m_hi;
         }
-    }
-
-    fn kc_max() -> usize {
-        std::env::var("KC")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(128)
-    }
-    fn mc_rows(n: usize) -> usize {
-        std::env::var("MC")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(if n >= 1024 { 12 } else { 96 })
     }
 
     /// One micro-kernel call: `c[r][j] (+)= sum_{p < kc} a[r * lda + p] *
@@ -775,12 +779,13 @@ mod avx512_full {
                 }
                 for p in 0..kc {
                     let brow = bp.add(p * ldb);
-                    if PF > 0 {
-                        let f = brow.wrapping_add(PF * ldb);
-                        _mm_prefetch::<_MM_HINT_T0>(f.cast());
-                        if V == 2 {
-                            _mm_prefetch::<_MM_HINT_T0>(f.wrapping_add(16).cast());
-                        }
+                    // A prefetch never faults, so the address may be past
+                    // the end of `b` (computed with wrapping arithmetic,
+                    // never dereferenced).
+                    let f = brow.wrapping_add(PF * ldb);
+                    _mm_prefetch::<_MM_HINT_T0>(f.cast());
+                    if V == 2 {
+                        _mm_prefetch::<_MM_HINT_T0>(f.wrapping_add(16).cast());
                     }
                     let bv: [__m512; V] = core::array::from_fn(|v| {
                         if v + 1 < V {
@@ -889,7 +894,7 @@ mod tests {
     /// them with a tolerance relative to `sum |a*b| + |bias| + |residual|`.
     fn check_case<W: Weight>(m: usize, k: usize, n: usize, b: &[W], rng: &mut Rng) {
         let mut a = [0.0f32; 16384];
-        let mut bias = [0.0f32; 512];
+        let mut bias = [0.0f32; 2048];
         let mut res = [0.0f32; 16384];
         let a = &mut a[..m * k];
         let bias = &mut bias[..n];
@@ -945,9 +950,18 @@ mod tests {
 
     #[test]
     fn gemm_large_shapes() {
-        // Several k blocks, several m blocks (MC), all panel widths.
+        // Several k blocks, several m blocks (MC), all panel widths, row and
+        // column tails, and the `n >= 1024` blocking.
         let mut rng = Rng(12345);
-        for &(m, k, n) in &[(260usize, 31usize, 29usize), (9, 700, 11), (1, 8000, 1)] {
+        for &(m, k, n) in &[
+            (260usize, 31usize, 29usize),
+            (9, 700, 11),
+            (1, 8000, 1),
+            (14, 5, 1030),
+            (25, 300, 40),
+            (97, 129, 50),
+            (10, 257, 1100),
+        ] {
             let mut b = [0.0f32; 16384];
             let b = &mut b[..k * n];
             rng.fill(b);
