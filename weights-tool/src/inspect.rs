@@ -44,9 +44,9 @@ pub struct Report {
     pub descriptor_len: usize,
     /// Ops.
     pub ops: Vec<OpInfo>,
-    /// Bytes of weights and biases.
+    /// Bytes of weights, biases and int8 parameters.
     pub weight_bytes: usize,
-    /// Bytes of spherical sampling tables.
+    /// Bytes of spherical sampling tables (u32 rows, u16 exceptions).
     pub table_bytes: usize,
     /// Whole blob bytes (flash).
     pub flash_bytes: usize,
@@ -66,7 +66,7 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
     for i in 1..h.section_count {
         let s = blob.section(i).map_err(|e| anyhow!("{e}"))?;
         match s.dtype {
-            DType::F32 | DType::F16 => weight_bytes += s.bytes.len(),
+            DType::F32 | DType::F16 | DType::I8 | DType::I32 => weight_bytes += s.bytes.len(),
             _ => table_bytes += s.bytes.len(),
         }
     }

@@ -460,8 +460,8 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         .values
         .iter()
         .enumerate()
-        .map(|(v, &len)| Buffer {
-            bytes: len * 4,
+        .map(|(v, _)| Buffer {
+            bytes: net.value_bytes(v),
             first: first[v].min(last[v]),
             last: last[v],
         })

@@ -552,7 +552,10 @@ fn micro_tile<const R: usize, const P: usize>(
 /// vectors on CPUs where it prefers them (`-C target-cpu=native` on recent
 /// Xeons), which halves the peak of CPUs with two 512-bit FMA units; this
 /// kernel uses 512-bit registers explicitly.
+// The AVX-512 intrinsics are stable since Rust 1.89; this module only
+// exists in builds that enable AVX-512, which need that toolchain.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+#[allow(clippy::incompatible_msrv)]
 mod avx512 {
     use core::arch::x86_64::{
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
@@ -616,7 +619,9 @@ mod avx512 {
 /// vector). Partial sums of earlier `k` blocks are re-read from `c`; each
 /// `mc`-row block is finished (bias, residual, activation) while it is
 /// still in cache.
+// See `avx512` on the MSRV.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+#[allow(clippy::incompatible_msrv)]
 mod avx512_full {
     use core::arch::x86_64::{
         __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
@@ -852,6 +857,8 @@ pub fn gemm_reference<W: Weight>(
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
+
     use super::*;
     use half::f16;
 
@@ -960,10 +967,10 @@ mod tests {
             (14, 5, 1030),
             (25, 300, 40),
             (97, 129, 50),
-            (10, 257, 1100),
+            (3, 150, 1025),
         ] {
-            let mut b = [0.0f32; 16384];
-            let b = &mut b[..k * n];
+            let mut b = std::vec![0.0f32; k * n];
+            let b = &mut b[..];
             rng.fill(b);
             check_case(m, k, n, b, &mut rng);
         }
