@@ -4,7 +4,10 @@
 //! by panel (`KC` rows x `NR` columns, converted to `f32` once) into a small
 //! stack buffer, and an `MR x NR` register-blocked micro-kernel that LLVM
 //! vectorises walks the rows of `a` over it. `m == 1` (matrix-vector) takes a
-//! streaming path that reads `b` exactly once. [`gemm_reference`] is the
+//! streaming path that reads `b` exactly once. With AVX-512 and `f32`
+//! weights, `b` is instead read in place by a `12 x 32` intrinsics kernel
+//! (24 zmm accumulators, `k` blocks of 128, each `96`-row block of `c`
+//! finished while in cache; see `avx512_full`). [`gemm_reference`] is the
 //! plain triple loop the fast path is tested against.
 //!
 //! Neither function allocates, and neither panics: every length is checked
@@ -126,11 +129,12 @@ mod shape {
     pub const NR: usize = 16;
     pub const PACK_FLOATS: usize = 2048;
 }
-/// Baseline x86-64 (SSE2, 16 xmm, no FMA): 6 x 8 = 12 accumulators.
+/// Baseline x86-64 (SSE2, 16 xmm, no FMA): 3 x 16 = 12 accumulators (measured
+/// faster than 6 x 8: fewer broadcasts per multiply-add).
 #[cfg(all(target_arch = "x86_64", not(target_feature = "avx2")))]
 mod shape {
-    pub const MR: usize = 6;
-    pub const NR: usize = 8;
+    pub const MR: usize = 3;
+    pub const NR: usize = 16;
     pub const PACK_FLOATS: usize = 2048;
 }
 /// AArch64 NEON (32 q registers): 6 x 16 = 24 accumulators.

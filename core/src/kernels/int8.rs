@@ -30,9 +30,11 @@
 //! `MR`, and an `MR x NR` micro-kernel computing `MR * NR` dot products of
 //! contiguous `k`-long rows (no packing, so no large buffer). The kernel is
 //! AVX-512 VNNI with intrinsics when the build enables `avx512vnni` and
-//! `avx512bw` (`-C target-cpu=native` on a recent x86), otherwise portable
-//! Rust (lanes of exact 16-bit products that LLVM vectorises; about 7
-//! GMAC/s on baseline x86-64). On Cortex-M the portable kernel is a plain
+//! `avx512bw` (`-C target-cpu=native` on a recent x86), otherwise SSE2
+//! intrinsics on every other x86-64 (`pmaddwd` on sign-extended bytes,
+//! about 20-24 GMAC/s at large `k`, with the clamp of the output stage
+//! done by saturating packs), otherwise portable Rust (lanes of exact
+//! 16-bit products that LLVM vectorises). On Cortex-M the portable kernel is a plain
 //! 2 x 2 loop over pairs of bytes (an `SMLAD` kernel is future work). With
 //! VNNI and `k <= 256` a packed-panel broadcast kernel is used instead (no
 //! horizontal reductions, which dominate at small `k`).
@@ -189,6 +191,88 @@ fn requant_fast(acc: i32, r: Requant, zero_point: i32, min: i8, max: i8) -> i8 {
     v.max(i64::from(min)).min(i64::from(max)) as i8
 }
 
+/// [`requant_fast`] over a row: `out[j] = requant_fast(acc[j], rq[j], ..)`.
+#[inline(always)]
+fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min: i8, max: i8) {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "sse2",
+        not(target_feature = "avx2")
+    ))]
+    let (out, acc, rq) = {
+        let len = out.len().min(acc.len()).min(rq.len());
+        let (out, _) = out.split_at_mut(len);
+        let done = clamp_rows_sse2(out, min, max, |j| match (acc.get(j), rq.get(j)) {
+            (Some(&x), Some(&r)) => requant_unclamped(x, r, zero_point),
+            _ => 0,
+        });
+        (
+            out.get_mut(done..).unwrap_or(&mut []),
+            acc.get(done..).unwrap_or(&[]),
+            rq.get(done..).unwrap_or(&[]),
+        )
+    };
+    for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
+        *o = requant_fast(x, r, zero_point, min, max);
+    }
+}
+
+/// [`requant_fast`] without the final clamp, as `i32`: `|h| < 2^31` and the
+/// rounding shift does not increase it, so only the zero point can leave
+/// the `i32` range, and saturating there does not change the clamped value.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "sse2",
+    not(target_feature = "avx2")
+))]
+#[inline(always)]
+fn requant_unclamped(acc: i32, r: Requant, zero_point: i32) -> i32 {
+    let left = r.shift.max(0) as u32 & 31;
+    let right = (-r.shift).max(0) as u32 & 63;
+    let y = i64::from(acc.wrapping_shl(left));
+    let h = (y * i64::from(r.multiplier) + (1 << 30)) >> 31;
+    let half = (1i64 << right) >> 1;
+    let neg = i64::from(h < 0 && right > 0);
+    let v = (h + half - neg) >> right;
+    (v as i32).saturating_add(zero_point)
+}
+
+/// The SSE2 part of the output stages: `out[j] = clamp(f(j), min, max)` for
+/// `j < out.len() / 8 * 8` (returned), 8 at a time, the values from scalar
+/// code and the clamp with saturating packs and `i16` min / max (LLVM
+/// compiles a scalar clamp to branches, which mispredict on real data).
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "sse2",
+    not(target_feature = "avx2")
+))]
+#[inline(always)]
+fn clamp_rows_sse2(out: &mut [i8], min: i8, max: i8, f: impl Fn(usize) -> i32) -> usize {
+    use core::arch::x86_64::{
+        _mm_loadu_si128, _mm_max_epi16, _mm_min_epi16, _mm_packs_epi16, _mm_packs_epi32,
+        _mm_set1_epi16, _mm_storel_epi64,
+    };
+    let full = out.len() / 8 * 8;
+    for (c, o) in out.chunks_exact_mut(8).enumerate() {
+        let v: [i32; 8] = core::array::from_fn(|l| f(8 * c + l));
+        // SAFETY: SSE2 is enabled for the build (cfg above); the loads read
+        // the 32 bytes of `v` (16 at offsets 0 and 16, no alignment
+        // needed), the store writes 8 bytes to the 8-byte chunk `o`.
+        unsafe {
+            let lo = _mm_loadu_si128(v.as_ptr().cast());
+            let hi = _mm_loadu_si128(v.as_ptr().add(4).cast());
+            // Saturating to i16 keeps every value's clamp to i8 bounds.
+            let w = _mm_packs_epi32(lo, hi);
+            let w = _mm_min_epi16(
+                _mm_max_epi16(w, _mm_set1_epi16(i16::from(min))),
+                _mm_set1_epi16(i16::from(max)),
+            );
+            _mm_storel_epi64(o.as_mut_ptr().cast(), _mm_packs_epi16(w, w));
+        }
+    }
+    full
+}
+
 /// `round_up(p * 2^-s)` in `i64` for `s = 31 - shift - F` (`shift` clamped
 /// to `-31 ..= 30`): a right shift with rounding for `s > 0`; for `s <= 0` a
 /// left shift by `-s` of `p` clamped to `+-2^62 >> -s` (a clamped term is
@@ -216,12 +300,25 @@ fn requant_residual(
     res_requant: Requant,
     stage: &OutputStage,
 ) -> i8 {
+    let v = requant_residual_value(acc, r, res, res_zero_point, res_requant, stage.zero_point);
+    v.max(i64::from(stage.min)).min(i64::from(stage.max)) as i8
+}
+
+/// [`requant_residual`] before the clamp (`|v| < 2^48`).
+#[inline(always)]
+fn requant_residual_value(
+    acc: i32,
+    r: Requant,
+    res: i8,
+    res_zero_point: i32,
+    res_requant: Requant,
+    zero_point: i32,
+) -> i64 {
     const F: i32 = RESIDUAL_FRAC_BITS as i32;
     let t1 = scale_residual_term(i64::from(acc) * i64::from(r.multiplier), r.shift);
     let d = i64::from(res) - i64::from(res_zero_point.clamp(-128, 127));
     let t2 = scale_residual_term(d * i64::from(res_requant.multiplier), res_requant.shift);
-    let v = ((t1 + t2 + (1 << (F - 1))) >> F) + i64::from(stage.zero_point.clamp(-128, 127));
-    v.max(i64::from(stage.min)).min(i64::from(stage.max)) as i8
+    ((t1 + t2 + (1 << (F - 1))) >> F) + i64::from(zero_point.clamp(-128, 127))
 }
 
 /// Checks the shapes of a GEMM (overflow-safe).
@@ -304,9 +401,7 @@ pub fn gemm_i8(
             ) else {
                 return;
             };
-            for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
-                *o = requant_fast(x, r, z, lo, hi);
-            }
+            requant_row(out, acc, rq, z, lo, hi);
         }),
         Some(res) => drive(m, k, n, a, b, stage.bias, |i, j0, acc| {
             let at = i * n + j0;
@@ -318,6 +413,32 @@ pub fn gemm_i8(
                 return;
             };
             let (rz, rr) = (res.zero_point, res.requant);
+            #[cfg(all(
+                target_arch = "x86_64",
+                target_feature = "sse2",
+                not(target_feature = "avx2")
+            ))]
+            let (out, acc, rq, rv) = {
+                let done = clamp_rows_sse2(out, lo, hi, |j| {
+                    let (x, r, v) = (
+                        acc.get(j).copied().unwrap_or(0),
+                        rq.get(j).copied().unwrap_or(Requant {
+                            multiplier: 0,
+                            shift: 0,
+                        }),
+                        rv.get(j).copied().unwrap_or(0),
+                    );
+                    let v = requant_residual_value(x, r, v, rz, rr, z);
+                    // Saturating to i32 does not change the i8 clamp.
+                    v.clamp(-(1 << 20), 1 << 20) as i32
+                });
+                (
+                    out.get_mut(done..).unwrap_or(&mut []),
+                    acc.get(done..).unwrap_or(&[]),
+                    rq.get(done..).unwrap_or(&[]),
+                    rv.get(done..).unwrap_or(&[]),
+                )
+            };
             for (((o, &x), &r), &v) in out.iter_mut().zip(acc).zip(rq).zip(rv) {
                 *o = requant_residual(x, r, v, rz, rr, stage);
             }
