@@ -1,7 +1,8 @@
 //! Host speed at paper size (512 x 1024 image, 4096 points), one thread, best
 //! of 5 after a warm-up, on the set of `generate.py --paper --out target/paper`
 //! (or `$PANOLOC_PAPER_DIR`). Compare with `time_reference.py` run in the same
-//! session: `cargo bench -p host-tests --bench paper`.
+//! session: `cargo bench -p host-tests --bench paper`. Int8 image blobs take
+//! u8 RGB (as on a device).
 
 use std::time::{Duration, Instant};
 
@@ -72,8 +73,11 @@ fn main() {
             let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
             let mut arena = vec![0u8; model.arena_bytes()];
             let mut out = vec![0.0; model.descriptor_len()];
+            let rgb = weights_tool::inputs::denormalize_rgb(&image);
             let time = best_of(5, || {
-                let r = if name.starts_with("image") {
+                let r = if model.header().u8_input {
+                    model.embed_image_u8(&rgb, &mut arena, &mut out)
+                } else if name.starts_with("image") {
                     model.embed_image(&image, &mut arena, &mut out)
                 } else {
                     model.embed_points(&points, &mut arena, &mut out)
