@@ -6,7 +6,8 @@
 //! GFLOP/s = 2 * m * n * k / time, best of several timed batches.
 
 use std::hint::black_box;
-use std::time::{Duration, Instant};
+mod common;
+use common::time;
 
 use half::f16;
 use panoloc::kernels::gemm::{gemm, Act, Weight};
@@ -18,31 +19,6 @@ fn fill(v: &mut [f32], seed: &mut u32) {
         *seed ^= *seed << 5;
         *x = (*seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5;
     }
-}
-
-/// Best seconds per call of `f`.
-fn time(mut f: impl FnMut()) -> f64 {
-    f();
-    let mut iters = 1u32;
-    loop {
-        let t = Instant::now();
-        for _ in 0..iters {
-            f();
-        }
-        if t.elapsed() > Duration::from_millis(20) {
-            break;
-        }
-        iters *= 2;
-    }
-    let mut best = f64::INFINITY;
-    for _ in 0..7 {
-        let t = Instant::now();
-        for _ in 0..iters {
-            f();
-        }
-        best = best.min(t.elapsed().as_secs_f64() / iters as f64);
-    }
-    best
 }
 
 fn run<W: Weight>(label: &str, m: usize, k: usize, n: usize, b: &[W], a: &[f32], bias: &[f32]) {

@@ -8,7 +8,8 @@
 //! best of several timed batches.
 
 use std::hint::black_box;
-use std::time::{Duration, Instant};
+mod common;
+use common::time;
 
 use panoloc::kernels::int8::{gemm_i8, gemm_i8_i32, OutputStage, Requant, Residual, GEMM_KERNEL};
 
@@ -19,31 +20,6 @@ fn fill(v: &mut [i8], seed: &mut u32) {
         *seed ^= *seed << 5;
         *x = (*seed >> 8) as i8;
     }
-}
-
-/// Best seconds per call of `f`.
-fn time(mut f: impl FnMut()) -> f64 {
-    f();
-    let mut iters = 1u32;
-    loop {
-        let t = Instant::now();
-        for _ in 0..iters {
-            f();
-        }
-        if t.elapsed() > Duration::from_millis(20) {
-            break;
-        }
-        iters *= 2;
-    }
-    let mut best = f64::INFINITY;
-    for _ in 0..7 {
-        let t = Instant::now();
-        for _ in 0..iters {
-            f();
-        }
-        best = best.min(t.elapsed().as_secs_f64() / iters as f64);
-    }
-    best
 }
 
 fn report(label: &str, m: usize, k: usize, n: usize, secs: f64) {
