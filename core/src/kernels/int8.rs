@@ -1288,11 +1288,20 @@ pub fn quantize(x: &[f32], scale: f32, zero_point: i32, out: &mut [i8]) -> Resul
         return Err(Error::BadGraph);
     }
     for (o, &v) in out.iter_mut().zip(x) {
-        // `as` saturates and maps NaN to 0.
-        let q = (libm::roundf(v / scale) as i32).saturating_add(zero_point);
+        let q = round_half_away(v / scale).saturating_add(zero_point);
         *o = q.clamp(-128, 127) as i8;
     }
     Ok(())
+}
+
+/// `libm::roundf(y) as i32` (half away from zero, saturating, NaN to 0)
+/// without a call, so that loops over it vectorise: `as` truncates toward
+/// zero, the remainder `y - t` is exact, and a remainder of at least one half
+/// moves one step away from zero.
+fn round_half_away(y: f32) -> i32 {
+    let t = y as i32;
+    let frac = y - t as f32;
+    t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5))
 }
 
 /// Dequantizes `out[i] = scale * (q[i] - zero_point)` (one `f32` rounding).
@@ -1971,5 +1980,39 @@ mod tests {
             .map(|&v| (i32::from(v)).clamp(-128, 127) as i8)
             .collect();
         assert_eq!(again, want);
+    }
+
+    #[test]
+    fn round_half_away_equals_libm_roundf() {
+        let mut seed = 0x1234_5678u32;
+        let mut specials = [
+            0.5f32,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            0.49999997,
+            -0.49999997,
+            8388607.5,
+            2147483648.0,
+            -2147483904.0,
+            1e30,
+            -1e30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            0.0,
+            -0.0,
+        ]
+        .to_vec();
+        for _ in 0..200_000 {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            specials.push(f32::from_bits(seed));
+        }
+        for y in specials {
+            assert_eq!(round_half_away(y), libm::roundf(y) as i32, "{y}");
+        }
     }
 }
