@@ -885,3 +885,74 @@ fn conversions_are_deterministic() {
         );
     }
 }
+
+/// `convert --precision int8` refuses to run without calibration inputs, and
+/// with them writes a smaller int8 blob whose `inspect` shows per-layer scales;
+/// `--u8-input` blobs embed PNG inputs; `verify` prints per-layer SQNR.
+#[test]
+fn int8_convert_inspect_embed_and_verify() {
+    let dir = TempDir::new().unwrap();
+    let ck = golden("image_ae_spherical.pth.tar");
+    let blob = dir.path().join("q.blob");
+    let err = run_err(&[
+        "convert",
+        s(&ck),
+        "-o",
+        s(&blob),
+        "--input-size",
+        SIZE,
+        "--precision",
+        "int8",
+    ]);
+    assert!(err.contains("--calib"), "{err}");
+    assert!(!blob.exists());
+
+    let pngs: Vec<PathBuf> = (0..4)
+        .map(|i| {
+            let p = dir.path().join(format!("img{i}.png"));
+            golden_image(i).save(&p).unwrap();
+            p
+        })
+        .collect();
+    let mut args = vec![
+        "convert",
+        s(&ck),
+        "-o",
+        s(&blob),
+        "--input-size",
+        SIZE,
+        "--precision",
+        "int8",
+        "--u8-input",
+        "--calib",
+    ];
+    args.extend(pngs.iter().map(|p| s(p)));
+    run_ok(&args);
+    let report = inspect_json(&blob);
+    assert_eq!(report["precision"], "int8");
+    let scaled = report["ops"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["scale"].as_f64().is_some_and(|s| s > 0.0))
+        .count();
+    assert!(scaled >= 20, "only {scaled} ops report an int8 scale");
+    let float = convert(dir.path(), "image_ae_spherical.pth.tar", "f.blob");
+    assert!(std::fs::metadata(&blob).unwrap().len() * 3 < std::fs::metadata(&float).unwrap().len());
+
+    let (q, _) = embed(dir.path(), &blob, &[&pngs[0], &pngs[1]], &[]);
+    assert_eq!(q.len(), 2);
+    assert!(q.iter().flatten().all(|v| v.is_finite()));
+
+    let mut args = vec!["verify", s(&ck), "--input-size", SIZE, "--calib"];
+    args.extend(pngs.iter().map(|p| s(p)));
+    args.push("--inputs");
+    args.extend(pngs.iter().map(|p| s(p)));
+    let out = stdout(&run_ok(&args));
+    assert!(
+        out.contains("SQNR dB")
+            && out.contains("encoder.layer4.1.conv2")
+            && out.contains("descriptor: cosine mean"),
+        "{out}"
+    );
+}
