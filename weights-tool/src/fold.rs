@@ -31,14 +31,6 @@ impl Affine {
             shift,
         }
     }
-
-    /// The identity map of `n` channels.
-    pub fn identity(n: usize) -> Self {
-        Affine {
-            scale: vec![1.0; n],
-            shift: vec![0.0; n],
-        }
-    }
 }
 
 /// Transposes a PyTorch `[out][in]` matrix to `[in][out]`.

@@ -59,6 +59,27 @@ impl Variant {
         }
     }
 
+    /// The variant a blob was converted from, as its header records it.
+    pub fn of_blob(h: &panoloc::Header) -> Self {
+        match h.branch {
+            Branch::Image => Variant::Image {
+                spherical: h.spherical,
+                attention: h.attention,
+            },
+            Branch::Points => Variant::Points {
+                attention: h.attention,
+            },
+        }
+    }
+
+    /// The branch of the variant.
+    pub fn branch(&self) -> Branch {
+        match self {
+            Variant::Image { .. } => Branch::Image,
+            Variant::Points { .. } => Branch::Points,
+        }
+    }
+
     /// The reference's name for the variant.
     pub fn name(&self) -> &'static str {
         match self {

@@ -208,20 +208,12 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
             zero_point,
         });
     }
-    let variant = match (h.branch, h.spherical, h.attention) {
-        (panoloc::Branch::Points, _, false) => "PointNetVLAD",
-        (panoloc::Branch::Points, _, true) => "AE-PointNetVLAD",
-        (_, false, false) => "ResNet baseline",
-        (_, true, false) => "SCNN (spherical)",
-        (_, false, true) => "AE-ResNet",
-        (_, true, true) => "AE-Spherical",
-    };
     Ok(Report {
         branch: match h.branch {
             panoloc::Branch::Image => "image".into(),
             panoloc::Branch::Points => "points".into(),
         },
-        variant: variant.into(),
+        variant: crate::import::Variant::of_blob(&h).name().into(),
         precision: format!("{:?}", h.precision).to_lowercase(),
         input_shape: match h.branch {
             panoloc::Branch::Image => h.input_dims.to_vec(),

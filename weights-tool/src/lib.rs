@@ -38,18 +38,28 @@ pub fn convert(
     Ok((blob, stats, variant))
 }
 
-/// Reads a checkpoint and converts it to an int8 blob, with activation scales
-/// calibrated by running the float network on `calibration` inputs; with
-/// `u8_input` an image blob takes raw u8 RGB.
+/// Reads a checkpoint and converts it to an int8 blob (see
+/// [`convert_int8_state_dict`]).
 pub fn convert_int8(
     checkpoint: &Path,
     opts: &ImportOptions,
     calibration: &[Vec<f32>],
     u8_input: bool,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
-    let sd = checkpoint::load(checkpoint)?;
-    let variant = Variant::detect(&sd)?;
-    let net = import::import(&sd, opts)?;
+    convert_int8_state_dict(&checkpoint::load(checkpoint)?, opts, calibration, u8_input)
+}
+
+/// Converts a loaded state dict to an int8 blob, with activation scales
+/// calibrated by running the float network on `calibration` inputs; with
+/// `u8_input` an image blob takes raw u8 RGB.
+pub fn convert_int8_state_dict(
+    sd: &checkpoint::StateDict,
+    opts: &ImportOptions,
+    calibration: &[Vec<f32>],
+    u8_input: bool,
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    let variant = Variant::detect(sd)?;
+    let net = import::import(sd, opts)?;
     let ranges = calibrate::calibrate(&net, calibration)?;
     let qnet = quantize_net::quantize_network(&net, &ranges, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;

@@ -6,9 +6,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use panoloc::format::Precision;
-use weights_tool::{
-    convert, convert_int8, embed_all, inputs, inspect, AlignedBytes, ImportOptions,
-};
+use weights_tool::{convert, embed_all, inputs, inspect, AlignedBytes, ImportOptions};
 
 /// Converts AE-CrossModal PyTorch checkpoints into panoloc flash blobs,
 /// inspects blobs and runs them on the host.
@@ -152,12 +150,9 @@ fn run(cli: Cli) -> Result<()> {
                     bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
                 }
                 let sd = weights_tool::checkpoint::load(&checkpoint)?;
-                let branch = match weights_tool::Variant::detect(&sd)? {
-                    weights_tool::Variant::Image { .. } => panoloc::Branch::Image,
-                    weights_tool::Variant::Points { .. } => panoloc::Branch::Points,
-                };
+                let branch = weights_tool::Variant::detect(&sd)?.branch();
                 let inputs = load_inputs(&calib, branch, [input_size.0, input_size.1], points, 0)?;
-                convert_int8(&checkpoint, &opts, &inputs, u8_input)
+                weights_tool::convert_int8_state_dict(&sd, &opts, &inputs, u8_input)
             } else {
                 convert(&checkpoint, &opts, precision)
             };
