@@ -21,8 +21,14 @@ unsafe impl Plain for f32 {}
 unsafe impl Plain for i8 {}
 // SAFETY: as above.
 unsafe impl Plain for i32 {}
+// SAFETY: as above.
+unsafe impl Plain for i16 {}
+// SAFETY: as above.
+unsafe impl Plain for i64 {}
 // SAFETY: `repr(C)` struct of two `i32`: no padding, any bits valid.
 unsafe impl Plain for crate::kernels::int8::Requant {}
+// SAFETY: `repr(C)` struct of two `f32`: no padding, any bits valid.
+unsafe impl Plain for crate::kernels::vlad_i8::ChannelAffine {}
 // SAFETY: `half::f16` is a `repr(transparent)` wrapper of `u16`.
 unsafe impl Plain for half::f16 {}
 // SAFETY: `repr(C)` struct of `[u32; 4]` and `[f32; 4]`: no padding, any bits valid.

@@ -1,12 +1,12 @@
-//! Blob format v1: the flash image that `weights-tool convert` writes and
-//! [`crate::Model::from_blob`] reads in place.
+//! Blob format v2 (and v1): the flash image that `weights-tool convert`
+//! writes and [`crate::Model::from_blob`] reads in place.
 //!
 //! All integers are little-endian `u32` unless said otherwise.
 //!
 //! ```text
 //! offset  size  field
 //! 0       8     magic  b"PANOLOC\0"
-//! 8       4     version (= 1)
+//! 8       4     version (1 or 2, see below)
 //! 12      4     total_bytes: length of the whole blob
 //! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
 //! 20      4     branch: 1 = image, 2 = point cloud
@@ -31,6 +31,24 @@
 //! relative to the blob start, and the blob itself must sit at a 16-byte aligned
 //! address, so weights are read in place (zero copy) from flash.
 //!
+//! # Versions
+//!
+//! The version names the set of op codes a blob may use; the header, the
+//! section table and the op record layout are the same in every version. A
+//! reader accepts every version from [`MIN_VERSION`] to [`VERSION`] and
+//! rejects an op newer than its blob's version ([`crate::graph::opcode::since`])
+//! as `BadGraph`; the writer stamps the lowest version that has every op of
+//! the blob, so a blob that an older reader can run still says so.
+//!
+//! | version | adds |
+//! | --- | --- |
+//! | 1 | the float ops and the int8 backbone (op codes 1 to 15) |
+//! | 2 | the int8 point tail: `SQUEEZE_EXCITE_I8`, `NETVLAD_I8` (16, 17) |
+//!
+//! A change to the header, the section table, the record layout or the
+//! meaning of an existing op code needs a new version that older blobs do
+//! not carry, and a reader that keeps reading them.
+//!
 //! Loading checks, in order: length >= header, magic, version, declared length,
 //! CRC, then every header field and section entry; op records are checked by
 //! [`crate::graph`]. Any failure is an [`Error`], never a panic.
@@ -39,8 +57,10 @@ use crate::error::{Error, Result};
 
 /// The first eight bytes of every blob.
 pub const MAGIC: [u8; 8] = *b"PANOLOC\0";
-/// The format version this library reads and writes.
-pub const VERSION: u32 = 1;
+/// The newest format version this library reads and writes.
+pub const VERSION: u32 = 2;
+/// The oldest format version this library reads.
+pub const MIN_VERSION: u32 = 1;
 /// Size of the fixed header.
 pub const HEADER_BYTES: usize = 64;
 /// Size of one section-table entry.
@@ -216,6 +236,8 @@ pub struct Section<'a> {
 /// The validated header fields.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Header {
+    /// Format version (`MIN_VERSION ..= VERSION`).
+    pub version: u32,
     /// Which network.
     pub branch: Branch,
     /// Weight precision.
@@ -308,7 +330,8 @@ pub struct Blob<'a> {
 }
 
 impl<'a> Blob<'a> {
-    /// Validates `bytes` as a v1 blob. Does not look inside sections.
+    /// Validates `bytes` as a blob of a version this library reads. Does not
+    /// look inside sections.
     pub fn parse(bytes: &'a [u8]) -> Result<Self> {
         if bytes.len() < HEADER_BYTES {
             return Err(Error::Truncated);
@@ -316,7 +339,7 @@ impl<'a> Blob<'a> {
         if bytes.get(..8) != Some(&MAGIC[..]) {
             return Err(Error::BadMagic);
         }
-        if read_u32(bytes, field::VERSION)? != VERSION {
+        if !(MIN_VERSION..=VERSION).contains(&read_u32(bytes, field::VERSION)?) {
             return Err(Error::UnsupportedVersion);
         }
         let total = read_usize(bytes, field::TOTAL_BYTES)?;
@@ -425,6 +448,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         Branch::Points => dims[0] > 0 && dims[1] == 3 && dims[2] == 0,
     };
     let header = Header {
+        version: read_u32(bytes, field::VERSION)?,
         branch,
         precision,
         spherical: flags & FLAG_SPHERICAL != 0,

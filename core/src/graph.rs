@@ -27,6 +27,38 @@
 //!
 //! Weights are f32 or f16 sections (the blob's precision); biases are f32.
 //! Every tensor is an f32 row-major matrix in the arena; images are HWC.
+//! The int8 ops (codes 9 to 17), whose int8 tensors take one byte per
+//! element, are described under [Int8 ops](#int8-ops) below. An op whose
+//! code is newer than the blob's format version ([`opcode::since`]) is
+//! rejected.
+//!
+//! # Int8 ops
+//!
+//! Every int8 op's word 15 names a parameter section (i32) of
+//! [`QPARAM_HEAD`] header words followed by one pair of words per output (or
+//! feature) channel: `(multiplier, shift)` for int8 outputs, `(f32 scale
+//! bits, 0)` for f32 outputs, and `(f32 scale bits, f32 offset bits)`
+//! ([`crate::kernels::vlad_i8::ChannelAffine`], scale finite and positive,
+//! offset finite) for the feature channels the point tail reads:
+//!
+//! | opcode | dims | sections | header words |
+//! | --- | --- | --- | --- |
+//! | CONV_I8 | h, w, cin, cout | weight i8 `[cout][k*k*cin]`, bias i32, rows table (plain: per-channel padding fill, i8 `[cin]`, optional), exceptions | in zp, out zp, min, max, residual zp, residual multiplier, residual shift |
+//! | MAX_POOL_I8 | h, w, c | -, -, rows table | zp |
+//! | DENSE_I8 | rows, in, out | weight i8 `[out][in]`, bias i32 | in zp, out zp, min, max (flag OUTPUT_F32: f32 output, then the activation in f32) |
+//! | MAX_ROWS_I8 | rows, c | - | (no parameter section) |
+//! | QUANTIZE, DEQUANTIZE | len | - | zp, scale bits |
+//! | GATING_I8 | d | weight i8 `[d][d]`, bias i32 | zp, scale bits of the quantized `y` |
+//! | SQUEEZE_EXCITE_I8 | rows, c, hidden | fc1 f32 `[c][hidden]`, fc2 f32 `[hidden][c]` | - (pairs: the features' channels) |
+//! | NETVLAD_I8 | n, c, k | assign f32 `[k][c]`, assign bias f32 `[k]` (optional), centroids f32 `[k][c]` | - (pairs: the features' channels) |
+//!
+//! SQUEEZE_EXCITE_I8 reads int8 features `[rows][c]` and writes the f32
+//! gates `[c]` ([`crate::kernels::vlad_i8::squeeze_excite_gates_i8`],
+//! `rows <= SE_MAX_ROWS`). NETVLAD_I8 reads int8 features `[n][c]` and,
+//! when word 5 is not [`NONE`], the f32 gates `[c]` of a SQUEEZE_EXCITE_I8 as
+//! its extra input, and writes the f32 `[k][c]` of
+//! [`crate::kernels::vlad_i8::netvlad_i8`] (`n <= VLAD_MAX_POINTS`). Both
+//! take no flags.
 
 use crate::arena::{carve, Region};
 use crate::bytes::{cast, cast_mut};
@@ -79,6 +111,20 @@ pub mod opcode {
     pub const DEQUANTIZE: u32 = 14;
     /// Context gating with int8 weights.
     pub const GATING_I8: u32 = 15;
+    /// Squeeze-and-excitation gates of int8 features (format version 2).
+    pub const SQUEEZE_EXCITE_I8: u32 = 16;
+    /// NetVLAD over int8 features (format version 2).
+    pub const NETVLAD_I8: u32 = 17;
+
+    /// The first format version ([`crate::format`]) that has op `code`, or
+    /// `u32::MAX` for an unknown code.
+    pub const fn since(code: u32) -> u32 {
+        match code {
+            CONV..=GATING_I8 => 1,
+            SQUEEZE_EXCITE_I8 | NETVLAD_I8 => 2,
+            _ => u32::MAX,
+        }
+    }
 }
 
 /// Flag bits (word 1).
@@ -463,6 +509,9 @@ impl<'a> Graph<'a> {
     fn op(&self, index: usize) -> Result<Op<'a>> {
         let r = self.record(index)?;
         let [code, flags, src, dst, scratch, aux, ..] = r.0;
+        if opcode::since(code) > self.blob.header().version {
+            return Err(Error::BadGraph);
+        }
         if code <= opcode::GATING && r.0[15] != 0 {
             return Err(Error::BadGraph);
         }

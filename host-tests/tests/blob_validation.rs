@@ -3,7 +3,8 @@
 //!
 //! The blobs are produced once per test binary by the real weights-tool
 //! conversion of the committed golden checkpoints (64 x 128 spherical image
-//! autoencoder in f32 and f16, point autoencoder in f32). Structural mutations
+//! autoencoder in f32 and f16, point autoencoder in f32; for the int8 point
+//! tail of format version 2, both point models in int8). Structural mutations
 //! recompute the CRC so that they reach the checks behind it.
 
 use std::collections::BTreeMap;
@@ -15,10 +16,11 @@ use panoloc::format::{
     crc32_skipping, field, DType, Precision, HEADER_BYTES, MAX_SECTIONS, OP_RECORD_BYTES,
     SECTION_ENTRY_BYTES,
 };
-use panoloc::graph::{flag, opcode, MAX_DIM, NONE};
+use panoloc::graph::{flag, opcode, MAX_DIM, NONE, QPARAM_HEAD};
+use panoloc::kernels::vlad_i8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
 use panoloc::sphere::{EXCEPTION_OUTSIDE, OUTSIDE, SPHERE_Q};
 use panoloc::{Branch, Error, Model};
-use weights_tool::{convert, AlignedBytes, ImportOptions};
+use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
 
 /// A 16-byte aligned offset far beyond any blob or arena.
 const FAR: u32 = !15;
@@ -37,6 +39,8 @@ struct Blobs {
     image: Vec<u8>,
     image_f16: Vec<u8>,
     points: Vec<u8>,
+    points_i8: Vec<u8>,
+    points_plain_i8: Vec<u8>,
 }
 
 fn blobs() -> &'static Blobs {
@@ -47,10 +51,19 @@ fn blobs() -> &'static Blobs {
                 .unwrap_or_else(|e| panic!("converting {name}: {e:#}"))
                 .0
         };
+        let calib = host_tests::point_inputs(&host_tests::golden("extra_points.npy"))
+            .expect("golden calibration points");
+        let int8 = |name: &str| {
+            convert_int8(&host_tests::golden(name), &OPTS, &calib[..8], false)
+                .unwrap_or_else(|e| panic!("converting {name} to int8: {e:#}"))
+                .0
+        };
         Blobs {
             image: conv("image_ae_spherical.pth.tar", Precision::F32),
             image_f16: conv("image_ae_spherical.pth.tar", Precision::F16),
             points: conv("point_ae.ckpt", Precision::F32),
+            points_i8: int8("point_ae.ckpt"),
+            points_plain_i8: int8("point_plain.ckpt"),
         }
     })
 }
@@ -68,6 +81,15 @@ fn image_f16() -> &'static [u8] {
 /// The f32 point-cloud blob.
 fn points() -> &'static [u8] {
     &blobs().points
+}
+
+/// The int8 point blobs (format version 2): with squeeze-and-excitation
+/// (SQUEEZE_EXCITE_I8 then a gated NETVLAD_I8) and without (NETVLAD_I8 alone).
+fn int8_point_blobs() -> [(&'static str, &'static [u8]); 2] {
+    [
+        ("points ae int8", &blobs().points_i8),
+        ("points plain int8", &blobs().points_plain_i8),
+    ]
 }
 
 /// All three blobs with a name for messages.
@@ -1302,4 +1324,215 @@ fn fuzz_point_blob() {
         0xD1B5_4A32_D192_ED03,
     );
     report("points", &s);
+}
+
+// ---------------------------------------------------------------------------
+// 7. The int8 point tail (format version 2)
+// ---------------------------------------------------------------------------
+
+/// The int8 point blobs load, say format version 2 (they use its ops) and
+/// run; the float blobs still say version 1.
+#[test]
+fn int8_point_blobs_are_version_2() {
+    for (name, blob) in all_blobs() {
+        assert_eq!(get(blob, field::VERSION), 1, "{name}");
+    }
+    for (name, blob) in int8_point_blobs() {
+        assert_eq!(load(blob), Ok(()), "{name}");
+        assert_eq!(get(blob, field::VERSION), 2, "{name}");
+        find_op(blob, |r| r[0] == opcode::NETVLAD_I8);
+        let aligned = AlignedBytes::new(blob);
+        let model = Model::from_blob(aligned.bytes()).unwrap();
+        let mut arena = vec![0u8; model.arena_bytes()];
+        let mut out = vec![0.0; model.descriptor_len()];
+        let input = point_input(model.input_len());
+        assert_eq!(
+            embed(&model, &input, &mut arena, &mut out),
+            Ok(()),
+            "{name}"
+        );
+        assert!(out.iter().all(|v| v.is_finite()), "{name}");
+    }
+    find_op(&blobs().points_i8, |r| r[0] == opcode::SQUEEZE_EXCITE_I8);
+}
+
+/// A blob stamped with a version older than one of its ops is `BadGraph`;
+/// versions outside `MIN_VERSION ..= VERSION` are `UnsupportedVersion`.
+#[test]
+fn ops_newer_than_the_blob_version_are_bad_graph() {
+    for (name, blob) in int8_point_blobs() {
+        let b = edit(blob, |b| put(b, field::VERSION, 1));
+        expect(&b, Error::BadGraph, &format!("{name} as version 1"));
+        for v in [0, 3, u32::MAX] {
+            let b = edit(blob, |b| put(b, field::VERSION, v));
+            expect(
+                &b,
+                Error::UnsupportedVersion,
+                &format!("{name} as version {v}"),
+            );
+        }
+    }
+    // A version-1 blob may be stamped 2.
+    for (name, blob) in all_blobs() {
+        let b = edit(blob, |b| put(b, field::VERSION, 2));
+        assert_eq!(load(&b), Ok(()), "{name} as version 2");
+    }
+}
+
+/// Every field of the SQUEEZE_EXCITE_I8 and NETVLAD_I8 records: flags, dims
+/// (zero, above the limits), sections (missing, wrong dtype or length,
+/// unused slots set), the parameter section (missing, wrong length, an
+/// invalid channel scale or offset), the gates input, the scratch, and
+/// overlapping regions are `BadGraph`.
+#[test]
+fn bad_int8_tail_records_are_bad_graph() {
+    for (name, blob) in int8_point_blobs() {
+        let arena = get(blob, field::ARENA_BYTES);
+        let secs = sections(blob);
+        let count = secs.len() as u32;
+        for i in 0..op_count(blob) {
+            let r = op(blob, i);
+            if r[0] != opcode::NETVLAD_I8 && r[0] != opcode::SQUEEZE_EXCITE_I8 {
+                continue;
+            }
+            let at = |word| op_word(blob, i, word);
+            let s0 = secs[r[11] as usize];
+            let other = |len: usize| {
+                (1..secs.len())
+                    .find(|&j| secs[j].elems != len && secs[j].dtype == DType::F32.code())
+                    .unwrap() as u32
+            };
+            let params = secs[r[15] as usize];
+            let wrong_params = (1..secs.len())
+                .find(|&j| secs[j].dtype == DType::I32.code() && secs[j].elems != params.elems)
+                .unwrap() as u32;
+            let mut cases: Vec<(String, usize, u32)> = vec![
+                ("flag relu".into(), at(1), flag::RELU),
+                ("flag normalize".into(), at(1), flag::NORMALIZE_INPUT),
+                ("flag output f32".into(), at(1), flag::OUTPUT_F32),
+                ("dim 0 zero".into(), at(6), 0),
+                ("dim 1 zero".into(), at(7), 0),
+                ("dim 2 zero".into(), at(8), 0),
+                ("dim 2 > MAX_DIM".into(), at(8), MAX_DIM as u32 + 1),
+                ("dim 0 doubled".into(), at(6), 2 * r[6]),
+                ("dim 1 halved".into(), at(7), r[7] / 2),
+                ("s0 NONE".into(), at(11), NONE),
+                ("s0 = ops".into(), at(11), 0),
+                ("s0 = count".into(), at(11), count),
+                ("s0 wrong length".into(), at(11), other(s0.elems)),
+                ("s0 = params (i32)".into(), at(11), r[15]),
+                ("s1 = count".into(), at(12), count),
+                ("s1 = params (i32)".into(), at(12), r[15]),
+                ("s3 set".into(), at(14), r[11]),
+                ("params NONE".into(), at(15), NONE),
+                ("params = ops".into(), at(15), 0),
+                ("params = s0 (f32)".into(), at(15), r[11]),
+                ("params wrong length".into(), at(15), wrong_params),
+                ("scratch NONE".into(), at(4), NONE),
+                ("scratch at arena end".into(), at(4), arena),
+                ("scratch misaligned".into(), at(4), r[4] + 4),
+                ("scratch = src".into(), at(4), r[2]),
+                ("dst = src".into(), at(3), r[2]),
+                ("dst NONE".into(), at(3), NONE),
+                ("src far".into(), at(2), FAR),
+            ];
+            if r[0] == opcode::SQUEEZE_EXCITE_I8 {
+                cases.extend([
+                    ("s1 NONE".into(), at(12), NONE),
+                    ("s2 set".into(), at(13), r[11]),
+                    ("aux set".into(), at(5), r[3]),
+                    ("rows > SE_MAX_ROWS".into(), at(6), SE_MAX_ROWS as u32 + 1),
+                ]);
+            } else {
+                cases.extend([
+                    ("s2 NONE".into(), at(13), NONE),
+                    (
+                        "s2 wrong length".into(),
+                        at(13),
+                        other(secs[r[13] as usize].elems),
+                    ),
+                    (
+                        "n > VLAD_MAX_POINTS".into(),
+                        at(6),
+                        VLAD_MAX_POINTS as u32 + 1,
+                    ),
+                    ("opcode NETVLAD".into(), at(0), opcode::NETVLAD),
+                ]);
+                if r[5] != NONE {
+                    cases.extend([
+                        ("gates misaligned".into(), at(5), r[5] + 4),
+                        ("gates far".into(), at(5), FAR),
+                        ("gates at arena end".into(), at(5), arena),
+                        ("gates = src".into(), at(5), r[2]),
+                        ("gates = dst".into(), at(5), r[3]),
+                        ("gates = scratch".into(), at(5), r[4]),
+                    ]);
+                } else {
+                    cases.push(("gates far".into(), at(5), FAR));
+                }
+            }
+            for (what, word_at, value) in cases {
+                let b = edit(blob, |b| put(b, word_at, value));
+                let what = format!("{name} op {i} (opcode {}) {what} = {value:#x}", r[0]);
+                expect(&b, Error::BadGraph, &what);
+            }
+            // Channel quantizations that are not a finite positive scale and
+            // a finite offset.
+            let first = params.offset + 4 * QPARAM_HEAD;
+            let last = params.end() - 8;
+            for (what, word_at, value) in [
+                ("scale 0", first, 0f32),
+                ("scale -1", first, -1.0),
+                ("scale NaN", last, f32::NAN),
+                ("scale inf", first, f32::INFINITY),
+                ("offset inf", first + 4, f32::NEG_INFINITY),
+                ("offset NaN", last + 4, f32::NAN),
+            ] {
+                let b = edit(blob, |b| put(b, word_at, value.to_bits()));
+                expect(&b, Error::BadGraph, &format!("{name} op {i} {what}"));
+            }
+        }
+    }
+}
+
+/// The output stage of an int8-output DENSE_I8 is checked at load, not
+/// first when it runs: a zero point outside -128..=127, min > max, or a
+/// per-channel requantization with a negative multiplier or a shift outside
+/// -31..=30 is `BadGraph`.
+#[test]
+fn bad_int8_output_stages_are_bad_graph() {
+    for (name, blob) in int8_point_blobs() {
+        let secs = sections(blob);
+        let i = find_op(blob, |r| {
+            r[0] == opcode::DENSE_I8 && r[1] & flag::OUTPUT_F32 == 0
+        });
+        let params = secs[op(blob, i)[15] as usize];
+        let head = |w: usize| params.offset + 4 * w;
+        let channel = params.offset + 4 * QPARAM_HEAD;
+        let last = params.end() - 8;
+        let min = get(blob, head(2));
+        for (what, at, value) in [
+            ("input zp 128", head(0), 128),
+            ("output zp -129", head(1), (-129i32) as u32),
+            ("min > max", head(3), min.wrapping_sub(1)),
+            ("multiplier < 0", channel, (-1i32) as u32),
+            ("shift 31", channel + 4, 31),
+            ("shift -32", last + 4, (-32i32) as u32),
+        ] {
+            let b = edit(blob, |b| put(b, at, value));
+            expect(&b, Error::BadGraph, &format!("{name} op {i} {what}"));
+        }
+    }
+}
+
+/// [`fuzz_iterations`] random multi-byte mutations (CRC recomputed) of the
+/// int8 point blobs: loading and, if it loads, running never panics.
+#[test]
+fn fuzz_int8_point_blobs() {
+    let s = fuzz(
+        &int8_point_blobs(),
+        fuzz_iterations(),
+        0x6A09_E667_F3BC_C908,
+    );
+    report("int8 points", &s);
 }

@@ -83,7 +83,7 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
         };
         let params = elems(r[11])
             + elems(r[12])
-            + if r[0] == opcode::NETVLAD {
+            + if r[0] == opcode::NETVLAD || r[0] == opcode::NETVLAD_I8 {
                 elems(r[13])
             } else {
                 0
@@ -194,6 +194,18 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
                 vec![d(0)],
                 (d(0) * d(0)) as u64,
             ),
+            opcode::SQUEEZE_EXCITE_I8 => (
+                "squeeze_excite_i8 gates".into(),
+                vec![d(0), d(1)],
+                vec![d(1)],
+                (2 * d(1) * d(2) + d(0) * d(1)) as u64,
+            ),
+            opcode::NETVLAD_I8 => (
+                "netvlad_i8".into(),
+                vec![d(0), d(1)],
+                vec![d(2) * d(1)],
+                (2 * d(0) * d(1) * d(2)) as u64,
+            ),
             other => (format!("op {other}"), vec![], vec![], 0),
         };
         let (scale, zero_point) = int8_output(&blob, &r);
@@ -244,7 +256,11 @@ fn int8_output(blob: &Blob<'_>, r: &[u32; 16]) -> (Option<f32>, Option<i32>) {
     };
     match r[0] {
         opcode::CONV_I8 => (scale(7), head(1)),
-        opcode::DENSE_I8 if r[1] & flag::OUTPUT_F32 == 0 => (scale(4), head(1)),
+        // A zero scale word: quantized per channel (no one scale or zero point).
+        opcode::DENSE_I8 if r[1] & flag::OUTPUT_F32 == 0 => match scale(4) {
+            Some(s) => (Some(s), head(1)),
+            None => (None, None),
+        },
         opcode::QUANTIZE | opcode::DEQUANTIZE => (scale(1), head(0)),
         opcode::MAX_POOL_I8 => (None, head(0)),
         _ => (None, None),

@@ -4,6 +4,7 @@
 pub mod blob_file;
 pub mod calibrate;
 pub mod checkpoint;
+pub mod features;
 pub mod fold;
 pub mod import;
 pub mod inputs;
@@ -61,7 +62,8 @@ pub fn convert_int8_state_dict(
     let variant = Variant::detect(sd)?;
     let net = import::import(sd, opts)?;
     let ranges = calibrate::calibrate(&net, calibration)?;
-    let qnet = quantize_net::quantize_network(&net, &ranges, u8_input)?;
+    let features = features::feature_ranges(&net, calibration)?;
+    let qnet = quantize_net::quantize_network(&net, &ranges, &features, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
 }

@@ -56,6 +56,19 @@ pub struct QParams {
     pub zero_point: i32,
 }
 
+/// The output of a [`Layer::DenseI8`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum DenseOutput {
+    /// f32: the dequantized accumulators, then the activation.
+    F32,
+    /// Int8, quantized per tensor.
+    Tensor(QParams),
+    /// Int8, quantized per channel around a per-channel centre (no
+    /// activation): entry `ch` is `(scale, offset)`, channel `ch`'s real
+    /// value being `scale * q + offset` with `q` in `-127 ..= 127`.
+    Channels(Vec<(f32, f32)>),
+}
+
 /// Int8 weights of a layer: `[out][inp]` (each output channel contiguous)
 /// with per-output-channel scales.
 #[derive(Clone, Debug, PartialEq)]
@@ -182,7 +195,7 @@ pub enum Layer {
         c: usize,
         q: QParams,
     },
-    /// Int8 per-row dense layer; int8 output, or f32 when `output` is `None`.
+    /// Int8 per-row dense layer; int8 or f32 output.
     DenseI8 {
         src: Value,
         dst: Value,
@@ -192,7 +205,7 @@ pub enum Layer {
         weight: QWeights,
         bias: Option<Vec<f32>>,
         input: QParams,
-        output: Option<QParams>,
+        output: DenseOutput,
         act: Act,
     },
     /// Int8 max over rows.
@@ -211,6 +224,37 @@ pub enum Layer {
         bias: Vec<f32>,
         input: QParams,
     },
+    /// The squeeze-and-excitation gates `[c]` (f32) of int8 features
+    /// `[rows][c]` whose channel `ch` is `features[ch].0 * q +
+    /// features[ch].1`; the features are left as they are, and the
+    /// [`Layer::NetVladI8`] reading them applies the gates. fc1 `[c][hidden]`,
+    /// fc2 `[hidden][c]`.
+    SqueezeExciteI8 {
+        src: Value,
+        dst: Value,
+        rows: usize,
+        c: usize,
+        hidden: usize,
+        fc1: Vec<f32>,
+        fc2: Vec<f32>,
+        features: Vec<(f32, f32)>,
+    },
+    /// NetVLAD (without input normalisation) over int8 features (channels as
+    /// in [`Layer::SqueezeExciteI8`]), times the optional gates of a
+    /// [`Layer::SqueezeExciteI8`]; assign `[c][k]`, centroids `[k][c]`, as
+    /// [`Layer::NetVlad`].
+    NetVladI8 {
+        src: Value,
+        gates: Option<Value>,
+        dst: Value,
+        n: usize,
+        c: usize,
+        k: usize,
+        assign: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        centroids: Vec<f32>,
+        features: Vec<(f32, f32)>,
+    },
 }
 
 impl Layer {
@@ -222,6 +266,7 @@ impl Layer {
                 std::iter::once(*src).chain(residual.map(|r| r.0)).collect()
             }
             Layer::Transform { src, matrix, .. } => vec![*src, *matrix],
+            Layer::NetVladI8 { src, gates, .. } => std::iter::once(*src).chain(*gates).collect(),
             Layer::SqueezeExcite { x, .. } => vec![*x],
             Layer::MaxPool { src, .. }
             | Layer::Dense { src, .. }
@@ -233,7 +278,8 @@ impl Layer {
             | Layer::MaxPoolI8 { src, .. }
             | Layer::DenseI8 { src, .. }
             | Layer::MaxRowsI8 { src, .. }
-            | Layer::GatingI8 { src, .. } => vec![*src],
+            | Layer::GatingI8 { src, .. }
+            | Layer::SqueezeExciteI8 { src, .. } => vec![*src],
         }
     }
 
@@ -254,7 +300,9 @@ impl Layer {
             | Layer::MaxPoolI8 { dst, .. }
             | Layer::DenseI8 { dst, .. }
             | Layer::MaxRowsI8 { dst, .. }
-            | Layer::GatingI8 { dst, .. } => *dst,
+            | Layer::GatingI8 { dst, .. }
+            | Layer::SqueezeExciteI8 { dst, .. }
+            | Layer::NetVladI8 { dst, .. } => *dst,
         }
     }
 
@@ -276,6 +324,8 @@ impl Layer {
             Layer::DenseI8 { .. } => "dense_i8",
             Layer::MaxRowsI8 { .. } => "max_rows_i8",
             Layer::GatingI8 { .. } => "gating_i8",
+            Layer::SqueezeExciteI8 { .. } => "squeeze_excite_i8",
+            Layer::NetVladI8 { .. } => "netvlad_i8",
         }
     }
 }

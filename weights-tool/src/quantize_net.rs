@@ -2,14 +2,19 @@
 //! the backbone and the per-point layers become int8 ops, the large matrices
 //! (hidden1, gating, transform-net FCs) int8 weights, and the small,
 //! precision-sensitive tail (normalisations, softmax, SE, the transforms)
-//! stays f32, with quantize / dequantize ops where the two meet.
+//! stays f32, with quantize / dequantize ops where the two meet. The point
+//! branch's NetVLAD (and the SE before it) read the int8 per-point features
+//! directly ([`Layer::NetVladI8`], [`Layer::SqueezeExciteI8`]), so that the
+//! `n x c` features are never widened to f32.
 
 use std::collections::{HashMap, HashSet};
 
 use anyhow::{ensure, Result};
 use panoloc::kernels::gemm::Act;
+use panoloc::kernels::vlad_i8::VLAD_MAX_POINTS;
 
-use crate::network::{Layer, Network, QParams, QWeights, Value};
+use crate::features::{channel_quantization, FeatureRanges};
+use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Value};
 use crate::quantize::{quantize_weights, Range};
 
 /// Maps values of the float network to their twins in the int8 one.
@@ -19,6 +24,11 @@ struct Builder<'a> {
     old: &'a Network,
     int8: HashMap<Value, (Value, QParams)>,
     float: HashMap<Value, Value>,
+    /// Old values squeeze-excited in place, whose int8 twin still holds the
+    /// features before the SE: the value of the SE's gates.
+    gates: HashMap<Value, Value>,
+    /// Int8 twins quantized per channel: value and channels.
+    channels: HashMap<Value, (Value, Vec<(f32, f32)>)>,
 }
 
 fn qweights(w: &[f32], inp: usize, out: usize) -> QWeights {
@@ -69,6 +79,18 @@ impl Builder<'_> {
         (v, q)
     }
 
+    /// The int8 twin of the `c`-channel features `v` and the `(scale,
+    /// offset)` of each channel (`x = scale * q + offset`): per channel if
+    /// its producer quantized it so, else per tensor.
+    fn features(&mut self, v: Value, c: usize) -> (Value, Vec<(f32, f32)>) {
+        if let Some(f) = self.channels.get(&v) {
+            return f.clone();
+        }
+        let (q, p) = self.int8_params(v);
+        let offset = -(p.scale as f64 * p.zero_point as f64) as f32;
+        (q, vec![(p.scale, offset); c])
+    }
+
     fn new_float(&mut self, old: Value) -> Value {
         let v = self.net.value(self.old.values[old]);
         self.float.insert(old, v);
@@ -103,10 +125,17 @@ fn fold_normalization(
 }
 
 /// The int8 network of `net`, with activation scales from `ranges` (one per
-/// value of `net`, see [`crate::calibrate::calibrate`]). With `u8_input` (image
-/// branch), the network takes raw u8 RGB and the reference's normalisation is
-/// folded into the first convolution.
-pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Result<Network> {
+/// value of `net`, see [`crate::calibrate::calibrate`]); the NetVLAD
+/// features in `features` ([`crate::features::feature_ranges`]) are
+/// quantized per channel when a dense layer without activation produces
+/// them. With `u8_input` (image branch), the network takes raw u8 RGB and
+/// the reference's normalisation is folded into the first convolution.
+pub fn quantize_network(
+    net: &Network,
+    ranges: &[Range],
+    features: &FeatureRanges,
+    u8_input: bool,
+) -> Result<Network> {
     ensure!(
         !u8_input || net.branch == panoloc::Branch::Image,
         "u8 input is for the image branch"
@@ -115,15 +144,42 @@ pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Resu
         ranges.len() == net.values.len(),
         "one calibration range per value needed"
     );
+    // Features that only a NetVLAD without input normalisation reads (after
+    // an optional SE in place): they stay int8, and the NetVLAD reads them so
+    // (up to the point count the int8 NetVLAD takes).
+    let int8_tail: HashSet<Value> = net
+        .layers
+        .iter()
+        .filter_map(|node| match &node.layer {
+            Layer::NetVlad {
+                src,
+                normalize: false,
+                n,
+                ..
+            } if *n <= VLAD_MAX_POINTS => Some(*src),
+            _ => None,
+        })
+        .filter(|&v| {
+            net.layers.iter().all(|node| match &node.layer {
+                // An SE of `v` (in place) becomes the gates of the NetVLAD.
+                Layer::SqueezeExcite { .. } => true,
+                Layer::NetVlad { src, normalize, .. } if *src == v => !normalize,
+                other => !other.reads().contains(&v),
+            })
+        })
+        .collect();
     // Values read by float ops: layers producing them give f32 outputs.
     let mut float_readers: HashSet<Value> = HashSet::from([net.output]);
     for node in &net.layers {
         match &node.layer {
             Layer::Transform { src, matrix, .. } => float_readers.extend([*src, *matrix]),
-            Layer::SqueezeExcite { x, .. } => {
+            Layer::SqueezeExcite { x, .. } if !int8_tail.contains(x) => {
                 float_readers.insert(*x);
             }
-            Layer::NetVlad { src, .. } | Layer::Gating { src, .. } => {
+            Layer::NetVlad { src, .. } if !int8_tail.contains(src) => {
+                float_readers.insert(*src);
+            }
+            Layer::Gating { src, .. } => {
                 float_readers.insert(*src);
             }
             _ => {}
@@ -135,6 +191,8 @@ pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Resu
         old: net,
         int8: HashMap::new(),
         float: HashMap::from([(net.input, 0)]),
+        gates: HashMap::new(),
+        channels: HashMap::new(),
     };
     b.net.spherical = net.spherical;
     b.net.attention = net.attention;
@@ -247,11 +305,20 @@ pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Resu
             } => {
                 let (src, input) = b.int8_params(*src);
                 let f32_out = float_readers.contains(dst) || *act == Act::Sigmoid;
+                let per_channel = features
+                    .get(dst)
+                    .filter(|r| int8_tail.contains(dst) && *act == Act::None && r.len() == *out);
                 let (new_dst, output) = if f32_out {
-                    (b.new_float(*dst), None)
+                    (b.new_float(*dst), DenseOutput::F32)
+                } else if let Some(r) = per_channel {
+                    let pairs: Vec<(f32, f32)> =
+                        r.iter().map(|&r| channel_quantization(r)).collect();
+                    let v = b.net.value_i8(rows * out);
+                    b.channels.insert(*dst, (v, pairs.clone()));
+                    (v, DenseOutput::Channels(pairs))
                 } else {
                     let (v, q) = b.new_int8(*dst);
-                    (v, Some(q))
+                    (v, DenseOutput::Tensor(q))
                 };
                 let weight = qweights(weight, *inp, *out);
                 let layer = Layer::DenseI8 {
@@ -322,6 +389,31 @@ pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Resu
                 hidden,
                 fc1,
                 fc2,
+            } if int8_tail.contains(x) => {
+                let (src, features) = b.features(*x, *c);
+                let dst = b.net.value(*c);
+                b.gates.insert(*x, dst);
+                b.net.push(
+                    format!("{name}.gates"),
+                    Layer::SqueezeExciteI8 {
+                        src,
+                        dst,
+                        rows: *rows,
+                        c: *c,
+                        hidden: *hidden,
+                        fc1: fc1.clone(),
+                        fc2: fc2.clone(),
+                        features,
+                    },
+                );
+            }
+            Layer::SqueezeExcite {
+                x,
+                rows,
+                c,
+                hidden,
+                fc1,
+                fc2,
             } => {
                 let fx = b.float(*x);
                 b.int8.remove(x); // the SE rescales x in place: its int8 twin is stale
@@ -336,6 +428,34 @@ pub fn quantize_network(net: &Network, ranges: &[Range], u8_input: bool) -> Resu
                         fc2: fc2.clone(),
                     },
                 );
+            }
+            Layer::NetVlad {
+                src,
+                dst,
+                n,
+                c,
+                k,
+                assign,
+                bias,
+                centroids,
+                ..
+            } if int8_tail.contains(src) => {
+                let gates = b.gates.get(src).copied();
+                let (q, features) = b.features(*src, *c);
+                let dst = b.new_float(*dst);
+                let layer = Layer::NetVladI8 {
+                    src: q,
+                    gates,
+                    dst,
+                    n: *n,
+                    c: *c,
+                    k: *k,
+                    assign: assign.clone(),
+                    bias: bias.clone(),
+                    centroids: centroids.clone(),
+                    features,
+                };
+                b.net.push(name, layer);
             }
             Layer::NetVlad {
                 src,

@@ -8,7 +8,7 @@ use panoloc::format::Precision;
 use serde::Serialize;
 
 use crate::blob_file::AlignedBytes;
-use crate::network::{Layer, Network, QParams, Value};
+use crate::network::{DenseOutput, Layer, Network, Value};
 use crate::write::{write_blob, BlobStats};
 
 /// Agreement of one layer's output.
@@ -42,24 +42,39 @@ fn read_f32(arena: &[u8], at: usize, len: usize) -> Vec<f32> {
         .collect()
 }
 
+/// How an int8 value is dequantized.
+#[derive(Clone, Debug)]
+enum Dequant {
+    /// `scale * (q - zero_point)`.
+    Tensor(f32, i32),
+    /// `scale * q + offset` per channel, the channels cycling along a row.
+    Channels(Vec<(f32, f32)>),
+}
+
 /// The quantization of every int8 value of `net`.
-fn int8_params(net: &Network) -> HashMap<Value, QParams> {
+fn int8_params(net: &Network) -> HashMap<Value, Dequant> {
     let mut q = HashMap::new();
     for node in &net.layers {
         match &node.layer {
-            Layer::Quantize { dst, q: p, .. } | Layer::MaxPoolI8 { dst, q: p, .. } => {
-                q.insert(*dst, *p);
-            }
-            Layer::ConvI8 { dst, output, .. }
+            Layer::Quantize { dst, q: p, .. }
+            | Layer::MaxPoolI8 { dst, q: p, .. }
+            | Layer::ConvI8 { dst, output: p, .. }
             | Layer::DenseI8 {
                 dst,
-                output: Some(output),
+                output: DenseOutput::Tensor(p),
                 ..
             } => {
-                q.insert(*dst, *output);
+                q.insert(*dst, Dequant::Tensor(p.scale, p.zero_point));
+            }
+            Layer::DenseI8 {
+                dst,
+                output: DenseOutput::Channels(ch),
+                ..
+            } => {
+                q.insert(*dst, Dequant::Channels(ch.clone()));
             }
             Layer::MaxRowsI8 { src, dst, .. } => {
-                if let Some(&p) = q.get(src) {
+                if let Some(p) = q.get(src).cloned() {
                     q.insert(*dst, p);
                 }
             }
@@ -126,10 +141,16 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
             };
             let v = node.layer.writes();
             let at = stats.value_offsets[v];
+            let bytes = &arena[at..at + int8.values[v]];
             let have: Vec<f32> = match qparams.get(&v) {
-                Some(q) if int8.int8[v] => arena[at..at + int8.values[v]]
+                Some(Dequant::Tensor(scale, zp)) if int8.int8[v] => bytes
                     .iter()
-                    .map(|&b| q.scale * (b as i8 as i32 - q.zero_point) as f32)
+                    .map(|&b| scale * (b as i8 as i32 - zp) as f32)
+                    .collect(),
+                Some(Dequant::Channels(ch)) if int8.int8[v] => bytes
+                    .iter()
+                    .zip(ch.iter().cycle())
+                    .map(|(&b, &(scale, offset))| scale * f32::from(b as i8) + offset)
                     .collect(),
                 _ => read_f32(arena, at, int8.values[v]),
             };

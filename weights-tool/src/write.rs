@@ -7,7 +7,7 @@ use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTIO
 use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
 
-use crate::network::{Layer, Network, QParams, QWeights, Sampling, Window};
+use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Sampling, Window};
 use crate::plan::{peak_live_bytes, plan, Buffer};
 use crate::quantize::quantize_multiplier;
 use crate::sphere_grid::{build_bilinear, build_nearest};
@@ -376,25 +376,46 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::DENSE_I8;
             w[1] = act_flags(*act)
-                | if output.is_none() {
+                | if *output == DenseOutput::F32 {
                     flag::OUTPUT_F32
                 } else {
                     0
                 };
             dims(&mut w, &[*rows, *inp, *out]);
             w[11] = s.i8s(&weight.values);
-            let zeros = vec![0.0; *out];
-            w[12] = s.i32s(&quantize_bias(
-                bias.as_deref().unwrap_or(&zeros),
-                *input,
-                weight,
-                *inp,
-            ));
-            let (out_zp, (min, max)) = output.map_or((0, (-128, 127)), |o| {
-                (o.zero_point, clamp(*act == Act::Relu, &o))
-            });
-            let requant = requants(*input, weight, *output);
-            let out_scale = output.map_or(0, |o| o.scale.to_bits() as i32); // for `inspect`
+            let mut real_bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
+            if let DenseOutput::Channels(ch) = output {
+                anyhow::ensure!(
+                    *act == Act::None && ch.len() == *out,
+                    "a per-channel output needs one quantization per channel and no activation"
+                );
+                // Each channel's int8 value is centred on its offset.
+                real_bias
+                    .iter_mut()
+                    .zip(ch)
+                    .for_each(|(b, &(_, offset))| *b -= offset);
+            }
+            w[12] = s.i32s(&quantize_bias(&real_bias, *input, weight, *inp));
+            let (out_zp, (min, max), requant, out_scale) = match output {
+                DenseOutput::F32 => (0, (-128, 127), requants(*input, weight, None), 0),
+                DenseOutput::Tensor(o) => (
+                    o.zero_point,
+                    clamp(*act == Act::Relu, o),
+                    requants(*input, weight, Some(*o)),
+                    o.scale.to_bits() as i32, // for `inspect`
+                ),
+                DenseOutput::Channels(ch) => {
+                    let requant = weight
+                        .scales
+                        .iter()
+                        .zip(ch)
+                        .map(|(&sw, &(scale, _))| {
+                            quantize_multiplier(input.scale as f64 * sw as f64 / scale as f64)
+                        })
+                        .collect();
+                    (0, (-127, 127), requant, 0)
+                }
+            };
             w[15] = s.params(&[input.zero_point, out_zp, min, max, out_scale], &requant);
         }
         Layer::MaxRowsI8 { rows, c, .. } => {
@@ -417,8 +438,57 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
             let requant = requants(*input, weight, None);
             w[15] = s.params(&[input.zero_point, input.scale.to_bits() as i32], &requant);
         }
+        Layer::SqueezeExciteI8 {
+            rows,
+            c,
+            hidden,
+            fc1,
+            fc2,
+            features,
+            ..
+        } => {
+            w[0] = opcode::SQUEEZE_EXCITE_I8;
+            w[1] = 0;
+            dims(&mut w, &[*rows, *c, *hidden]);
+            w[11] = s.f32s(fc1);
+            w[12] = s.f32s(fc2);
+            w[15] = s.params(&[], &channel_pairs(features, *c)?);
+        }
+        Layer::NetVladI8 {
+            n,
+            c,
+            k,
+            assign,
+            bias,
+            centroids,
+            features,
+            ..
+        } => {
+            w[0] = opcode::NETVLAD_I8;
+            w[1] = 0;
+            dims(&mut w, &[*n, *c, *k]);
+            // The kernel reads the assignment cluster-major.
+            let (c, k) = (*c, *k);
+            let cluster_major: Vec<f32> = (0..k * c).map(|i| assign[(i % c) * k + i / c]).collect();
+            w[11] = s.f32s(&cluster_major);
+            w[12] = s.opt_f32s(bias);
+            w[13] = s.f32s(centroids);
+            w[15] = s.params(&[], &channel_pairs(features, c)?);
+        }
     }
     Ok(OpRecord(w))
+}
+
+/// The `(scale bits, offset bits)` words of `c` feature channels.
+fn channel_pairs(features: &[(f32, f32)], c: usize) -> Result<Vec<(i32, i32)>> {
+    anyhow::ensure!(
+        features.len() == c,
+        "one quantization per feature channel needed"
+    );
+    Ok(features
+        .iter()
+        .map(|&(scale, offset)| (scale.to_bits() as i32, offset.to_bits() as i32))
+        .collect())
 }
 
 /// Serialises `net` with weights in `precision`; returns the blob and its sizes.
@@ -489,6 +559,7 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
             Layer::Conv { src, residual, .. } => (*src, *residual),
             Layer::Transform { src, matrix, .. } => (*src, Some(*matrix)),
             Layer::ConvI8 { src, residual, .. } => (*src, residual.map(|r| r.0)),
+            Layer::NetVladI8 { src, gates, .. } => (*src, *gates),
             other => (other.reads()[0], None),
         };
         r.0[2] = offset(src);
@@ -535,7 +606,13 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         } else {
             0
         };
-    put(field::VERSION, format::VERSION);
+    // The lowest format version that has every op of the blob.
+    let version = records
+        .iter()
+        .map(|r| opcode::since(r.0[0]))
+        .fold(format::MIN_VERSION, u32::max);
+    anyhow::ensure!(version <= format::VERSION, "unknown op code");
+    put(field::VERSION, version);
     put(field::TOTAL_BYTES, total);
     put(field::BRANCH, net.branch.code());
     put(field::FLAGS, flags);

@@ -1,17 +1,5 @@
-//! The int8 ops of the op list: decoding, validation and execution.
-//!
-//! Every int8 op's word 15 names a parameter section (i32) of
-//! [`QPARAM_HEAD`] header words followed by one `(multiplier, shift)` pair per
-//! output channel (for f32 outputs: `(f32 scale bits, 0)`):
-//!
-//! | opcode | dims | sections | header words |
-//! | --- | --- | --- | --- |
-//! | CONV_I8 | h, w, cin, cout | weight i8 `[cout][k*k*cin]`, bias i32, rows table (plain: per-channel padding fill, i8 `[cin]`, optional), exceptions | in zp, out zp, min, max, residual zp, residual multiplier, residual shift |
-//! | MAX_POOL_I8 | h, w, c | -, -, rows table | zp |
-//! | DENSE_I8 | rows, in, out | weight i8 `[out][in]`, bias i32 | in zp, out zp, min, max (flag OUTPUT_F32: f32 output, then the activation in f32) |
-//! | MAX_ROWS_I8 | rows, c | - | (no parameter section) |
-//! | QUANTIZE, DEQUANTIZE | len | - | zp, scale bits |
-//! | GATING_I8 | d | weight i8 `[d][d]`, bias i32 | zp, scale bits of the quantized `y` |
+//! The int8 ops of the op list: decoding, validation and execution (the
+//! records are documented in [`crate::graph`], section "Int8 ops").
 
 use super::{align_up, carve, flag, opcode, prod, Graph, Region, Sampler, NONE};
 use crate::bytes::{cast, cast_mut};
@@ -24,6 +12,10 @@ use crate::kernels::int8::{
     quantize, OutputStage, Requant, Residual,
 };
 use crate::kernels::vector::sigmoid;
+use crate::kernels::vlad_i8::{
+    netvlad_i8, netvlad_i8_scratch_bytes, squeeze_excite_gates_i8, squeeze_excite_i8_scratch_bytes,
+    ChannelAffine, VladI8Weights, SE_MAX_ROWS, VLAD_MAX_POINTS,
+};
 use crate::sphere::{BilinearTap, SphereGeom};
 
 /// Header words of an int8 parameter section.
@@ -61,6 +53,28 @@ impl Params<'_> {
             return Err(Error::BadGraph);
         }
         Ok((lo as i8, hi as i8))
+    }
+
+    /// Checks at load what the int8 output stage checks when it runs: zero
+    /// points, clamp bounds and every per-channel [`Requant`] (and, with a
+    /// residual, its zero point and requantization).
+    fn check_int8_output(&self, residual: bool) -> Result<()> {
+        self.zp(0)?;
+        self.zp(1)?;
+        self.clamp()?;
+        let residual_ok = !residual || {
+            self.zp(4)?;
+            Requant {
+                multiplier: self.head[5],
+                shift: self.head[6],
+            }
+            .is_valid()
+        };
+        if residual_ok && self.channels.iter().all(|r| r.is_valid()) {
+            Ok(())
+        } else {
+            Err(Error::BadGraph)
+        }
     }
 
     /// The per-channel dequantization scales of an f32 output.
@@ -137,6 +151,28 @@ pub(super) enum QOp<'a> {
         bias: &'a [i32],
         params: Params<'a>,
     },
+    SqueezeExcite {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        rows: usize,
+        c: usize,
+        hidden: usize,
+        fc1: &'a [f32],
+        fc2: &'a [f32],
+        features: &'a [ChannelAffine],
+    },
+    NetVlad {
+        src: Region,
+        dst: Region,
+        scratch: Region,
+        gates: Option<Region>,
+        n: usize,
+        c: usize,
+        k: usize,
+        features: &'a [ChannelAffine],
+        weights: VladI8Weights<'a>,
+    },
 }
 
 /// Scratch bytes of an int8 op (see [`super::scratch_bytes`]).
@@ -159,6 +195,12 @@ pub(super) fn scratch_bytes(
             prod(&[taps, out_w, per_tap])
         }
         opcode::GATING_I8 => Ok(align_up(r.dim(0)?) + prod(&[r.dim(0)?, 4])?),
+        opcode::SQUEEZE_EXCITE_I8 => {
+            squeeze_excite_i8_scratch_bytes(r.dim(1)?, r.dim(2)?).ok_or(Error::BadGraph)
+        }
+        opcode::NETVLAD_I8 => {
+            netvlad_i8_scratch_bytes(r.dim(0)?, r.dim(1)?, r.dim(2)?).ok_or(Error::BadGraph)
+        }
         opcode::DENSE_I8 | opcode::MAX_ROWS_I8 | opcode::QUANTIZE | opcode::DEQUANTIZE => Ok(0),
         _ => Err(Error::BadGraph),
     }
@@ -180,6 +222,23 @@ impl<'a> Graph<'a> {
             return Err(Error::BadGraph);
         }
         Ok(Params { head: h, channels })
+    }
+
+    /// The `c` feature channels of a parameter section (header words
+    /// ignored), each [`ChannelAffine::is_valid`].
+    fn affine(&self, index: u32, c: usize) -> Result<&'a [ChannelAffine]> {
+        let s = self.section(index)?;
+        if s.dtype != DType::I32
+            || Some(s.elems) != c.checked_mul(2).and_then(|e| e.checked_add(QPARAM_HEAD))
+        {
+            return Err(Error::BadGraph);
+        }
+        let features: &[ChannelAffine] =
+            cast(s.bytes.get(QPARAM_HEAD * 4..).ok_or(Error::BadGraph)?)?;
+        if features.len() != c || !features.iter().all(|f| f.is_valid()) {
+            return Err(Error::BadGraph);
+        }
+        Ok(features)
     }
 
     fn i8s(&self, index: u32, elems: usize) -> Result<&'a [i8]> {
@@ -241,7 +300,11 @@ impl<'a> Graph<'a> {
                     fill,
                     weight: self.i8s(r.0[11], prod(&[taps, cin, cout])?)?,
                     bias: self.i32s(r.0[12], cout)?,
-                    params: self.params(r.0[15], cout)?,
+                    params: {
+                        let p = self.params(r.0[15], cout)?;
+                        p.check_int8_output(residual.is_some())?;
+                        p
+                    },
                 }
             }
             opcode::MAX_POOL_I8 => {
@@ -267,6 +330,9 @@ impl<'a> Graph<'a> {
                 let f32_out = flags & flag::OUTPUT_F32 != 0;
                 let params = self.params(r.0[15], out)?;
                 params.zp(0)?;
+                if !f32_out {
+                    params.check_int8_output(false)?;
+                }
                 if !f32_out && act == Act::Sigmoid {
                     return Err(Error::BadGraph);
                 }
@@ -330,6 +396,54 @@ impl<'a> Graph<'a> {
                     params,
                 }
             }
+            opcode::SQUEEZE_EXCITE_I8 => {
+                let (rows, c, hidden) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                if flags != 0
+                    || aux != NONE
+                    || rows > SE_MAX_ROWS
+                    || r.0[13] != NONE
+                    || r.0[14] != NONE
+                {
+                    return Err(Error::BadGraph);
+                }
+                QOp::SqueezeExcite {
+                    src: self.region(src, prod(&[rows, c])?)?,
+                    dst: self.region(dst, prod(&[c, 4])?)?,
+                    scratch: self.region(scratch, super::scratch_bytes(r)?)?,
+                    rows,
+                    c,
+                    hidden,
+                    fc1: self.f32s(r.0[11], prod(&[c, hidden])?)?,
+                    fc2: self.f32s(r.0[12], prod(&[hidden, c])?)?,
+                    features: self.affine(r.0[15], c)?,
+                }
+            }
+            opcode::NETVLAD_I8 => {
+                let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
+                if flags != 0 || n > VLAD_MAX_POINTS || r.0[14] != NONE {
+                    return Err(Error::BadGraph);
+                }
+                let gates = if aux == NONE {
+                    None
+                } else {
+                    Some(self.region(aux, prod(&[c, 4])?)?)
+                };
+                QOp::NetVlad {
+                    src: self.region(src, prod(&[n, c])?)?,
+                    dst: self.region(dst, prod(&[k, c, 4])?)?,
+                    scratch: self.region(scratch, super::scratch_bytes(r)?)?,
+                    gates,
+                    n,
+                    c,
+                    k,
+                    features: self.affine(r.0[15], c)?,
+                    weights: VladI8Weights {
+                        assign: self.f32s(r.0[11], prod(&[k, c])?)?,
+                        assign_bias: self.opt_f32s(r.0[12], k)?,
+                        centroids: self.f32s(r.0[13], prod(&[k, c])?)?,
+                    },
+                }
+            }
             _ => return Err(Error::BadGraph),
         };
         Ok(op)
@@ -346,7 +460,9 @@ impl QOp<'_> {
             | QOp::MaxRows { src, dst, .. }
             | QOp::Quantize { src, dst, .. }
             | QOp::Dequantize { src, dst, .. }
-            | QOp::Gating { src, dst, .. } => (src, dst),
+            | QOp::Gating { src, dst, .. }
+            | QOp::SqueezeExcite { src, dst, .. }
+            | QOp::NetVlad { src, dst, .. } => (src, dst),
         }
     }
 
@@ -367,7 +483,20 @@ impl QOp<'_> {
             },
             QOp::MaxPool {
                 src, dst, scratch, ..
+            }
+            | QOp::SqueezeExcite {
+                src, dst, scratch, ..
             } => &[src, dst, scratch],
+            QOp::NetVlad {
+                src,
+                dst,
+                scratch,
+                gates,
+                ..
+            } => match gates {
+                Some(g) => &[src, dst, scratch, g],
+                None => &[src, dst, scratch],
+            },
             QOp::Gating {
                 src, dst, yq, acc, ..
             } => &[src, dst, yq, acc],
@@ -565,6 +694,49 @@ impl QOp<'_> {
                     *o = v * sigmoid(a as f32 * s);
                 }
                 Ok(())
+            }
+            QOp::SqueezeExcite {
+                src,
+                dst,
+                scratch,
+                rows,
+                c,
+                hidden,
+                fc1,
+                fc2,
+                features,
+            } => {
+                let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
+                squeeze_excite_gates_i8(
+                    cast(src)?,
+                    rows,
+                    c,
+                    hidden,
+                    features,
+                    fc1,
+                    fc2,
+                    scratch,
+                    cast_mut(dst)?,
+                )
+            }
+            QOp::NetVlad {
+                src,
+                dst,
+                scratch,
+                gates,
+                n,
+                c,
+                k,
+                features,
+                weights,
+            } => {
+                let g = gates.unwrap_or((src.0 + src.1, 0));
+                let [src, dst, scratch, g] = carve(arena, [src, dst, scratch, g])?;
+                let gates: Option<&[f32]> = match gates {
+                    Some(_) => Some(cast(g)?),
+                    None => None,
+                };
+                netvlad_i8(cast(src)?, n, c, k, features, gates, weights, scratch, dst)
             }
         }
     }

@@ -1298,7 +1298,7 @@ pub fn quantize(x: &[f32], scale: f32, zero_point: i32, out: &mut [i8]) -> Resul
 /// without a call, so that loops over it vectorise: `as` truncates toward
 /// zero, the remainder `y - t` is exact, and a remainder of at least one half
 /// moves one step away from zero.
-fn round_half_away(y: f32) -> i32 {
+pub(crate) fn round_half_away(y: f32) -> i32 {
     let t = y as i32;
     let frac = y - t as f32;
     t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5))

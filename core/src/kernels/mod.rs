@@ -8,3 +8,4 @@ pub mod int8;
 pub mod pool;
 pub mod vector;
 pub mod vlad;
+pub mod vlad_i8;
