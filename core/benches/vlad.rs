@@ -77,7 +77,7 @@ fn main() {
     let w: Vec<i16> = (0..k * c)
         .map(|_| ((next() % (2 * limit as u32 + 1)) as i32 - limit) as i16)
         .collect();
-    let mut scratch = vec![0u128; logits_scratch_bytes(c, k).unwrap().div_ceil(16)];
+    let mut scratch = vec![0u128; logits_scratch_bytes(n, c, k).unwrap().div_ceil(16)];
     let mut l = vec![0i32; n * 2 * k];
     let secs = time(|| {
         logits(n, c, k, &q, &w, bytemuck(&mut scratch), &mut l).unwrap();

@@ -137,7 +137,7 @@ impl Layout {
             soft: align_up(nk.checked_mul(8)?)?,
             assign: align_up(nk.checked_mul(2)?)?,
             sums: align_up(kc.checked_mul(8)?)?,
-            kernels: logits_scratch_bytes(c, k)?.max(aggregate_scratch_bytes(n, c, k)?),
+            kernels: logits_scratch_bytes(n, c, k)?.max(aggregate_scratch_bytes(n, c, k)?),
         })
     }
 
