@@ -15,6 +15,7 @@ Only torch, numpy and the standard library are used.
 """
 
 import argparse
+import contextlib
 import copy
 import hashlib
 import json
@@ -61,6 +62,7 @@ POINT_VARIANTS = [("plain", False), ("ae", True)]
 EXTRA_SEED = SEED + 7
 EXTRA_N = 80
 EXTRA_N_CALIB = 24  # the first EXTRA_N_CALIB are for calibration, the rest for retrieval tests
+NEAR_N = 16  # near-duplicates of one retrieval input (places sharing 7/8 of their surroundings)
 
 
 # ----------------------------------------------------------------------------
@@ -541,6 +543,25 @@ def make_scene(rng, N, with_intensity=False):
     return pts
 
 
+def near_duplicates(base, donors, rng, N=None):
+    """Places that share 7/8 of their surroundings with `base`: variant j takes the 45-degree
+    sector starting at j * 360 / len(donors) degrees from donors[j] and keeps the rest."""
+    out = []
+    for j, donor in enumerate(donors):
+        lo = j / len(donors)
+        if N is None:  # panorama: a band of columns (azimuth is the column)
+            W = base.shape[1]
+            cols = (np.arange(W // 8) + int(lo * W)) % W
+            v = base.copy()
+            v[:, cols] = donor[:, cols]
+        else:  # scan: the points whose azimuth falls in the sector
+            inside = lambda p: ((np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi)) - lo) % 1.0 < 1 / 8
+            v = np.concatenate([base[~inside(base)], donor[inside(donor)]])
+            v = v[rng.choice(len(v), N, replace=len(v) < N)]
+        out.append(v)
+    return np.stack(out)
+
+
 # ----------------------------------------------------------------------------
 # Realistic weights
 # ----------------------------------------------------------------------------
@@ -761,6 +782,103 @@ def build_point_model(cfg, attention, rng, calib):
         for h in hs:
             h.remove()
     return model, stats
+
+
+# ----------------------------------------------------------------------------
+# Brief training (small set)
+# ----------------------------------------------------------------------------
+# Random (Kaiming) backbones with measured BN statistics are far more sensitive to small
+# perturbations than trained networks: uniform noise of one int8 step at the stem output
+# moves the descriptor of the untrained AE-Spherical by 8.8 % of its norm, of the trained
+# one by 1.6 %. The checkpoints users bring are trained, so the small set is
+# fine-tuned with a place-recognition objective: two re-captures of the same place must
+# be each other's nearest descriptor among the batch (InfoNCE). BN statistics are then
+# measured again on the calibration inputs, layer by layer, as before training.
+
+TRAIN = {
+    "image": {"steps": 2000, "batch": 32, "places": 256, "lr": 3e-4, "tau": 0.1},
+    "point": {"steps": 1000, "batch": 32, "places": 256, "lr": 3e-4, "tau": 0.1},
+}
+
+
+def recapture_image(rng, img):
+    """The same place photographed again: a few degrees of yaw, exposure, sensor noise."""
+    x = np.roll(img, int(rng.integers(-6, 7)), axis=1).astype(np.float64)
+    x = x * rng.uniform(0.9, 1.1) + rng.uniform(-8, 8) + rng.uniform(-3, 3, x.shape)
+    return np.clip(x, 0, 255).round().astype(np.uint8)
+
+
+def rescan_points(rng, scene, N):
+    """The same place scanned again: other returns of the scene, small sensor motion, noise."""
+    p = scene[rng.choice(len(scene), N, replace=False)].astype(np.float64)
+    a = rng.uniform(-0.1, 0.1)  # yaw, rad
+    c, s = math.cos(a), math.sin(a)
+    xy = p[:, :2] @ np.array([[c, s], [-s, c]]) + rng.uniform(-0.5, 0.5, 2)
+    p = np.concatenate([xy, p[:, 2:]], 1) + rng.normal(0, 0.02, p.shape)
+    return p.astype(np.float32)
+
+
+@contextlib.contextmanager
+def training_threads():
+    """Train on every core; the expected outputs are computed single-threaded afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def train_contrastive(model, views, cfg, rng, label):
+    """Adam with cosine decay on symmetric InfoNCE between two views of `batch` places."""
+    opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg["steps"])
+    target = torch.arange(cfg["batch"])
+    model.train()
+    t0 = time.time()
+    for step in range(cfg["steps"]):
+        idx = rng.choice(cfg["places"], cfg["batch"], replace=False)
+        za = F.normalize(model(views(idx)), dim=1)
+        zb = F.normalize(model(views(idx)), dim=1)
+        logits = za @ zb.t() / cfg["tau"]
+        loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target)) / 2
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 500 == 0 or step == cfg["steps"] - 1:
+            print(f"  train {label}: step {step}, loss {loss.item():.3f} [{time.time() - t0:.0f}s]", flush=True)
+    model.eval()
+
+
+def train_image_model(model, rng, x_calib, H, W):
+    cfg = TRAIN["image"]
+    places = np.stack([make_panorama(rng, H, W) for _ in range(cfg["places"])])
+    train_contrastive(model, lambda idx: preprocess([recapture_image(rng, places[i]) for i in idx]),
+                      cfg, rng, "image")
+    with torch.no_grad():
+        hs = add_bn_calibration_hooks(model)
+        model(x_calib)
+        for h in hs:
+            h.remove()
+
+
+def train_point_model(model, rng, p_calib, N):
+    cfg = TRAIN["point"]
+    places = [make_scene(rng, 2 * N) for _ in range(cfg["places"])]
+
+    def views(idx):
+        v = np.stack([rescan_points(rng, places[i], N) for i in idx])
+        return torch.from_numpy(v).view(len(idx), 1, N, 3)
+
+    train_contrastive(model, views, cfg, rng, "point")
+    with torch.no_grad():
+        hs = add_bn_calibration_hooks(model.point_net)
+        hs += add_bn_calibration_hooks(model.net_vlad, only=lambda n: n != "bn2")
+        hs.append(calibrate_point_bn2(model.net_vlad))
+        model(p_calib)
+        for h in hs:
+            h.remove()
 
 
 # ----------------------------------------------------------------------------
@@ -994,6 +1112,13 @@ def main():
         assert len({a.tobytes() for a in extra_pts} - seen_pts) == EXTRA_N, "extra scenes not distinct"
         np.save(P("extra_images.npy"), extra_imgs)
         np.save(P("extra_points.npy"), extra_pts)
+        # near-duplicates of the first retrieval input, donors from the next 16
+        nc = EXTRA_N_CALIB
+        near_rng = np.random.default_rng(EXTRA_SEED + 1)
+        near_imgs = near_duplicates(extra_imgs[nc], extra_imgs[nc + 1:nc + 1 + NEAR_N], near_rng)
+        near_pts = near_duplicates(extra_pts[nc], extra_pts[nc + 1:nc + 1 + NEAR_N], near_rng, pc["N"])
+        np.save(P("near_images.npy"), near_imgs)
+        np.save(P("near_points.npy"), near_pts.astype(np.float32))
         nc, nr = EXTRA_N_CALIB, EXTRA_N - EXTRA_N_CALIB
         manifest["inputs"]["extra_images.npy"] = (
             f"u8 {list(extra_imgs.shape)} RGB HWC, seed {EXTRA_SEED}; [0:{nc}] calibration, "
@@ -1001,6 +1126,12 @@ def main():
         manifest["inputs"]["extra_points.npy"] = (
             f"f32 {list(extra_pts.shape)} metres, seed {EXTRA_SEED}; [0:{nc}] calibration, "
             f"[{nc}:{EXTRA_N}] retrieval tests ({nr}); no expected output")
+        manifest["inputs"]["near_images.npy"] = (
+            f"u8 {list(near_imgs.shape)}: extra_images[{nc}] with the 45-degree column band j*{360 // NEAR_N} "
+            f"degrees taken from extra_images[{nc + 1}+j]; no expected output")
+        manifest["inputs"]["near_points.npy"] = (
+            f"f32 {list(near_pts.shape)}: extra_points[{nc}] with the 45-degree azimuth sector j*{360 // NEAR_N} "
+            f"degrees taken from extra_points[{nc + 1}+j], resampled to {pc['N']} points; no expected output")
         manifest["extra_splits"] = {"calibration": [0, nc], "retrieval": [nc, EXTRA_N]}
     report = {}
     timing = {}
@@ -1011,6 +1142,9 @@ def main():
         vrng = np.random.default_rng([SEED, 100 + vi])
         t0 = time.time()
         model, st = build_image_model(ic, spherical, attention, vrng, x_calib[:ic["n_calib_bn"]], x_calib)
+        if not args.paper:
+            with training_threads():
+                train_image_model(model, np.random.default_rng([SEED, 300 + vi]), x_calib, H, W)
         with torch.no_grad():
             feats = model.encoder(x_test)
             if attention:
@@ -1058,6 +1192,9 @@ def main():
         vrng = np.random.default_rng([SEED, 200 + vi])
         t0 = time.time()
         model, st = build_point_model(pc, attention, vrng, p_calib)
+        if not args.paper:
+            with training_threads():
+                train_point_model(model, np.random.default_rng([SEED, 400 + vi]), p_calib, pc["N"])
         with torch.no_grad():
             T = model.point_net.stn(p_test).numpy()
             feats = model.point_net(p_test)

@@ -10,7 +10,8 @@ use crate::network::Network;
 use crate::quantize::Range;
 use crate::write::write_blob;
 
-/// The range of every value of `net` over `inputs`, run in f32 by `panoloc`.
+/// The range of every value of `net` over `inputs` (with the spread of its
+/// per-input extremes), run in f32 by `panoloc`.
 /// Shows a progress bar on a terminal.
 pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
     ensure!(!inputs.is_empty(), "calibration needs at least one input");
@@ -32,15 +33,30 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
             .expect("valid template"),
     );
     for input in inputs {
+        // this input's extremes of every value (an in-place layer writes a value twice)
+        let mut seen: Vec<Option<(f32, f32)>> = vec![None; net.values.len()];
+        let mut widen = |v: usize, values: Vec<f32>| {
+            let (lo, hi) = seen[v].unwrap_or((f32::INFINITY, f32::NEG_INFINITY));
+            seen[v] = Some(
+                values
+                    .iter()
+                    .fold((lo, hi), |(lo, hi), &x| (lo.min(x), hi.max(x))),
+            );
+        };
         model
             .embed_traced(input, &mut arena, &mut out, |i, arena| {
                 if i == 0 {
-                    ranges[net.input].observe(&read(arena, net.input));
+                    widen(net.input, read(arena, net.input));
                 }
                 let v = net.layers[i].layer.writes();
-                ranges[v].observe(&read(arena, v));
+                widen(v, read(arena, v));
             })
             .map_err(|e| anyhow!("calibration run failed: {e}"))?;
+        for (range, extremes) in ranges.iter_mut().zip(seen) {
+            if let Some((lo, hi)) = extremes {
+                range.observe(lo, hi);
+            }
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();

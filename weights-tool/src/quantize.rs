@@ -33,17 +33,21 @@ pub fn quantize_multiplier(real: f64) -> (i32, i32) {
 /// Symmetric int8 quantization per output channel of an `[inp][out]` matrix
 /// (output channels contiguous). Returns the int8 weights laid out `[out][inp]`
 /// (each output channel's weights contiguous, as the int8 kernels read them)
-/// and the per-channel scales (`w ~= scale[o] * q`, q in [-127, 127]).
+/// and the per-channel scales (`w ~= scale[o] * q`, q in [-127, 127]), each
+/// chosen to minimise its channel's squared error.
 pub fn quantize_weights(w: &[f32], inp: usize, out: usize) -> (Vec<i8>, Vec<f32>) {
-    let mut scales = vec![0.0f32; out];
+    let mut max = vec![0.0f32; out];
     for row in w.chunks_exact(out) {
-        for (s, &v) in scales.iter_mut().zip(row) {
-            *s = s.max(v.abs());
+        for (m, &v) in max.iter_mut().zip(row) {
+            *m = m.max(v.abs());
         }
     }
-    for s in &mut scales {
-        *s = if *s > 0.0 { *s / 127.0 } else { 1.0 };
-    }
+    let scales: Vec<f32> = (0..out)
+        .map(|o| {
+            let column = || w.iter().skip(o).step_by(out).copied();
+            mse_scale(column, max[o])
+        })
+        .collect();
     let mut q = vec![0i8; inp * out];
     for (i, row) in w.chunks_exact(out).enumerate() {
         for (o, &v) in row.iter().enumerate() {
@@ -53,37 +57,94 @@ pub fn quantize_weights(w: &[f32], inp: usize, out: usize) -> (Vec<i8>, Vec<f32>
     (q, scales)
 }
 
-/// The range of a tensor seen during calibration.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The scale of one output channel's symmetric int8 weights that minimises
+/// the squared rounding and clipping error, searched over clipping the
+/// largest magnitude `max` by 0 to 30 % in 1 % steps (1.0 if all are zero).
+fn mse_scale<I: Iterator<Item = f32>>(column: impl Fn() -> I, max: f32) -> f32 {
+    if max <= 0.0 {
+        return 1.0;
+    }
+    let error = |scale: f32| -> f64 {
+        column()
+            .map(|v| {
+                let e = v - scale * (v / scale).round().clamp(-127.0, 127.0);
+                f64::from(e * e)
+            })
+            .sum()
+    };
+    (70..=100)
+        .map(|pct| max * pct as f32 / 100.0 / 127.0)
+        .map(|scale| (error(scale), scale))
+        .min_by(|a, b| a.0.total_cmp(&b.0).then(b.1.total_cmp(&a.1)))
+        .map_or(max / 127.0, |(_, scale)| scale)
+}
+
+/// The range of a tensor over the calibration inputs, and the spread of its
+/// per-input extremes, from which the quantization range is chosen.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Range {
     /// Smallest value seen.
     pub min: f32,
     /// Largest value seen.
     pub max: f32,
+    /// Inputs observed.
+    inputs: u32,
+    /// Sums of the per-input minima and of their squares.
+    min_sums: (f64, f64),
+    /// Sums of the per-input maxima and of their squares.
+    max_sums: (f64, f64),
 }
 
-impl Default for Range {
-    fn default() -> Self {
-        Range {
-            min: f32::INFINITY,
-            max: f32::NEG_INFINITY,
-        }
-    }
-}
+/// How many standard deviations of the per-input extremes beyond their mean
+/// the quantization range reaches, when that is wider than what calibration
+/// saw: unseen inputs exceed the calibration maximum (with 24 inputs, 10-40 %
+/// in the deep layers of the golden models, saturating those inputs).
+const SPREAD_MARGIN: f64 = 3.0;
 
 impl Range {
-    /// Widens the range to cover `values`.
-    pub fn observe(&mut self, values: &[f32]) {
-        for &v in values {
-            self.min = self.min.min(v);
-            self.max = self.max.max(v);
+    /// Records one input's smallest and largest value of the tensor.
+    pub fn observe(&mut self, lo: f32, hi: f32) {
+        if self.inputs == 0 {
+            (self.min, self.max) = (lo, hi);
         }
+        self.min = self.min.min(lo);
+        self.max = self.max.max(hi);
+        self.inputs += 1;
+        let add = |sums: &mut (f64, f64), v: f32| {
+            sums.0 += f64::from(v);
+            sums.1 += f64::from(v) * f64::from(v);
+        };
+        add(&mut self.min_sums, lo);
+        add(&mut self.max_sums, hi);
     }
 
-    /// Asymmetric int8 parameters `(scale, zero_point)` covering the range and
-    /// zero (real 0 is exactly representable, as padding and ReLU need).
+    /// The range to quantize to: what calibration saw, widened to the mean
+    /// per-input extreme plus `SPREAD_MARGIN` standard deviations.
+    pub fn quantized(&self) -> (f32, f32) {
+        if self.inputs == 0 {
+            return (0.0, 0.0);
+        }
+        let n = f64::from(self.inputs);
+        let reach = |(sum, sum2): (f64, f64)| {
+            let mean = sum / n;
+            (
+                mean,
+                SPREAD_MARGIN * (sum2 / n - mean * mean).max(0.0).sqrt(),
+            )
+        };
+        let (mean_min, spread_min) = reach(self.min_sums);
+        let (mean_max, spread_max) = reach(self.max_sums);
+        let lo = self.min.min((mean_min - spread_min) as f32);
+        let hi = self.max.max((mean_max + spread_max) as f32);
+        (lo, hi)
+    }
+
+    /// Asymmetric int8 parameters `(scale, zero_point)` covering the
+    /// quantized range and zero (real 0 is exactly representable, as padding
+    /// and ReLU need).
     pub fn params(&self) -> (f32, i32) {
-        let (lo, hi) = (self.min.min(0.0), self.max.max(0.0));
+        let (lo, hi) = self.quantized();
+        let (lo, hi) = (lo.min(0.0), hi.max(0.0));
         if hi <= lo || !(hi - lo).is_finite() {
             return (1.0, 0);
         }
@@ -139,14 +200,48 @@ mod tests {
     }
 
     #[test]
+    fn a_lone_outlier_is_clipped_when_that_lowers_the_error() {
+        // one output channel: 2,000 weights spread over +-0.5 and one at 1.0
+        let mut w: Vec<f32> = (0..2000)
+            .map(|i| (i * 7919 % 2000) as f32 / 2000.0 - 0.5)
+            .collect();
+        w.push(1.0);
+        let (q, s) = quantize_weights(&w, w.len(), 1);
+        let error = |scale: f32, q: &[i8]| -> f32 {
+            w.iter()
+                .zip(q)
+                .map(|(&v, &q)| (v - scale * f32::from(q)).powi(2))
+                .sum()
+        };
+        let plain: Vec<i8> = w.iter().map(|&v| (v * 127.0).round() as i8).collect();
+        assert!(s[0] < 1.0 / 127.0, "the outlier is clipped: {}", s[0]);
+        assert!(error(s[0], &q) < error(1.0 / 127.0, &plain));
+    }
+
+    #[test]
+    fn ranges_reach_beyond_what_calibration_saw_when_inputs_vary() {
+        let mut steady = Range::default();
+        let mut varying = Range::default();
+        for i in 0..10 {
+            steady.observe(0.0, 2.0);
+            varying.observe(0.0, 1.0 + (i % 2) as f32);
+        }
+        assert_eq!(steady.quantized(), (0.0, 2.0));
+        // per-input maxima 1 and 2: mean 1.5, deviation 0.5
+        let (lo, hi) = varying.quantized();
+        assert_eq!(lo, 0.0);
+        assert!((hi - 3.0).abs() < 1e-6, "{hi}");
+    }
+
+    #[test]
     fn activation_params_cover_zero_exactly() {
         let mut r = Range::default();
-        r.observe(&[0.5, 3.0]);
+        r.observe(0.5, 3.0);
         let (s, z) = r.params();
         assert_eq!(z, -128);
         assert!((s - 3.0 / 255.0).abs() < 1e-9);
         let mut r = Range::default();
-        r.observe(&[-1.0, 1.0]);
+        r.observe(-1.0, 1.0);
         let (s, z) = r.params();
         assert!(
             s * (-128 - z) as f32 <= -1.0 + s && s * (127 - z) as f32 >= 1.0 - s,
