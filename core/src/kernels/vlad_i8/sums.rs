@@ -14,8 +14,9 @@
 //!   target-cpu=native` on a recent x86): the 16-bit operand is split into
 //!   two 8-bit planes (`w = 256 * hi + lo`, `a = 256 * hi + lo`) and each plane
 //!   runs through `vpdpbusd` (64 multiply-adds per instruction): the logits
-//!   through [`gemm_i8_i32`], the aggregation through an `8 x 32` tile over
-//!   groups of 4 points interleaved per 32-bit lane (u8 weights broadcast).
+//!   through a `12 x 32` tile over weights packed per 4 channels (feature
+//!   bytes broadcast), the aggregation through an `8 x 32` tile over groups
+//!   of 4 points interleaved per 32-bit lane (u8 weights broadcast).
 //! * SSE2 (every other x86-64): `pmaddwd` on 16-bit lanes, the features
 //!   sign-extended (8 per instruction).
 //! * Portable Rust elsewhere (Cortex-M, AArch64): plain loops in `i32`.
@@ -73,7 +74,8 @@ pub fn logits_scratch_bytes(n: usize, c: usize, k: usize) -> Option<usize> {
 /// unspecified); `scratch` holds [`logits_scratch_bytes`] bytes (16-byte
 /// aligned). With VNNI and `k` a multiple of 16, tiles of 12 points x 32
 /// planes run over weights packed per 4 channels (see `vnni_logits`);
-/// with VNNI and another `k`, both planes go through [`gemm_i8_i32`].
+/// with VNNI and another `k`, both planes go through
+/// [`crate::kernels::int8::gemm_i8_i32`].
 /// Bit-identical to [`logits_reference`]. Bad lengths or a weight beyond the
 /// limit are [`Error::BadGraph`].
 pub fn logits(
@@ -411,7 +413,7 @@ fn check_aggregate(n: usize, c: usize, k: usize, a: &[u16], q: &[i8], s: &[i64])
 /// (each at most [`A_MAX`]), `q` the int8 features `[n][c]`, `s` is `[k][c]`;
 /// `scratch` holds [`aggregate_scratch_bytes`] bytes (16-byte aligned).
 ///
-/// VNNI: blocks of [`BLOCK_POINTS`] points are read once, row by row, into
+/// VNNI: blocks of 256 points are read once, row by row, into
 /// copies interleaved 4 points per 32-bit lane (every whole strip of 32
 /// columns, and both u8 planes of the assignment), over which `8 x 32` tiles
 /// accumulate each plane's sums in `i32`. SSE2: blocks of 256 points in
