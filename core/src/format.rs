@@ -67,6 +67,10 @@ pub const HEADER_BYTES: usize = 64;
 pub const SECTION_ENTRY_BYTES: usize = 16;
 /// Alignment of every section (and of the blob in memory).
 pub const ALIGN: usize = 16;
+
+/// Alignment the arena start is given (a cache line: the planner places
+/// every buffer on a multiple of it, so SIMD loads never split a line).
+pub const ARENA_ALIGN: usize = 64;
 /// Size of one op record in section 0.
 pub const OP_RECORD_BYTES: usize = 64;
 /// Upper bound on sections, so that a corrupt count cannot make validation slow.

@@ -2,7 +2,7 @@
 
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
-use crate::format::{Blob, Branch, Header, ALIGN};
+use crate::format::{Blob, Branch, Header, ARENA_ALIGN};
 use crate::graph::Graph;
 
 /// A validated model, borrowing its blob (typically `&'static` flash).
@@ -32,9 +32,10 @@ impl<'a> Model<'a> {
     }
 
     /// Bytes of arena that [`Model::embed_image`] and [`Model::embed_points`]
-    /// need: the planned size plus up to 15 bytes to reach 16-byte alignment.
+    /// need: the planned size plus up to `ARENA_ALIGN - 1` bytes to reach a
+    /// cache line.
     pub fn arena_bytes(&self) -> usize {
-        self.header().arena_bytes + ALIGN - 1
+        self.header().arena_bytes + ARENA_ALIGN - 1
     }
 
     /// Number of floats in a descriptor.
@@ -151,9 +152,9 @@ impl<'a> Model<'a> {
     }
 }
 
-/// The 16-byte aligned part of `arena` of length `bytes`.
+/// The `ARENA_ALIGN`-aligned part of `arena` of length `bytes`.
 fn aligned(arena: &mut [u8], bytes: usize) -> Result<&mut [u8]> {
-    let skip = arena.as_ptr().align_offset(ALIGN);
+    let skip = arena.as_ptr().align_offset(ARENA_ALIGN);
     arena
         .get_mut(skip..)
         .and_then(|a| a.get_mut(..bytes))

@@ -13,8 +13,8 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use panoloc::format::{
-    crc32_skipping, field, DType, Precision, HEADER_BYTES, MAX_SECTIONS, OP_RECORD_BYTES,
-    SECTION_ENTRY_BYTES,
+    crc32_skipping, field, DType, Precision, ARENA_ALIGN, HEADER_BYTES, MAX_SECTIONS,
+    OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
 };
 use panoloc::graph::{flag, opcode, MAX_DIM, NONE, QPARAM_HEAD};
 use panoloc::kernels::vlad_i8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
@@ -1011,15 +1011,15 @@ fn non_finite_input() {
 }
 
 /// An arena one byte short of the plan (aligned or not) is `ArenaTooSmall`;
-/// exactly `arena_bytes()` works at every misalignment (it includes 15 bytes
-/// of slack) and gives the same descriptor as a roomy aligned arena.
+/// exactly `arena_bytes()` works at every misalignment (it includes
+/// `ARENA_ALIGN - 1` bytes of slack) and gives the same descriptor as a roomy aligned arena.
 #[test]
 fn arena_size_and_alignment() {
     for (name, blob) in all_blobs() {
         let aligned = AlignedBytes::new(blob);
         let model = Model::from_blob(aligned.bytes()).unwrap();
         let planned = model.header().arena_bytes;
-        assert_eq!(model.arena_bytes(), planned + 15, "{name}");
+        assert_eq!(model.arena_bytes(), planned + ARENA_ALIGN - 1, "{name}");
         let input = point_input(model.input_len());
         let d = model.descriptor_len();
         let run = |arena: &mut [u8]| {
@@ -1037,11 +1037,11 @@ fn arena_size_and_alignment() {
                 "{name} aligned {short}"
             );
         }
-        let mut v = vec![0u8; model.arena_bytes() - 16];
+        let mut v = vec![0u8; model.arena_bytes() - ARENA_ALIGN];
         assert_eq!(
             run(&mut v),
             Err(Error::ArenaTooSmall),
-            "{name} vec arena_bytes() - 16"
+            "{name} vec arena_bytes() - ARENA_ALIGN"
         );
         let mut buf = AlignedBytes::zeroed(model.arena_bytes() + 16);
         // `arena_bytes() - 1` bytes starting 1 past an aligned address leave

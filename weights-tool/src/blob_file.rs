@@ -1,21 +1,34 @@
-//! Blobs in host memory at the 16-byte alignment `panoloc` requires.
+//! Blobs in host memory, aligned to a cache line (`panoloc` requires 16
+//! bytes; 64 keeps the writer's 64-byte aligned weight sections on cache-line
+//! boundaries, so that the kernels' 64-byte loads never split).
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
 
-/// A byte buffer whose start is 16-byte aligned.
+/// A byte buffer whose start is 64-byte aligned.
 #[derive(Clone, Debug)]
 pub struct AlignedBytes {
-    words: Vec<u128>,
+    words: Vec<Line>,
     len: usize,
 }
+
+/// One cache line, the unit of an `AlignedBytes` buffer.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(64))]
+struct Line([u8; 64]);
+
+// SAFETY: `Line` is 64 plain bytes with no padding (size 64 = alignment 64),
+// so every bit pattern is valid and all-zero is a valid value.
+unsafe impl bytemuck::Zeroable for Line {}
+// SAFETY: as above; `Copy`, `repr(C)`, no padding, no pointers.
+unsafe impl bytemuck::Pod for Line {}
 
 impl AlignedBytes {
     /// Copies `bytes` into aligned memory.
     pub fn new(bytes: &[u8]) -> Self {
-        let mut words = vec![0u128; bytes.len().div_ceil(16)];
-        bytemuck::cast_slice_mut::<u128, u8>(&mut words)[..bytes.len()].copy_from_slice(bytes);
+        let mut words = vec![Line([0; 64]); bytes.len().div_ceil(64)];
+        bytemuck::cast_slice_mut::<Line, u8>(&mut words)[..bytes.len()].copy_from_slice(bytes);
         AlignedBytes {
             words,
             len: bytes.len(),
@@ -25,7 +38,7 @@ impl AlignedBytes {
     /// A zeroed buffer of `len` bytes.
     pub fn zeroed(len: usize) -> Self {
         AlignedBytes {
-            words: vec![0u128; len.div_ceil(16)],
+            words: vec![Line([0; 64]); len.div_ceil(64)],
             len,
         }
     }
@@ -38,11 +51,11 @@ impl AlignedBytes {
 
     /// The bytes.
     pub fn bytes(&self) -> &[u8] {
-        &bytemuck::cast_slice::<u128, u8>(&self.words)[..self.len]
+        &bytemuck::cast_slice::<Line, u8>(&self.words)[..self.len]
     }
 
     /// The bytes, mutable.
     pub fn bytes_mut(&mut self) -> &mut [u8] {
-        &mut bytemuck::cast_slice_mut::<u128, u8>(&mut self.words)[..self.len]
+        &mut bytemuck::cast_slice_mut::<Line, u8>(&mut self.words)[..self.len]
     }
 }

@@ -182,8 +182,14 @@ fn run(cli: Cli) -> Result<()> {
                 stats.peak_live_bytes
             );
             if let Some(path) = emit_rs {
-                std::fs::write(&path, constants_rs(&report, stats.arena_bytes + 15))
-                    .with_context(|| format!("writing {}", path.display()))?;
+                std::fs::write(
+                    &path,
+                    constants_rs(
+                        &report,
+                        stats.arena_bytes + panoloc::format::ARENA_ALIGN - 1,
+                    ),
+                )
+                .with_context(|| format!("writing {}", path.display()))?;
             }
         }
         Command::Verify {

@@ -2,7 +2,7 @@
 //! buffers alive at the same time never overlap, and the arena is as small as
 //! greedy first-fit by decreasing size makes it.
 
-use panoloc::format::ALIGN;
+use panoloc::format::ARENA_ALIGN as ALIGN;
 
 /// A buffer to place: its size and the ops during which it is alive.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,8 +107,9 @@ mod tests {
         let p = plan(&bufs);
         assert_eq!(p.offsets[0], p.offsets[2]);
         assert_ne!(p.offsets[0], p.offsets[1]);
-        assert_eq!(p.arena_bytes, 224);
-        assert_eq!(peak_live_bytes(&bufs), 224);
+        // two live 100-byte buffers, each rounded up to whole cache lines
+        assert_eq!(p.arena_bytes, 256);
+        assert_eq!(peak_live_bytes(&bufs), 256);
     }
 
     #[test]

@@ -4,6 +4,11 @@ use std::collections::HashMap;
 
 use anyhow::{Context, Result};
 use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTION_ENTRY_BYTES};
+
+/// Alignment of every section in a written blob: a cache line (a multiple of
+/// the format's `ALIGN`).
+const SECTION_ALIGN: usize = 64;
+const _: () = assert!(SECTION_ALIGN % ALIGN == 0);
 use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
 
@@ -569,11 +574,12 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     }
     sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
 
-    // Layout: header, section table, 16-aligned sections.
+    // Layout: header, section table, sections on cache lines (the format
+    // needs 16 bytes; 64 keeps the kernels' 64-byte weight loads whole).
     let table_end = HEADER_BYTES + sections.list.len() * SECTION_ENTRY_BYTES;
     let mut blob = vec![0u8; table_end];
     for (i, (dtype, bytes, elems)) in sections.list.iter().enumerate() {
-        blob.resize(blob.len().div_ceil(ALIGN) * ALIGN, 0);
+        blob.resize(blob.len().div_ceil(SECTION_ALIGN) * SECTION_ALIGN, 0);
         let entry = HEADER_BYTES + i * SECTION_ENTRY_BYTES;
         for (j, v) in [
             dtype.code(),

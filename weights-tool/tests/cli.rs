@@ -356,7 +356,10 @@ fn convert_prints_summary_and_emits_rust_constants() {
         assert!(stderr(&o).is_empty(), "no warnings: {}", stderr(&o));
 
         let src = std::fs::read_to_string(&rs).unwrap();
-        assert!(src.contains(&format!("pub const ARENA_BYTES: usize = {};", arena + 15)));
+        assert!(src.contains(&format!(
+            "pub const ARENA_BYTES: usize = {};",
+            arena + panoloc::format::ARENA_ALIGN - 1
+        )));
         let consts = parse_consts(&src);
         let get = |name: &str| {
             consts
@@ -364,7 +367,10 @@ fn convert_prints_summary_and_emits_rust_constants() {
                 .unwrap_or_else(|| panic!("no {name}: {src}"))
         };
         assert_eq!(get("ARENA_BYTES").0, "usize");
-        assert_eq!(get("ARENA_BYTES").1, (arena + 15).to_string());
+        assert_eq!(
+            get("ARENA_BYTES").1,
+            (arena + panoloc::format::ARENA_ALIGN - 1).to_string()
+        );
         assert_eq!(
             get("INPUT_SHAPE").0,
             format!("[usize; {}]", input_shape.len())
