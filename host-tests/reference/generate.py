@@ -4,9 +4,10 @@
 Builds the AE-CrossModal reference architecture exactly as described in
 /work/shared/reference-model.md (an independent re-implementation: module
 structure and state-dict names follow the public reference code, the code
-itself is written from the document), gives it realistic ("trained-like")
-weights, saves checkpoints in the reference's dict format with torch.save and
-writes inputs plus the expected eval-mode descriptors.
+itself is written from the document), gives it realistic weights (measured BN
+statistics, k-means NetVLAD clusters, then, for the small set, a brief
+place-recognition training), saves checkpoints in the reference's dict format with
+torch.save and writes inputs plus the expected eval-mode descriptors.
 
     python3 host-tests/reference/generate.py                 # small committed set -> host-tests/golden/
     python3 host-tests/reference/generate.py --paper --out DIR  # paper-size set + timing.json
