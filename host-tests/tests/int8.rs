@@ -21,6 +21,8 @@ const IMAGES: [&str; 4] = [
 ];
 const POINTS: [&str; 2] = ["point_plain.ckpt", "point_ae.ckpt"];
 const CALIBRATION: usize = 24;
+/// Distinct retrieval inputs: `extra_*.npy[24..80]`.
+const DISTINCT: usize = 56;
 
 fn is_image(checkpoint: &str) -> bool {
     checkpoint.starts_with("image")
@@ -295,8 +297,8 @@ fn int8_queries_retrieve_themselves() {
         let gap = separation(&fblob, &near);
         let inputs = database(checkpoint, near);
         let nearest = nearest_entries(&fblob, &qblob, &inputs);
-        let distinct = own_entry_rate(&nearest, 0..56);
-        let near = own_entry_rate(&nearest, 56..72);
+        let distinct = own_entry_rate(&nearest, 0..DISTINCT);
+        let near = own_entry_rate(&nearest, DISTINCT..inputs.len());
         println!(
             "{checkpoint}: int8 self-retrieval {:.1} % of 56 distinct inputs, {:.1} % of 16 \
              near-duplicates (f32 nearest-other distance / norm among them {gap:.4})",
@@ -327,18 +329,20 @@ fn int8_recaptures_find_their_place() {
         let gap = separation(&fblob, &again);
         let inputs = database(checkpoint, again);
         let nearest = nearest_entries(&fblob, &qblob, &inputs);
-        // the place itself is the first of the 56 distinct inputs
-        let same_place = (56..72)
-            .filter(|&i| nearest[i] == 0 || nearest[i] >= 56)
+        // the place itself is the first of the distinct inputs
+        let recaptured = DISTINCT..inputs.len();
+        let same_place = recaptured
+            .clone()
+            .filter(|&i| nearest[i] == 0 || nearest[i] >= DISTINCT)
             .count() as f32
-            / 16.0;
+            / recaptured.len() as f32;
         let f16 = nearest_entries(&fblob, &AlignedBytes::new(&hblob), &inputs);
         println!(
             "{checkpoint}: re-captures retrieve their place {:.1} %; own re-capture first: int8 \
              {:.1} %, f16 {:.1} % (f32 nearest-other distance / norm among them {gap:.4})",
             100.0 * same_place,
-            100.0 * own_entry_rate(&nearest, 56..72),
-            100.0 * own_entry_rate(&f16, 56..72)
+            100.0 * own_entry_rate(&nearest, recaptured.clone()),
+            100.0 * own_entry_rate(&f16, recaptured)
         );
         if same_place < 0.99 {
             failed.push(format!("{checkpoint}: {same_place}"));
