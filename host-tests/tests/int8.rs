@@ -146,13 +146,9 @@ fn agreement(checkpoint: &str) -> (f32, f32, f32) {
     (mean, min, rel)
 }
 
-/// For each input, the index of the f32 database entry (Euclidean, as the
-/// reference evaluates) nearest to the query blob's descriptor of it; the
-/// database holds the f32 descriptors of all `inputs`.
-fn nearest_entries(fblob: &AlignedBytes, qblob: &AlignedBytes, inputs: &[Vec<f32>]) -> Vec<usize> {
-    let db = embed_all(fblob, inputs).unwrap();
-    let queries = embed_all(qblob, inputs).unwrap();
-    let d = db.len() / inputs.len();
+/// For each query descriptor (`queries`, `d` floats each), the index of the
+/// nearest database entry (`db`, Euclidean, as the reference evaluates).
+fn nearest_entries(db: &[f32], queries: &[f32], d: usize) -> Vec<usize> {
     queries
         .chunks_exact(d)
         .map(|q| {
@@ -296,7 +292,9 @@ fn int8_queries_retrieve_themselves() {
         let near = near_duplicates(checkpoint);
         let gap = separation(&fblob, &near);
         let inputs = database(checkpoint, near);
-        let nearest = nearest_entries(&fblob, &qblob, &inputs);
+        let db = embed_all(&fblob, &inputs).unwrap();
+        let d = db.len() / inputs.len();
+        let nearest = nearest_entries(&db, &embed_all(&qblob, &inputs).unwrap(), d);
         let distinct = own_entry_rate(&nearest, 0..DISTINCT);
         let near = own_entry_rate(&nearest, DISTINCT..inputs.len());
         println!(
@@ -328,7 +326,9 @@ fn int8_recaptures_find_their_place() {
         let again = recaptures(checkpoint);
         let gap = separation(&fblob, &again);
         let inputs = database(checkpoint, again);
-        let nearest = nearest_entries(&fblob, &qblob, &inputs);
+        let db = embed_all(&fblob, &inputs).unwrap();
+        let d = db.len() / inputs.len();
+        let nearest = nearest_entries(&db, &embed_all(&qblob, &inputs).unwrap(), d);
         // the place itself is the first of the distinct inputs
         let recaptured = DISTINCT..inputs.len();
         let same_place = recaptured
@@ -336,7 +336,8 @@ fn int8_recaptures_find_their_place() {
             .filter(|&i| nearest[i] == 0 || nearest[i] >= DISTINCT)
             .count() as f32
             / recaptured.len() as f32;
-        let f16 = nearest_entries(&fblob, &AlignedBytes::new(&hblob), &inputs);
+        let f16 = embed_all(&AlignedBytes::new(&hblob), &inputs).unwrap();
+        let f16 = nearest_entries(&db, &f16, d);
         println!(
             "{checkpoint}: re-captures retrieve their place {:.1} %; own re-capture first: int8 \
              {:.1} %, f16 {:.1} % (f32 nearest-other distance / norm among them {gap:.4})",
