@@ -62,6 +62,18 @@ impl<'a> Model<'a> {
     /// as a camera delivers them), for blobs converted with u8 input: the
     /// reference's normalisation is folded into the first layer.
     pub fn embed_image_u8(&self, rgb: &[u8], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
+        self.embed_image_u8_traced(rgb, arena, out, |_, _| {})
+    }
+
+    /// [`Model::embed_image_u8`], calling `after_op(index, arena)` after
+    /// every op as [`Model::embed_traced`] does.
+    pub fn embed_image_u8_traced(
+        &self,
+        rgb: &[u8],
+        arena: &mut [u8],
+        out: &mut [f32],
+        after_op: impl FnMut(usize, &[u8]),
+    ) -> Result<()> {
         let header = *self.header();
         if header.branch != Branch::Image {
             return Err(Error::WrongBranch);
@@ -72,23 +84,15 @@ impl<'a> Model<'a> {
         if rgb.len() != self.input_len() {
             return Err(Error::WrongInputSize);
         }
-        if out.len() != header.descriptor_len {
-            return Err(Error::WrongOutputSize);
-        }
-        let arena = aligned(arena, header.arena_bytes)?;
-        let dst = arena
-            .get_mut(header.input_offset..header.input_offset + rgb.len())
-            .ok_or(Error::BadHeader)?;
-        // The int8 value of pixel v is v - 128 (scale 1/255, zero point -128).
-        for (d, &v) in dst.iter_mut().zip(rgb) {
-            *d = v ^ 0x80;
-        }
-        self.graph.run(arena)?;
-        let result = arena
-            .get(header.output_offset..header.output_offset + out.len() * 4)
-            .ok_or(Error::BadHeader)?;
-        out.copy_from_slice(cast(result)?);
-        Ok(())
+        let write = |dst: &mut [u8]| {
+            let dst = dst.get_mut(..rgb.len()).ok_or(Error::BadHeader)?;
+            // The int8 value of pixel v is v - 128 (scale 1/255, zero point -128).
+            for (d, &v) in dst.iter_mut().zip(rgb) {
+                *d = v ^ 0x80;
+            }
+            Ok(())
+        };
+        self.run(arena, out, write, after_op)
     }
 
     /// Embeds one point cloud given as `[N][3]` (x, y, z in metres) into `out`.
@@ -108,7 +112,7 @@ impl<'a> Model<'a> {
         input: &[f32],
         arena: &mut [u8],
         out: &mut [f32],
-        mut after_op: impl FnMut(usize, &[u8]),
+        after_op: impl FnMut(usize, &[u8]),
     ) -> Result<()> {
         let header = *self.header();
         if header.u8_input {
@@ -117,29 +121,49 @@ impl<'a> Model<'a> {
         if input.len() != self.input_len() {
             return Err(Error::WrongInputSize);
         }
-        if out.len() != header.descriptor_len {
-            return Err(Error::WrongOutputSize);
-        }
         if input.iter().any(|v| !v.is_finite()) {
             return Err(Error::NonFiniteInput);
         }
-        let arena = aligned(arena, header.arena_bytes)?;
-        let dst = arena
-            .get_mut(header.input_offset..header.input_offset + input.len() * 4)
-            .ok_or(Error::BadHeader)?;
-        let dst: &mut [f32] = cast_mut(dst)?;
-        match header.branch {
-            Branch::Image => {
-                // CHW (the reference's layout) to HWC (the kernels').
-                let plane = header.input_dims[1] * header.input_dims[2];
-                for (p, pixel) in dst.chunks_exact_mut(3).enumerate() {
-                    for (ch, v) in pixel.iter_mut().enumerate() {
-                        *v = *input.get(ch * plane + p).ok_or(Error::WrongInputSize)?;
+        let write = |dst: &mut [u8]| {
+            let dst = dst.get_mut(..input.len() * 4).ok_or(Error::BadHeader)?;
+            let dst: &mut [f32] = cast_mut(dst)?;
+            match header.branch {
+                Branch::Image => {
+                    // CHW (the reference's layout) to HWC (the kernels').
+                    let plane = header.input_dims[1] * header.input_dims[2];
+                    for (p, pixel) in dst.chunks_exact_mut(3).enumerate() {
+                        for (ch, v) in pixel.iter_mut().enumerate() {
+                            *v = *input.get(ch * plane + p).ok_or(Error::WrongInputSize)?;
+                        }
                     }
                 }
+                Branch::Points => dst.copy_from_slice(input),
             }
-            Branch::Points => dst.copy_from_slice(input),
+            Ok(())
+        };
+        self.run(arena, out, write, after_op)
+    }
+
+    /// Checks `out`, writes the input with `write_input` (given the arena
+    /// from the input's offset), runs every op, calling `after_op`, and
+    /// copies the descriptor to `out`.
+    fn run(
+        &self,
+        arena: &mut [u8],
+        out: &mut [f32],
+        write_input: impl FnOnce(&mut [u8]) -> Result<()>,
+        mut after_op: impl FnMut(usize, &[u8]),
+    ) -> Result<()> {
+        let header = *self.header();
+        if out.len() != header.descriptor_len {
+            return Err(Error::WrongOutputSize);
         }
+        let arena = aligned(arena, header.arena_bytes)?;
+        write_input(
+            arena
+                .get_mut(header.input_offset..)
+                .ok_or(Error::BadHeader)?,
+        )?;
         for i in 0..self.graph.len() {
             self.graph.run_op(i, arena)?;
             after_op(i, arena);

@@ -116,10 +116,12 @@ fn separation(fblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
         / all.len() as f32
 }
 
-fn blobs(checkpoint: &str) -> (AlignedBytes, AlignedBytes) {
+/// The f32 and int8 blobs of `checkpoint`; with `u8_input`, the int8 blob
+/// takes raw RGB.
+fn blobs(checkpoint: &str, u8_input: bool) -> (AlignedBytes, AlignedBytes) {
     let calib = &extra_inputs(checkpoint)[..CALIBRATION];
     let (f, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
-    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, false).unwrap();
+    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, u8_input).unwrap();
     (AlignedBytes::new(&f), AlignedBytes::new(&q))
 }
 
@@ -128,10 +130,11 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Cosine similarity (mean, min) and largest relative L2 error of the int8
-/// descriptors against the f32 ones on the twelve golden inputs.
-fn agreement(checkpoint: &str) -> (f32, f32, f32) {
+/// descriptors (of a u8-input blob given the same pixels with `u8_input`)
+/// against the f32 ones on the twelve golden inputs.
+fn agreement(checkpoint: &str, u8_input: bool) -> (f32, f32, f32) {
     let inputs = test_inputs(checkpoint);
-    let (fblob, qblob) = blobs(checkpoint);
+    let (fblob, qblob) = blobs(checkpoint, u8_input);
     let f = embed_all(&fblob, &inputs).unwrap();
     let q = embed_all(&qblob, &inputs).unwrap();
     let d = f.len() / inputs.len();
@@ -142,7 +145,8 @@ fn agreement(checkpoint: &str) -> (f32, f32, f32) {
         .fold(0.0, f32::max);
     let mean = cos.iter().sum::<f32>() / cos.len() as f32;
     let min = cos.iter().copied().fold(1.0, f32::min);
-    println!("{checkpoint}: int8 {} B vs f32 {} B; cosine mean {mean:.4} min {min:.4}; max relative L2 {rel:.3}", qblob.bytes().len(), fblob.bytes().len());
+    let input = if u8_input { "u8" } else { "f32" };
+    println!("{checkpoint} ({input} input): int8 {} B vs f32 {} B; cosine mean {mean:.4} min {min:.4}; max relative L2 {rel:.3}", qblob.bytes().len(), fblob.bytes().len());
     (mean, min, rel)
 }
 
@@ -200,7 +204,7 @@ fn int8_is_deterministic() {
 
 /// A u8-input image blob takes raw RGB (normalisation folded into the stem,
 /// padding reading each channel's real zero) and refuses float input; its
-/// descriptors follow the f32 model's.
+/// accuracy is checked by `int8_images_agree_with_f32`.
 #[test]
 fn int8_u8_input_blob_takes_raw_rgb() {
     for checkpoint in [IMAGES[0], IMAGES[3]] {
@@ -209,34 +213,32 @@ fn int8_u8_input_blob_takes_raw_rgb() {
         let blob = AlignedBytes::new(&blob);
         let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
         assert!(model.header().u8_input);
-        let inputs = test_inputs(checkpoint);
+        let input = &test_inputs(checkpoint)[0];
         let (mut arena, mut out) = (
             vec![0u8; model.arena_bytes()],
             vec![0.0; model.descriptor_len()],
         );
         assert_eq!(
-            model.embed_image(&inputs[0], &mut arena, &mut out),
+            model.embed_image(input, &mut arena, &mut out),
             Err(panoloc::Error::WrongInputType)
         );
-        let (fblob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
-        let want = embed_all(&AlignedBytes::new(&fblob), &inputs).unwrap();
-        let d = model.descriptor_len();
-        for (input, want) in inputs.iter().zip(want.chunks_exact(d)) {
-            let rgb = weights_tool::inputs::denormalize_rgb(input);
-            model.embed_image_u8(&rgb, &mut arena, &mut out).unwrap();
-            let c = cosine(&out, want);
-            assert!(c > 0.6, "{checkpoint}: u8-input cosine {c}");
-        }
+        let rgb = weights_tool::inputs::denormalize_rgb(input);
+        model.embed_image_u8(&rgb, &mut arena, &mut out).unwrap();
+        assert!(out.iter().all(|v| v.is_finite()));
+        assert_eq!(
+            model.embed_image_u8(&rgb[1..], &mut arena, &mut out),
+            Err(panoloc::Error::WrongInputSize)
+        );
     }
 }
 
 /// Int8 descriptors point the same way as the f32 ones (cosine > 0.75 for
 /// every input): a broken int8 op gives unrelated descriptors. A sanity floor
-/// only; the accuracy target is `*_meet_the_accuracy_target`.
+/// only; the accuracy target is `int8_*_agree_with_f32`.
 #[test]
 fn int8_descriptors_follow_f32() {
     for checkpoint in IMAGES.iter().chain(&POINTS) {
-        let (_, min, _) = agreement(checkpoint);
+        let (_, min, _) = agreement(checkpoint, false);
         assert!(min > 0.75, "{checkpoint}: min cosine {min}");
     }
 }
@@ -246,7 +248,7 @@ fn int8_descriptors_follow_f32() {
 #[test]
 fn int8_points_agree_with_f32() {
     for checkpoint in POINTS {
-        let (mean, min, _) = agreement(checkpoint);
+        let (mean, min, _) = agreement(checkpoint, false);
         assert!(
             mean >= 0.99 && min >= 0.98,
             "{checkpoint}: cosine mean {mean} min {min}"
@@ -254,30 +256,21 @@ fn int8_points_agree_with_f32() {
     }
 }
 
-/// Image variants whose int8 blob meets the agreement target; the plain
-/// ResNet misses the min cosine (0.978 against 0.98 on one input, see
-/// `int8_resnet_agrees_with_f32`).
-const IMAGES_MEETING_TARGET: [&str; 3] = [IMAGES[1], IMAGES[2], IMAGES[3]];
-
-/// The same target for the image branch.
+/// The same target for the image branch, with float input and with raw RGB.
 #[test]
 fn int8_images_agree_with_f32() {
-    for checkpoint in IMAGES_MEETING_TARGET {
-        let (mean, min, _) = agreement(checkpoint);
-        assert!(
-            mean >= 0.99 && min >= 0.98,
-            "{checkpoint}: cosine mean {mean} min {min}"
-        );
+    let mut failed = Vec::new();
+    for checkpoint in IMAGES {
+        for u8_input in [false, true] {
+            let (mean, min, _) = agreement(checkpoint, u8_input);
+            if mean < 0.99 || min < 0.98 {
+                failed.push(format!(
+                    "{checkpoint} (u8 input {u8_input}): cosine mean {mean} min {min}"
+                ));
+            }
+        }
     }
-}
-
-/// The agreement target for the plain ResNet: not met (cosine mean 0.994,
-/// min 0.978); `--ignored` shows the figures.
-#[test]
-#[ignore = "int8 plain ResNet min cosine is below the target (see the note on the int8 issue)"]
-fn int8_resnet_agrees_with_f32() {
-    let (mean, min, _) = agreement(IMAGES[0]);
-    assert!(mean >= 0.99 && min >= 0.98, "cosine mean {mean} min {min}");
+    assert!(failed.is_empty(), "{failed:?}");
 }
 
 /// Each int8 query finds its own entry first in >= 99 % of cases, for every
@@ -288,7 +281,7 @@ fn int8_resnet_agrees_with_f32() {
 fn int8_queries_retrieve_themselves() {
     let mut failed = Vec::new();
     for checkpoint in IMAGES.iter().chain(&POINTS) {
-        let (fblob, qblob) = blobs(checkpoint);
+        let (fblob, qblob) = blobs(checkpoint, false);
         let near = near_duplicates(checkpoint);
         let gap = separation(&fblob, &near);
         let inputs = database(checkpoint, near);
@@ -321,7 +314,7 @@ fn int8_queries_retrieve_themselves() {
 fn int8_recaptures_find_their_place() {
     let mut failed = Vec::new();
     for checkpoint in IMAGES.iter().chain(&POINTS) {
-        let (fblob, qblob) = blobs(checkpoint);
+        let (fblob, qblob) = blobs(checkpoint, false);
         let (hblob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F16).unwrap();
         let again = recaptures(checkpoint);
         let gap = separation(&fblob, &again);

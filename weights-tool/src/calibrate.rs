@@ -1,19 +1,43 @@
 //! Calibration: running the float network on sample inputs and recording the
-//! range of every activation, from which int8 scales are chosen.
+//! range of every activation, from which int8 scales are chosen, and the
+//! channel means of the inputs of weighted layers, from which their biases
+//! are corrected.
+
+use std::collections::HashMap;
 
 use anyhow::{anyhow, ensure, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use panoloc::format::Precision;
 
 use crate::blob_file::AlignedBytes;
-use crate::network::Network;
+use crate::network::{Layer, Network, Value};
 use crate::quantize::Range;
 use crate::write::write_blob;
 
-/// The range of every value of `net` over `inputs` (with the spread of its
-/// per-input extremes), run in f32 by `panoloc`.
+/// What calibration measured of the float network.
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    /// The range of every value (with the spread of its per-input extremes).
+    pub ranges: Vec<Range>,
+    /// For every value that a weighted layer (conv, dense, gating) reads, the
+    /// mean of each of its channels (channels innermost) over all inputs and
+    /// positions.
+    pub means: HashMap<Value, Vec<f64>>,
+}
+
+/// The value a weighted layer reads and its channel count.
+fn weighted_input(layer: &Layer) -> Option<(Value, usize)> {
+    match *layer {
+        Layer::Conv { src, cin, .. } => Some((src, cin)),
+        Layer::Dense { src, inp, .. } => Some((src, inp)),
+        Layer::Gating { src, d, .. } => Some((src, d)),
+        _ => None,
+    }
+}
+
+/// Calibrates `net` on `inputs`, run in f32 by `panoloc`.
 /// Shows a progress bar on a terminal.
-pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
+pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
     ensure!(!inputs.is_empty(), "calibration needs at least one input");
     let (blob, stats) = write_blob(net, Precision::F32)?;
     let blob = AlignedBytes::new(&blob);
@@ -21,6 +45,13 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
     let mut arena = vec![0u8; model.arena_bytes()];
     let mut out = vec![0.0; model.descriptor_len()];
     let mut ranges = vec![Range::default(); net.values.len()];
+    let channels: HashMap<Value, usize> = net
+        .layers
+        .iter()
+        .filter_map(|n| weighted_input(&n.layer))
+        .collect();
+    let mut sums: HashMap<Value, Vec<f64>> =
+        channels.iter().map(|(&v, &c)| (v, vec![0.0; c])).collect();
     let read = |arena: &[u8], v: usize| -> Vec<f32> {
         let start = stats.value_offsets[v];
         arena[start..start + 4 * net.values[v]]
@@ -35,6 +66,8 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
     for input in inputs {
         // this input's extremes of every value (an in-place layer writes a value twice)
         let mut seen: Vec<Option<(f32, f32)>> = vec![None; net.values.len()];
+        // and the channel sums of the inputs of weighted layers, as last written
+        let mut written: HashMap<Value, Vec<f64>> = HashMap::new();
         let mut widen = |v: usize, values: Vec<f32>| {
             let (lo, hi) = seen[v].unwrap_or((f32::INFINITY, f32::NEG_INFINITY));
             seen[v] = Some(
@@ -42,6 +75,13 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
                     .iter()
                     .fold((lo, hi), |(lo, hi), &x| (lo.min(x), hi.max(x))),
             );
+            if let Some(&c) = channels.get(&v) {
+                let mut sum = vec![0.0; c];
+                for (i, &x) in values.iter().enumerate() {
+                    sum[i % c] += f64::from(x);
+                }
+                written.insert(v, sum);
+            }
         };
         model
             .embed_traced(input, &mut arena, &mut out, |i, arena| {
@@ -57,8 +97,20 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Vec<Range>> {
                 range.observe(lo, hi);
             }
         }
+        for (v, sum) in written {
+            for (total, s) in sums.get_mut(&v).into_iter().flatten().zip(sum) {
+                *total += s;
+            }
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(ranges)
+    let means = sums
+        .into_iter()
+        .map(|(v, sum)| {
+            let count = (inputs.len() * net.values[v] / channels[&v]).max(1) as f64;
+            (v, sum.into_iter().map(|s| s / count).collect())
+        })
+        .collect();
+    Ok(Calibration { ranges, means })
 }

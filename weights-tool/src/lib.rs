@@ -61,9 +61,9 @@ pub fn convert_int8_state_dict(
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
     let variant = Variant::detect(sd)?;
     let net = import::import(sd, opts)?;
-    let ranges = calibrate::calibrate(&net, calibration)?;
+    let measured = calibrate::calibrate(&net, calibration)?;
     let features = features::feature_ranges(&net, calibration)?;
-    let qnet = quantize_net::quantize_network(&net, &ranges, &features, u8_input)?;
+    let qnet = quantize_net::quantize_network(&net, &measured, &features, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
 }

@@ -211,10 +211,14 @@ fn run(cli: Cli) -> Result<()> {
             let hw = [input_size.0, input_size.1];
             let calib = load_inputs(&calib, net.branch, hw, points, 0)?;
             let inputs = load_inputs(&paths, net.branch, hw, points, 0)?;
-            let ranges = weights_tool::calibrate::calibrate(&net, &calib)?;
+            let calibration = weights_tool::calibrate::calibrate(&net, &calib)?;
             let features = weights_tool::features::feature_ranges(&net, &calib)?;
-            let qnet =
-                weights_tool::quantize_net::quantize_network(&net, &ranges, &features, u8_input)?;
+            let qnet = weights_tool::quantize_net::quantize_network(
+                &net,
+                &calibration,
+                &features,
+                u8_input,
+            )?;
             let v = weights_tool::verify::verify(&net, &qnet, &inputs)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);

@@ -79,6 +79,36 @@ fn mse_scale<I: Iterator<Item = f32>>(column: impl Fn() -> I, max: f32) -> f32 {
         .map_or(max / 127.0, |(_, scale)| scale)
 }
 
+/// The f32 bias of a layer with weights `w` (`[inp][out]`) quantized to `q`
+/// (`[out][inp]`, `scales` per output channel), corrected for the error the
+/// quantized weights make on average: `bias[o] - sum_i (scales[o] q[o][i] -
+/// w[i][o]) mean[i % c]`, where `mean` holds the `c` channel means of the
+/// layer's input (input channels cycle along `inp`, as conv taps do). The
+/// analytic bias correction of Nagel et al. ("Data-Free Quantization",
+/// 2019), with the input means taken from calibration.
+pub fn corrected_bias(bias: &[f32], w: &[f32], q: &[i8], scales: &[f32], mean: &[f64]) -> Vec<f32> {
+    let out = bias.len();
+    if out == 0 || mean.is_empty() {
+        return bias.to_vec();
+    }
+    let inp = w.len() / out;
+    bias.iter()
+        .zip(scales)
+        .enumerate()
+        .map(|(o, (&b, &scale))| {
+            let error: f64 = q[o * inp..(o + 1) * inp]
+                .iter()
+                .enumerate()
+                .map(|(i, &q)| {
+                    let e = f64::from(scale) * f64::from(q) - f64::from(w[i * out + o]);
+                    e * mean[i % mean.len()]
+                })
+                .sum();
+            (f64::from(b) - error) as f32
+        })
+        .collect()
+}
+
 /// The range of a tensor over the calibration inputs, and the spread of its
 /// per-input extremes, from which the quantization range is chosen.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -216,6 +246,28 @@ mod tests {
         let plain: Vec<i8> = w.iter().map(|&v| (v * 127.0).round() as i8).collect();
         assert!(s[0] < 1.0 / 127.0, "the outlier is clipped: {}", s[0]);
         assert!(error(s[0], &q) < error(1.0 / 127.0, &plain));
+    }
+
+    #[test]
+    fn corrected_bias_makes_the_mean_input_exact() {
+        // [inp = 3][out = 2]; inputs cycle over c = 1 channel here and 3 below
+        let w = [0.013, -0.71, 0.4, 0.0302, -0.9, 0.2];
+        let (q, scales) = quantize_weights(&w, 3, 2);
+        let bias = [0.5, -0.25];
+        for mean in [vec![0.8], vec![0.8, -1.5, 2.0]] {
+            let b = corrected_bias(&bias, &w, &q, &scales, &mean);
+            for o in 0..2 {
+                let x = |i: usize| mean[i % mean.len()];
+                let exact: f64 = (0..3).map(|i| f64::from(w[i * 2 + o]) * x(i)).sum::<f64>()
+                    + f64::from(bias[o]);
+                let quantized: f64 = (0..3)
+                    .map(|i| f64::from(scales[o]) * f64::from(q[o * 3 + i]) * x(i))
+                    .sum::<f64>()
+                    + f64::from(b[o]);
+                assert!((exact - quantized).abs() < 1e-6, "{o}: {exact} {quantized}");
+            }
+        }
+        assert_eq!(corrected_bias(&bias, &w, &q, &scales, &[]), bias);
     }
 
     #[test]

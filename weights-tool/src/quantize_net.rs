@@ -13,14 +13,17 @@ use anyhow::{ensure, Result};
 use panoloc::kernels::gemm::Act;
 use panoloc::kernels::vlad_i8::VLAD_MAX_POINTS;
 
+use crate::calibrate::Calibration;
 use crate::features::{channel_quantization, FeatureRanges};
 use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Value};
-use crate::quantize::{quantize_weights, Range};
+use crate::quantize::{corrected_bias, quantize_weights, Range};
 
 /// Maps values of the float network to their twins in the int8 one.
 struct Builder<'a> {
     net: Network,
     ranges: &'a [Range],
+    /// Channel means of the inputs of weighted layers.
+    means: &'a HashMap<Value, Vec<f64>>,
     old: &'a Network,
     int8: HashMap<Value, (Value, QParams)>,
     float: HashMap<Value, Value>,
@@ -91,6 +94,29 @@ impl Builder<'_> {
         (q, vec![(p.scale, offset); c])
     }
 
+    /// Int8 weights of a layer reading old value `src`, and its bias
+    /// corrected for their average error on `src`'s channel means (taken as
+    /// raw RGB in [0, 1] when the layer reads `rgb`).
+    fn weights(
+        &self,
+        src: Value,
+        rgb: bool,
+        weight: &[f32],
+        bias: &[f32],
+        inp: usize,
+    ) -> (QWeights, Vec<f32>) {
+        let q = qweights(weight, inp, bias.len());
+        let mut mean = self.means.get(&src).cloned().unwrap_or_default();
+        if rgb {
+            use crate::inputs::{MEAN, STD};
+            for (c, m) in mean.iter_mut().enumerate() {
+                *m = *m * f64::from(STD[c]) + f64::from(MEAN[c]);
+            }
+        }
+        let bias = corrected_bias(bias, weight, &q.values, &q.scales, &mean);
+        (q, bias)
+    }
+
     fn new_float(&mut self, old: Value) -> Value {
         let v = self.net.value(self.old.values[old]);
         self.float.insert(old, v);
@@ -124,15 +150,15 @@ fn fold_normalization(
     (w, b.iter().map(|&v| v as f32).collect(), Some(fill))
 }
 
-/// The int8 network of `net`, with activation scales from `ranges` (one per
-/// value of `net`, see [`crate::calibrate::calibrate`]); the NetVLAD
+/// The int8 network of `net`, with activation scales and bias corrections
+/// from `calibration` (see [`crate::calibrate::calibrate`]); the NetVLAD
 /// features in `features` ([`crate::features::feature_ranges`]) are
 /// quantized per channel when a dense layer without activation produces
 /// them. With `u8_input` (image branch), the network takes raw u8 RGB and
 /// the reference's normalisation is folded into the first convolution.
 pub fn quantize_network(
     net: &Network,
-    ranges: &[Range],
+    calibration: &Calibration,
     features: &FeatureRanges,
     u8_input: bool,
 ) -> Result<Network> {
@@ -140,6 +166,7 @@ pub fn quantize_network(
         !u8_input || net.branch == panoloc::Branch::Image,
         "u8 input is for the image branch"
     );
+    let ranges = &calibration.ranges;
     ensure!(
         ranges.len() == net.values.len(),
         "one calibration range per value needed"
@@ -188,6 +215,7 @@ pub fn quantize_network(
     let mut b = Builder {
         net: Network::new(net.branch, net.input_dims, net.values[net.input]),
         ranges,
+        means: &calibration.means,
         old: net,
         int8: HashMap::new(),
         float: HashMap::from([(net.input, 0)]),
@@ -227,16 +255,17 @@ pub fn quantize_network(
                 relu,
             } => {
                 let reads_rgb = b.net.u8_input && *src == net.input;
-                let (src, input) = b.int8_params(*src);
-                let residual = residual.map(|r| b.int8_params(r));
-                let (dst, output) = b.new_int8(*dst);
                 let (weight, bias, fill) = if reads_rgb {
                     fold_normalization(weight, bias, *cin, *cout)
                 } else {
                     (weight.clone(), bias.clone(), None)
                 };
                 let fill = fill.filter(|_| win.sampling != crate::network::Sampling::Spherical);
-                let weight = qweights(&weight, win.k * win.k * cin, *cout);
+                let (weight, bias) =
+                    b.weights(*src, reads_rgb, &weight, &bias, win.k * win.k * cin);
+                let (src, input) = b.int8_params(*src);
+                let residual = residual.map(|r| b.int8_params(r));
+                let (dst, output) = b.new_int8(*dst);
                 let layer = Layer::ConvI8 {
                     src,
                     dst,
@@ -303,6 +332,9 @@ pub fn quantize_network(
                 bias,
                 act,
             } => {
+                // the correction gives a layer without bias one
+                let bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
+                let (weight, bias) = b.weights(*src, false, weight, &bias, *inp);
                 let (src, input) = b.int8_params(*src);
                 let f32_out = float_readers.contains(dst) || *act == Act::Sigmoid;
                 let per_channel = features
@@ -320,7 +352,6 @@ pub fn quantize_network(
                     let (v, q) = b.new_int8(*dst);
                     (v, DenseOutput::Tensor(q))
                 };
-                let weight = qweights(weight, *inp, *out);
                 let layer = Layer::DenseI8 {
                     src,
                     dst: new_dst,
@@ -328,7 +359,7 @@ pub fn quantize_network(
                     inp: *inp,
                     out: *out,
                     weight,
-                    bias: bias.clone(),
+                    bias: Some(bias),
                     input,
                     output,
                     act: *act,
@@ -490,6 +521,7 @@ pub fn quantize_network(
                 weight,
                 bias,
             } => {
+                let (weight, bias) = b.weights(*src, false, weight, bias, *d);
                 let input = b.params(*src);
                 let src = b.float(*src);
                 let dst = b.new_float(*dst);
@@ -497,8 +529,8 @@ pub fn quantize_network(
                     src,
                     dst,
                     d: *d,
-                    weight: qweights(weight, *d, *d),
-                    bias: bias.clone(),
+                    weight,
+                    bias,
                     input,
                 };
                 b.net.push(name, layer);

@@ -33,6 +33,8 @@ pub struct Verification {
     pub cosine_min: f32,
     /// Largest relative L2 error of the descriptors.
     pub max_rel_l2: f32,
+    /// Cosine similarity of each input's descriptors, in input order.
+    pub cosines: Vec<f32>,
 }
 
 fn read_f32(arena: &[u8], at: usize, len: usize) -> Vec<f32> {
@@ -98,7 +100,7 @@ impl Runner {
         })
     }
 
-    /// Runs `input`, calling `seen(op, arena)` after each op; returns the descriptor.
+    /// Runs `input` (as raw RGB if the blob takes u8 input), calling `seen(op, arena)` after each op; returns the descriptor.
     fn run(
         &self,
         input: &[f32],
@@ -107,9 +109,14 @@ impl Runner {
         let model = panoloc::Model::from_blob(self.blob.bytes()).map_err(|e| anyhow!("{e}"))?;
         let mut arena = vec![0u8; model.arena_bytes()];
         let mut out = vec![0.0; model.descriptor_len()];
-        model
-            .embed_traced(input, &mut arena, &mut out, |i, a| seen(i, a, &self.stats))
-            .map_err(|e| anyhow!("{e}"))?;
+        let seen = |i, a: &[u8]| seen(i, a, &self.stats);
+        if model.header().u8_input {
+            let rgb = crate::inputs::denormalize_rgb(input);
+            model.embed_image_u8_traced(&rgb, &mut arena, &mut out, seen)
+        } else {
+            model.embed_traced(input, &mut arena, &mut out, seen)
+        }
+        .map_err(|e| anyhow!("{e}"))?;
         Ok(out)
     }
 }
@@ -123,7 +130,7 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
     );
     let qparams = int8_params(int8);
     let mut energy: HashMap<&str, (f64, f64)> = HashMap::new();
-    let (mut cos_sum, mut cos_min, mut max_rel) = (0.0f32, f32::INFINITY, 0.0f32);
+    let (mut cosines, mut max_rel) = (Vec::new(), 0.0f32);
     for input in inputs {
         let mut reference: HashMap<&str, Vec<f32>> = HashMap::new();
         let want = fr.run(input, |i, arena, stats| {
@@ -169,8 +176,7 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
             .map(|(a, b)| (a - b) * (a - b))
             .sum::<f32>()
             .sqrt();
-        cos_sum += cos;
-        cos_min = cos_min.min(cos);
+        cosines.push(cos);
         max_rel = max_rel.max(err / norm(&want));
     }
     let layers = int8
@@ -187,8 +193,9 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
         .collect();
     Ok(Verification {
         layers,
-        cosine_mean: cos_sum / inputs.len() as f32,
-        cosine_min: cos_min,
+        cosine_mean: cosines.iter().sum::<f32>() / inputs.len() as f32,
+        cosine_min: cosines.iter().copied().fold(f32::INFINITY, f32::min),
         max_rel_l2: max_rel,
+        cosines,
     })
 }
