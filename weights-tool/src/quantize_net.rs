@@ -16,14 +16,12 @@ use panoloc::kernels::vlad_i8::VLAD_MAX_POINTS;
 use crate::calibrate::Calibration;
 use crate::features::{channel_quantization, FeatureRanges};
 use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Value};
-use crate::quantize::{corrected_bias, quantize_weights, Range};
+use crate::quantize::{corrected_bias, quantize_weights};
 
 /// Maps values of the float network to their twins in the int8 one.
 struct Builder<'a> {
     net: Network,
-    ranges: &'a [Range],
-    /// Channel means of the inputs of weighted layers.
-    means: &'a HashMap<Value, Vec<f64>>,
+    calibration: &'a Calibration,
     old: &'a Network,
     int8: HashMap<Value, (Value, QParams)>,
     float: HashMap<Value, Value>,
@@ -41,7 +39,7 @@ fn qweights(w: &[f32], inp: usize, out: usize) -> QWeights {
 
 impl Builder<'_> {
     fn params(&self, v: Value) -> QParams {
-        let (scale, zero_point) = self.ranges[v].params();
+        let (scale, zero_point) = self.calibration.ranges[v].params();
         QParams { scale, zero_point }
     }
 
@@ -106,7 +104,12 @@ impl Builder<'_> {
         inp: usize,
     ) -> (QWeights, Vec<f32>) {
         let q = qweights(weight, inp, bias.len());
-        let mut mean = self.means.get(&src).cloned().unwrap_or_default();
+        let mut mean = self
+            .calibration
+            .means
+            .get(&src)
+            .cloned()
+            .unwrap_or_default();
         if rgb {
             use crate::inputs::{MEAN, STD};
             for (c, m) in mean.iter_mut().enumerate() {
@@ -166,9 +169,8 @@ pub fn quantize_network(
         !u8_input || net.branch == panoloc::Branch::Image,
         "u8 input is for the image branch"
     );
-    let ranges = &calibration.ranges;
     ensure!(
-        ranges.len() == net.values.len(),
+        calibration.ranges.len() == net.values.len(),
         "one calibration range per value needed"
     );
     // Features that only a NetVLAD without input normalisation reads (after
@@ -214,8 +216,7 @@ pub fn quantize_network(
     }
     let mut b = Builder {
         net: Network::new(net.branch, net.input_dims, net.values[net.input]),
-        ranges,
-        means: &calibration.means,
+        calibration,
         old: net,
         int8: HashMap::new(),
         float: HashMap::from([(net.input, 0)]),
