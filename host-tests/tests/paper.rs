@@ -47,8 +47,10 @@ fn paper_size_matches_pytorch() {
             );
             assert!(a.max_rel_l2 <= limit, "{ckpt} {precision:?}: {a:?}");
         }
-        // Int8, calibrated on the same inputs (the paper set has two): the
-        // figures for the int8 issue's note; its accuracy bar is not met yet.
+        // Int8, calibrated on the same inputs (the paper set has two): figures
+        // only, since these checkpoints are untrained (far more sensitive to
+        // quantization than trained ones); the int8 accuracy target is
+        // asserted on the trained small goldens (`tests/int8.rs`).
         let (blob, stats, _) =
             convert_int8(&dir.join(ckpt), &OPTS, inputs, ckpt.starts_with("image")).unwrap();
         let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
