@@ -866,18 +866,7 @@ mod tests {
     use super::*;
     use half::f16;
 
-    struct Rng(u32);
-    impl Rng {
-        fn next(&mut self) -> f32 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 17;
-            self.0 ^= self.0 << 5;
-            (self.0 >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-        }
-        fn fill(&mut self, v: &mut [f32]) {
-            v.iter_mut().for_each(|x| *x = self.next());
-        }
-    }
+    use crate::kernels::test_rng::Rng;
 
     const SHAPES: &[(usize, usize, usize)] = &[
         (1, 1, 1),

@@ -1323,23 +1323,7 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
-    struct Rng(u32);
-    impl Rng {
-        fn next(&mut self) -> u32 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 17;
-            self.0 ^= self.0 << 5;
-            self.0
-        }
-        /// Uniform in `lo ..= hi`.
-        fn range(&mut self, lo: i32, hi: i32) -> i32 {
-            let span = (i64::from(hi) - i64::from(lo) + 1) as u64;
-            (i64::from(lo) + (u64::from(self.next()) % span) as i64) as i32
-        }
-        fn i8s(&mut self, len: usize) -> Vec<i8> {
-            (0..len).map(|_| self.next() as i8).collect()
-        }
-    }
+    use crate::kernels::test_rng::Rng;
 
     const fn rq(multiplier: i32, shift: i32) -> Requant {
         Requant { multiplier, shift }

@@ -6,6 +6,8 @@ pub mod gather;
 pub mod gemm;
 pub mod int8;
 pub mod pool;
+#[cfg(test)]
+mod test_rng;
 pub mod vector;
 pub mod vlad;
 pub mod vlad_i8;

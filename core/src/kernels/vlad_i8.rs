@@ -515,25 +515,7 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
-    struct Rng(u32);
-    impl Rng {
-        fn next(&mut self) -> u32 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 17;
-            self.0 ^= self.0 << 5;
-            self.0
-        }
-        fn below(&mut self, n: usize) -> usize {
-            self.next() as usize % n
-        }
-        /// Uniform in [-1, 1).
-        fn f32(&mut self) -> f32 {
-            (self.next() >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        }
-        fn i8s(&mut self, len: usize) -> Vec<i8> {
-            (0..len).map(|_| self.next() as i8).collect()
-        }
-    }
+    use crate::kernels::test_rng::Rng;
 
     /// Ulps between two positive finite floats.
     fn ulps(a: f32, b: f32) -> u32 {

@@ -1117,18 +1117,7 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
-    struct Rng(u32);
-    impl Rng {
-        fn next(&mut self) -> u32 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 17;
-            self.0 ^= self.0 << 5;
-            self.0
-        }
-        fn below(&mut self, n: usize) -> usize {
-            self.next() as usize % n
-        }
-    }
+    use crate::kernels::test_rng::Rng;
 
     /// A 16-byte aligned byte buffer.
     fn scratch(bytes: usize) -> Vec<u128> {
