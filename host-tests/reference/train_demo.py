@@ -1,0 +1,377 @@
+"""Trains the demo models on the demo world, as the reference trains on KITTI-360.
+
+    pip install torch numpy
+    python3 host-tests/reference/train_demo.py            # both runs, writes examples/demo-world/models/
+
+The data set is the default demo world (`cargo run --release -p demo-world -- --out DIR`);
+the script generates it under target/demo-world when `--data` is not given and it does not
+exist yet. Two joint runs, each an image branch trained together with an AE point branch
+with the reference's loss (mytrain.py / mycode/train_epoch.py of the public code):
+
+    loss = L_cm + 0.1 * L_sm + L_je
+    L_cm = triplet(img_q, pts_pos, pts_neg) + triplet(pts_q, img_pos, img_neg)   (2D->3D, 3D->2D)
+    L_sm = triplet(img_q, img_pos, img_neg) + triplet(pts_q, pts_pos, pts_neg)   (2D->2D, 3D->3D)
+    L_je = || img_q - pts_q ||                                                    (same place)
+
+with TripletMarginLoss(margin 0.1) on the raw (not normalised) descriptors, 5 negatives per
+query summed and divided by their count, positives within the world's positive radius (the
+MSLS posDistThr of 10 m), negatives beyond 25 m (negDistThr), hard negatives mined from
+cached descriptors as MSLS mines them. Runs: `ae_spherical` (AE-Spherical image + AE points,
+the paper's model) and `resnet` (ResNet baseline image + AE points, the paper's baseline).
+
+Writes, per run, the checkpoints in the reference's torch.save format (image: dict with
+epoch, state_dict, recalls, best_score, not_improved, optimizer, parallel; points: epoch,
+state_dict, optimizer), `eval_<run>.json` (PyTorch's recall table on the held-out region)
+and, for the golden tests, `host-tests/golden/demo/` (a few held-out world inputs and
+PyTorch's single-threaded eval descriptors for every committed checkpoint).
+"""
+
+import argparse
+import json
+import math
+import os
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from collections import OrderedDict
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from generate import (  # noqa: E402  (the reference model definitions)
+    IMAGE_MEAN, IMAGE_STD, ImageModel, PointModel, add_bn_calibration_hooks, build_image_model,
+    build_point_model, clean_state_dict)
+
+REPO = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+SEED = 20261214
+
+# The demo models: sized so that the int8 image blob, the int8 point blob and the demo map's
+# database fit in 2 MB of flash and an image inference costs far less than 250 M MACs.
+IMAGE_CFG = {"widths": (16, 32, 64, 128), "K": 16, "D": 128}
+POINT_CFG = {"tnet": (32, 64, 256, 128, 64), "feat": (32, 32, 32, 64, 128), "K": 16, "D": 128}
+RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spherical, attention)
+
+TRAIN = {"steps": 1000, "batch": 4, "n_neg": 5, "margin": 0.1, "lr": 1e-3, "weight_decay": 1e-4,
+         "neg_dist_m": 25.0, "mine_every": 100, "mine_pool": 300, "train_points": 512}
+N_GOLDEN = 6
+
+
+# ----------------------------------------------------------------------------
+# Data set
+# ----------------------------------------------------------------------------
+
+def read_png_rgb(path):
+    """Minimal PNG reader (8-bit RGB or RGBA, non-interlaced), standard library only."""
+    with open(path, "rb") as f:
+        data = f.read()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
+    pos, idat, w = 8, [], None
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if kind == b"IHDR":
+            w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", body)
+            assert depth == 8 and ctype in (2, 6) and interlace == 0, path
+            bpp = 3 if ctype == 2 else 4
+        elif kind == b"IDAT":
+            idat.append(body)
+        pos += 12 + n
+    raw = np.frombuffer(zlib.decompress(b"".join(idat)), dtype=np.uint8).reshape(h, 1 + w * bpp)
+    out = np.zeros((h, w * bpp), dtype=np.int32)
+    for y in range(h):
+        ft, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        prev = out[y - 1] if y else np.zeros(w * bpp, dtype=np.int32)
+        if ft == 0:
+            cur = line
+        elif ft == 2:
+            cur = (line + prev) & 255
+        else:  # 1 (sub), 3 (average), 4 (paeth) depend on the left neighbour: byte loop
+            cur = np.zeros_like(line)
+            for x in range(w * bpp):
+                a = cur[x - bpp] if x >= bpp else 0
+                b = prev[x]
+                c = prev[x - bpp] if x >= bpp else 0
+                if ft == 1:
+                    p = a
+                elif ft == 3:
+                    p = (a + b) // 2
+                else:
+                    pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
+                    p = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+                cur[x] = (line[x] + p) & 255
+        out[y] = cur
+    return out.reshape(h, w, bpp)[:, :, :3].astype(np.uint8)
+
+
+def read_submap(path, n):
+    pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    assert len(pts) == n, f"{path}: {len(pts)} points, world.json says {n}"
+    return pts[:, :3].copy()
+
+
+class DataSet:
+    """The demo world's poses, images (u8 HWC) and sub-maps ([N, 3])."""
+
+    def __init__(self, root):
+        with open(os.path.join(root, "world.json")) as f:
+            self.world = json.load(f)
+        self.H, self.W = self.world["image_size"]
+        self.N = self.world["points"]
+        self.radius = float(self.world["positive_radius_m"])
+        rows = []
+        with open(os.path.join(root, "poses.csv")) as f:
+            header = f.readline().strip().split(",")
+            assert header == ["id", "x", "y", "heading", "traversal", "split"], header
+            for line in f:
+                i, x, y, hd, trav, split = line.strip().split(",")
+                rows.append((int(i), float(x), float(y), float(hd), trav, split))
+        self.ids = np.array([r[0] for r in rows])
+        self.xy = np.array([[r[1], r[2]] for r in rows])
+        self.traversal = np.array([r[4] for r in rows])
+        self.split = np.array([r[5] for r in rows])
+        t0 = time.time()
+        self.images = np.stack([read_png_rgb(os.path.join(root, "images", f"{i}.png")) for i in self.ids])
+        self.points = np.stack([read_submap(os.path.join(root, "submaps", f"{i}.bin"), self.N) for i in self.ids])
+        assert self.images.shape[1:] == (self.H, self.W, 3)
+        print(f"data set {root}: {len(self.ids)} places, read in {time.time() - t0:.0f} s", flush=True)
+
+    def select(self, split=None, traversal=None):
+        m = np.ones(len(self.ids), bool)
+        if split is not None:
+            m &= self.split == split
+        if traversal is not None:
+            m &= self.traversal == traversal
+        return np.nonzero(m)[0]
+
+
+def image_tensor(u8):
+    """The reference's preprocessing: /255, then (x - mean) / std per channel; NCHW."""
+    x = torch.from_numpy(u8).float().permute(0, 3, 1, 2) / 255.0
+    mean = torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGE_STD).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def point_tensor(pts):
+    return torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32)).view(len(pts), 1, -1, 3)
+
+
+# ----------------------------------------------------------------------------
+# Descriptors, recall
+# ----------------------------------------------------------------------------
+
+@torch.no_grad()
+def embed(model, ds, idx, kind, chunk=32):
+    model.eval()
+    out = []
+    for s in range(0, len(idx), chunk):
+        part = idx[s:s + chunk]
+        x = image_tensor(ds.images[part]) if kind == "image" else point_tensor(ds.points[part])
+        out.append(model(x))
+    return torch.cat(out).numpy().astype(np.float32)
+
+
+def recalls(q_desc, q_xy, db_desc, db_xy, radius, ns=(1, 5, 10, 20)):
+    """recall@N with the radius rule, as the reference's evaluation (faiss IndexFlatL2):
+    a query is found if one of its N nearest database entries lies within `radius`;
+    @1% uses N = max(1, round(database size / 100))."""
+    d2 = ((q_desc[:, None, :].astype(np.float64) - db_desc[None, :, :]) ** 2).sum(-1)
+    order = np.argsort(d2, axis=1, kind="stable")
+    near = np.linalg.norm(q_xy[:, None, :] - db_xy[None, :, :], axis=-1) <= radius
+    found = lambda n: float(np.take_along_axis(near, order[:, :n], axis=1).any(1).mean() * 100)  # noqa: E731
+    out = {f"@{n}": found(n) for n in ns}
+    out["@1%"] = found(max(1, int(round(len(db_desc) / 100))))
+    out["chance@1"] = float(near.mean() * 100)
+    return out
+
+
+def evaluate(img_model, pt_model, ds, query="query", database="map"):
+    q = ds.select("test", query)
+    d = ds.select("test", database)
+    qi, qp = embed(img_model, ds, q, "image"), embed(pt_model, ds, q, "points")
+    di, dp = embed(img_model, ds, d, "image"), embed(pt_model, ds, d, "points")
+    r = ds.radius
+    res = {
+        "2D->3D": recalls(qi, ds.xy[q], dp, ds.xy[d], r),
+        "3D->2D": recalls(qp, ds.xy[q], di, ds.xy[d], r),
+        "2D->2D": recalls(qi, ds.xy[q], di, ds.xy[d], r),
+        "3D->3D": recalls(qp, ds.xy[q], dp, ds.xy[d], r),
+    }
+    return {"queries": int(len(q)), "database": int(len(d)), "radius_m": r, "recall": res}
+
+
+# ----------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------
+
+def build_models(ds, spherical, attention, rng):
+    """The reference's initialisation as generate.py does it: Kaiming convs, BN statistics
+    measured on real inputs, NetVLAD clusters from k-means of real local features."""
+    train = ds.select("train")
+    pick = rng.choice(train, 64, replace=False)
+    cfg_i = dict(IMAGE_CFG, H=ds.H, W=ds.W)
+    x = image_tensor(ds.images[pick])
+    img, _ = build_image_model(cfg_i, spherical, attention, rng, x[:32], x)
+    cfg_p = dict(POINT_CFG, N=ds.N)
+    pt, _ = build_point_model(cfg_p, True, rng, point_tensor(ds.points[pick[:32]]))
+    for m in list(img.modules()) + list(pt.modules()):
+        if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
+            m.momentum = 0.1  # torch's default for training (the init used cumulative averages)
+    return img, pt
+
+
+def mine(img_model, pt_model, ds, train):
+    """Cached descriptors of every training place (MSLS-style cache refresh)."""
+    return embed(img_model, ds, train, "image"), embed(pt_model, ds, train, "points")
+
+
+def make_tuples(ds, train, cache, rng, cfg):
+    """B (query, positive, negatives) index tuples into `train`; negatives are the hardest of
+    a random pool of places beyond neg_dist_m, by cross-modal cached distance."""
+    ci, cp = cache
+    xy = ds.xy[train]
+    q = rng.choice(len(train), cfg["batch"], replace=False)
+    tuples = []
+    for a in q:
+        dist = np.linalg.norm(xy - xy[a], axis=1)
+        pos = np.nonzero((dist <= ds.radius) & (np.arange(len(train)) != a))[0]
+        if len(pos) == 0:
+            continue
+        p = rng.choice(pos)
+        negs = np.nonzero(dist > cfg["neg_dist_m"])[0]
+        pool = rng.choice(negs, min(cfg["mine_pool"], len(negs)), replace=False)
+        hard = ((cp[pool] - ci[a]) ** 2).sum(1) + ((ci[pool] - cp[a]) ** 2).sum(1)
+        n = pool[np.argsort(hard)[:cfg["n_neg"]]]
+        tuples.append((a, p, n))
+    return tuples
+
+
+def train_run(name, spherical, attention, ds, cfg, threads):
+    torch.manual_seed(SEED)
+    rng = np.random.default_rng(SEED)
+    torch.set_num_threads(threads)
+    img, pt = build_models(ds, spherical, attention, rng)
+    params = list(img.parameters()) + list(pt.parameters())
+    opt_i = torch.optim.Adam(img.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    opt_p = torch.optim.Adam(pt.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    scheds = [torch.optim.lr_scheduler.CosineAnnealingLR(o, cfg["steps"]) for o in (opt_i, opt_p)]
+    crit = nn.TripletMarginLoss(margin=cfg["margin"], p=2, reduction="sum")
+    train = ds.select("train")
+    t0 = time.time()
+    cache = None
+    for step in range(cfg["steps"]):
+        if step % cfg["mine_every"] == 0:
+            cache = mine(img, pt, ds, train)
+        tuples = make_tuples(ds, train, cache, rng, cfg)
+        B, nn_ = len(tuples), cfg["n_neg"]
+        order = [t[0] for t in tuples] + [t[1] for t in tuples] + [i for t in tuples for i in t[2]]
+        idx = train[np.array(order)]
+        img.train()
+        pt.train()
+        vi = img(image_tensor(ds.images[idx]))
+        # a random half of each sub-map's points (PointNetVLAD is permutation invariant): halves
+        # the point branch's training cost, and is an augmentation; evaluation uses all points
+        keep = np.stack([rng.choice(ds.N, cfg["train_points"], replace=False) for _ in idx])
+        vp = pt(point_tensor(np.take_along_axis(ds.points[idx], keep[:, :, None], axis=1)))
+        iq, ip, ineg = torch.split(vi, [B, B, B * nn_])
+        pq, pp, pneg = torch.split(vp, [B, B, B * nn_])
+        rep = lambda t: t.repeat_interleave(nn_, dim=0)  # noqa: E731  (one row per negative)
+        l_cm = crit(rep(iq), rep(pp), pneg) + crit(rep(pq), rep(ip), ineg)
+        l_sm = crit(rep(iq), rep(ip), ineg) + crit(rep(pq), rep(pp), pneg)
+        l_je = (iq - pq).norm(dim=1).sum()
+        loss = (l_cm + 0.1 * l_sm + l_je) / (B * nn_)
+        opt_i.zero_grad()
+        opt_p.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt_i.step()
+        opt_p.step()
+        for s in scheds:
+            s.step()
+        if step % 100 == 0 or step == cfg["steps"] - 1:
+            print(f"  {name}: step {step}, loss {loss.item():.4f} (cm {l_cm.item() / (B * nn_):.4f}, "
+                  f"sm {l_sm.item() / (B * nn_):.4f}, je {l_je.item() / B:.4f}) [{time.time() - t0:.0f} s]",
+                  flush=True)
+        if step % 500 == 499:
+            r = evaluate(img, pt, ds)["recall"]
+            print(f"  {name}: step {step}: 2D->3D @1 {r['2D->3D']['@1']:.1f}, 3D->3D @1 {r['3D->3D']['@1']:.1f}, "
+                  f"2D->2D @1 {r['2D->2D']['@1']:.1f}", flush=True)
+    img.eval()
+    pt.eval()
+    return img, pt, opt_i, opt_p, time.time() - t0
+
+
+# ----------------------------------------------------------------------------
+# Output
+# ----------------------------------------------------------------------------
+
+def save_checkpoints(out, name, img, pt, opt_i, opt_p, result, steps):
+    r = result["recall"]["2D->3D"]
+    recalls_ = {1: r["@1"] / 100, 5: r["@5"] / 100, 10: r["@10"] / 100, 20: r["@20"] / 100}
+    ckpt = {"epoch": steps, "state_dict": clean_state_dict(img), "recalls": recalls_,
+            "best_score": r["@5"] / 100, "not_improved": 0, "optimizer": opt_i.state_dict(),
+            "parallel": False}
+    torch.save(ckpt, os.path.join(out, f"image_{name}.pth.tar"))
+    torch.save({"epoch": steps, "state_dict": clean_state_dict(pt), "optimizer": opt_p.state_dict()},
+               os.path.join(out, f"point_{name}.ckpt"))
+
+
+def write_goldens(ds, out_dir, models):
+    """A few held-out query inputs and PyTorch's single-threaded eval descriptors."""
+    os.makedirs(out_dir, exist_ok=True)
+    q = ds.select("test", "query")
+    pick = q[np.linspace(0, len(q) - 1, N_GOLDEN).round().astype(int)]
+    np.save(os.path.join(out_dir, "images.npy"), ds.images[pick])
+    np.save(os.path.join(out_dir, "points.npy"), ds.points[pick].astype(np.float32))
+    torch.set_num_threads(1)
+    for name, (img, pt) in models.items():
+        np.save(os.path.join(out_dir, f"expected_image_{name}.npy"), embed(img, ds, pick, "image"))
+        np.save(os.path.join(out_dir, f"expected_point_{name}.npy"), embed(pt, ds, pick, "points"))
+    with open(os.path.join(out_dir, "manifest.json"), "w") as f:
+        json.dump({"ids": [int(i) for i in ds.ids[pick]], "torch": torch.__version__,
+                   "image": dict(IMAGE_CFG, H=ds.H, W=ds.W), "point": dict(POINT_CFG, N=ds.N)},
+                  f, indent=1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", help="demo-world data set (default: generate target/demo-world)")
+    ap.add_argument("--out", default=os.path.join(REPO, "examples", "demo-world", "models"))
+    ap.add_argument("--golden", default=os.path.join(REPO, "host-tests", "golden", "demo"))
+    ap.add_argument("--steps", type=int, default=TRAIN["steps"])
+    ap.add_argument("--runs", default=",".join(r[0] for r in RUNS))
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+    data = args.data or os.path.join(REPO, "target", "demo-world")
+    if not os.path.exists(os.path.join(data, "poses.csv")):
+        subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--out", data],
+                       cwd=REPO, check=True)
+    ds = DataSet(data)
+    cfg = dict(TRAIN, steps=args.steps)
+    os.makedirs(args.out, exist_ok=True)
+    models, summary = {}, {}
+    for name, spherical, attention in RUNS:
+        if name not in args.runs.split(","):
+            continue
+        print(f"run {name}: spherical={spherical} attention={attention}", flush=True)
+        img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, cfg, args.threads)
+        torch.set_num_threads(1)
+        result = evaluate(img, pt, ds)
+        result["train_seconds"] = secs
+        result["steps"] = cfg["steps"]
+        print(json.dumps(result, indent=1), flush=True)
+        save_checkpoints(args.out, name, img, pt, opt_i, opt_p, result, cfg["steps"])
+        models[name] = (img, pt)
+        summary[name] = result
+    with open(os.path.join(args.out, "eval_pytorch.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    write_goldens(ds, args.golden, models)
+
+
+if __name__ == "__main__":
+    main()
