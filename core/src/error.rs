@@ -43,6 +43,16 @@ pub enum Error {
     WrongBranch,
     /// The model takes the other input type (u8 RGB vs normalised f32).
     WrongInputType,
+    /// A stored value is NaN, infinite or out of range (a database scale,
+    /// position, heading or float descriptor), or entries given to a writer
+    /// are inconsistent.
+    BadValue,
+    /// A caller-provided buffer (query scratch, filter belief, blob output)
+    /// is smaller than the operation needs.
+    BufferTooSmall,
+    /// A parameter (radius, temperature, motion) is NaN, infinite or out of
+    /// range.
+    InvalidArgument,
 }
 
 impl Error {
@@ -66,6 +76,9 @@ impl Error {
             Error::ArenaTooSmall => "arena smaller than the model needs",
             Error::WrongBranch => "model is for the other branch",
             Error::WrongInputType => "model takes the other input type (u8 RGB or f32)",
+            Error::BadValue => "stored value is NaN, infinite or out of range",
+            Error::BufferTooSmall => "buffer smaller than the operation needs",
+            Error::InvalidArgument => "parameter is NaN, infinite or out of range",
         }
     }
 }

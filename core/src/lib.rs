@@ -14,9 +14,12 @@ pub mod error;
 pub mod format;
 pub mod graph;
 pub mod kernels;
+pub mod matcher;
 pub mod model;
+pub mod sequence;
 pub mod sphere;
 
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
+pub use matcher::{Database, Match};
 pub use model::Model;

@@ -2,12 +2,13 @@
 //! models. Activations are row-major `[rows][channels]` matrices (an image is
 //! `[H * W][C]`, HWC).
 
+pub mod distance;
 pub mod gather;
 pub mod gemm;
 pub mod int8;
 pub mod pool;
 #[cfg(test)]
-mod test_rng;
+pub(crate) mod test_rng;
 pub mod vector;
 pub mod vlad;
 pub mod vlad_i8;

@@ -1,5 +1,6 @@
-//! Blob format v2 (and v1): the flash image that `weights-tool convert`
-//! writes and [`crate::Model::from_blob`] reads in place.
+//! Model blob format v2 (and v1): the flash image that `weights-tool convert`
+//! writes and [`crate::Model::from_blob`] reads in place, in the
+//! [`container`](super::container) layout.
 //!
 //! All integers are little-endian `u32` unless said otherwise.
 //!
@@ -53,9 +54,15 @@
 //! CRC, then every header field and section entry; op records are checked by
 //! [`crate::graph`]. Any failure is an [`Error`], never a panic.
 
+use super::container::{check_prefix, read_u32, read_usize, Kind, SectionTable};
 use crate::error::{Error, Result};
 
-/// The first eight bytes of every blob.
+pub use super::container::{
+    crc32, crc32_skipping, DType, Section, ALIGN, MAX_SECTIONS, OP_RECORD_BYTES,
+    SECTION_ENTRY_BYTES,
+};
+
+/// The first eight bytes of every model blob.
 pub const MAGIC: [u8; 8] = *b"PANOLOC\0";
 /// The newest format version this library reads and writes.
 pub const VERSION: u32 = 2;
@@ -63,27 +70,22 @@ pub const VERSION: u32 = 2;
 pub const MIN_VERSION: u32 = 1;
 /// Size of the fixed header.
 pub const HEADER_BYTES: usize = 64;
-/// Size of one section-table entry.
-pub const SECTION_ENTRY_BYTES: usize = 16;
-/// Alignment of every section (and of the blob in memory).
-pub const ALIGN: usize = 16;
 
 /// Alignment the arena start is given (a cache line: the planner places
 /// every buffer on a multiple of it, so SIMD loads never split a line).
 pub const ARENA_ALIGN: usize = 64;
-/// Size of one op record in section 0.
-pub const OP_RECORD_BYTES: usize = 64;
-/// Upper bound on sections, so that a corrupt count cannot make validation slow.
-pub const MAX_SECTIONS: usize = 4096;
+
+/// The container kind of model blobs.
+pub const KIND: Kind = Kind {
+    magic: MAGIC,
+    min_version: MIN_VERSION,
+    version: VERSION,
+    header_bytes: HEADER_BYTES,
+};
 
 /// Byte offsets of the header fields (used by the writer and by tests).
 pub mod field {
-    /// `version`
-    pub const VERSION: usize = 8;
-    /// `total_bytes`
-    pub const TOTAL_BYTES: usize = 12;
-    /// `crc32`
-    pub const CRC: usize = 16;
+    pub use crate::format::container::field::{CRC, TOTAL_BYTES, VERSION};
     /// `branch`
     pub const BRANCH: usize = 20;
     /// `flags`
@@ -170,73 +172,6 @@ impl Precision {
     }
 }
 
-/// Element type of a section.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DType {
-    /// Op records (section 0 only).
-    Ops,
-    /// `f32`
-    F32,
-    /// `f16` (IEEE half)
-    F16,
-    /// `u32`
-    U32,
-    /// `u16`
-    U16,
-    /// `i8`
-    I8,
-    /// `i32`
-    I32,
-}
-
-impl DType {
-    /// The section-table code.
-    pub const fn code(self) -> u32 {
-        match self {
-            DType::Ops => 1,
-            DType::F32 => 2,
-            DType::F16 => 3,
-            DType::U32 => 4,
-            DType::U16 => 5,
-            DType::I8 => 6,
-            DType::I32 => 7,
-        }
-    }
-    /// From the section-table code.
-    pub const fn from_code(code: u32) -> Option<Self> {
-        match code {
-            1 => Some(DType::Ops),
-            2 => Some(DType::F32),
-            3 => Some(DType::F16),
-            4 => Some(DType::U32),
-            5 => Some(DType::U16),
-            6 => Some(DType::I8),
-            7 => Some(DType::I32),
-            _ => None,
-        }
-    }
-    /// Bytes per element (an op record for [`DType::Ops`]).
-    pub const fn size(self) -> usize {
-        match self {
-            DType::Ops => OP_RECORD_BYTES,
-            DType::F32 | DType::U32 | DType::I32 => 4,
-            DType::F16 | DType::U16 => 2,
-            DType::I8 => 1,
-        }
-    }
-}
-
-/// One validated section: a typed, aligned byte range of the blob.
-#[derive(Clone, Copy, Debug)]
-pub struct Section<'a> {
-    /// Element type.
-    pub dtype: DType,
-    /// Number of elements.
-    pub elems: usize,
-    /// The bytes (`elems * dtype.size()` of them, 16-byte aligned in memory).
-    pub bytes: &'a [u8],
-}
-
 /// The validated header fields.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Header {
@@ -274,98 +209,32 @@ impl Header {
     }
 }
 
-/// Reads a little-endian `u32` at `at`, or `Truncated`.
-pub fn read_u32(bytes: &[u8], at: usize) -> Result<u32> {
-    let end = at.checked_add(4).ok_or(Error::Truncated)?;
-    let b = bytes.get(at..end).ok_or(Error::Truncated)?;
-    Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-}
-
-fn read_usize(bytes: &[u8], at: usize) -> Result<usize> {
-    read_u32(bytes, at).map(|v| v as usize)
-}
-
-/// CRC-32 (IEEE 802.3, reflected, as zlib) of `bytes`, with the four bytes at
-/// `skip..skip + 4` read as zero (the header's own CRC field).
-pub fn crc32_skipping(bytes: &[u8], skip: usize) -> u32 {
-    let (head, rest) = bytes.split_at(skip.min(bytes.len()));
-    let tail = rest.get(4..).unwrap_or(&[]);
-    let zeros = &[0u8; 4][..rest.len().min(4)];
-    !crc_update(crc_update(crc_update(!0, head), zeros), tail)
-}
-
-/// CRC-32 (IEEE) of `bytes`.
-pub fn crc32(bytes: &[u8]) -> u32 {
-    !crc_update(!0, bytes)
-}
-
-fn crc_update(mut crc: u32, bytes: &[u8]) -> u32 {
-    for &b in bytes {
-        crc = CRC_TABLE[((crc ^ b as u32) & 0xFF) as usize] ^ (crc >> 8);
-    }
-    crc
-}
-
-const CRC_TABLE: [u32; 256] = {
-    let mut table = [0u32; 256];
-    let mut i = 0;
-    while i < 256 {
-        let mut c = i as u32;
-        let mut k = 0;
-        while k < 8 {
-            c = if c & 1 != 0 {
-                0xEDB8_8320 ^ (c >> 1)
-            } else {
-                c >> 1
-            };
-            k += 1;
-        }
-        table[i] = c;
-        i += 1;
-    }
-    table
-};
-
 /// A blob whose header, checksum and section table have been validated.
 #[derive(Clone, Copy, Debug)]
 pub struct Blob<'a> {
     bytes: &'a [u8],
     header: Header,
+    sections: SectionTable<'a>,
 }
 
 impl<'a> Blob<'a> {
     /// Validates `bytes` as a blob of a version this library reads. Does not
     /// look inside sections.
     pub fn parse(bytes: &'a [u8]) -> Result<Self> {
-        if bytes.len() < HEADER_BYTES {
-            return Err(Error::Truncated);
-        }
-        if bytes.get(..8) != Some(&MAGIC[..]) {
-            return Err(Error::BadMagic);
-        }
-        if !(MIN_VERSION..=VERSION).contains(&read_u32(bytes, field::VERSION)?) {
-            return Err(Error::UnsupportedVersion);
-        }
-        let total = read_usize(bytes, field::TOTAL_BYTES)?;
-        if bytes.len() < total || total < HEADER_BYTES {
-            return Err(Error::Truncated);
-        }
-        if bytes.len() > total {
-            return Err(Error::LengthMismatch);
-        }
-        if crc32_skipping(bytes, field::CRC) != read_u32(bytes, field::CRC)? {
-            return Err(Error::BadChecksum);
-        }
-        if (bytes.as_ptr() as usize) % ALIGN != 0 {
-            return Err(Error::Misaligned);
-        }
-        if cfg!(target_endian = "big") {
-            return Err(Error::Unsupported);
-        }
+        check_prefix(bytes, &KIND)?;
         let header = parse_header(bytes)?;
-        let blob = Blob { bytes, header };
-        blob.check_sections()?;
-        Ok(blob)
+        let sections = SectionTable::parse(bytes, HEADER_BYTES, header.section_count)?;
+        // Section 0, and only section 0, holds the op records.
+        for index in 0..sections.len() {
+            if (sections.get(index)?.dtype == DType::Ops) != (index == 0) {
+                return Err(Error::BadSection);
+            }
+        }
+        Ok(Blob {
+            bytes,
+            header,
+            sections,
+        })
     }
 
     /// The header fields.
@@ -380,54 +249,7 @@ impl<'a> Blob<'a> {
 
     /// Section `index`, or `BadGraph` if there is none.
     pub fn section(&self, index: usize) -> Result<Section<'a>> {
-        if index >= self.header.section_count {
-            return Err(Error::BadGraph);
-        }
-        let (dtype, start, len, elems) = self.raw_entry(index).map_err(|_| Error::BadGraph)?;
-        let bytes = self.bytes.get(start..start + len).ok_or(Error::BadGraph)?;
-        Ok(Section {
-            dtype,
-            elems,
-            bytes,
-        })
-    }
-
-    fn raw_entry(&self, index: usize) -> Result<(DType, usize, usize, usize)> {
-        let at = HEADER_BYTES + index * SECTION_ENTRY_BYTES;
-        let dtype = DType::from_code(read_u32(self.bytes, at)?).ok_or(Error::BadSection)?;
-        let offset = read_usize(self.bytes, at + 4)?;
-        let len = read_usize(self.bytes, at + 8)?;
-        let elems = read_usize(self.bytes, at + 12)?;
-        Ok((dtype, offset, len, elems))
-    }
-
-    fn check_sections(&self) -> Result<()> {
-        let count = self.header.section_count;
-        let table_end = HEADER_BYTES + count * SECTION_ENTRY_BYTES;
-        if table_end > self.bytes.len() {
-            return Err(Error::BadSection);
-        }
-        let mut cursor = table_end;
-        for index in 0..count {
-            let (dtype, offset, len, elems) = self.raw_entry(index)?;
-            if (dtype == DType::Ops) != (index == 0) {
-                return Err(Error::BadSection);
-            }
-            let expected = elems.checked_mul(dtype.size()).ok_or(Error::BadSection)?;
-            let end = offset.checked_add(len).ok_or(Error::BadSection)?;
-            if len != expected || offset % ALIGN != 0 || offset < cursor || end > self.bytes.len() {
-                return Err(Error::BadSection);
-            }
-            let padding = self.bytes.get(cursor..offset).ok_or(Error::BadSection)?;
-            if padding.iter().any(|&b| b != 0) {
-                return Err(Error::BadSection);
-            }
-            cursor = end;
-        }
-        if cursor != self.bytes.len() {
-            return Err(Error::BadSection);
-        }
-        Ok(())
+        self.sections.get(index).map_err(|_| Error::BadGraph)
     }
 }
 

@@ -1,0 +1,851 @@
+//! Database blob format v1: the place database that `weights-tool db build`
+//! writes and [`crate::matcher::Database::from_blob`] reads in place, in the
+//! container layout ([`super::container`]).
+//!
+//! ```text
+//! offset  size  field
+//! 0       8     magic  b"PANODB\0\0"
+//! 8       4     version (1)
+//! 12      4     total_bytes: length of the whole blob
+//! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
+//! 20      4     section_count (5)
+//! 24      4     entries N (>= 1)
+//! 28      4     dim D: descriptor length (1 ..= MAX_DIM)
+//! 32      4     storage: 0 = f32, 1 = f16, 2 = int8 with one scale per entry
+//! 36      4     flags: bit 0 headings present
+//! 40      4     positive_radius: f32 metres (finite, > 0), the radius within
+//!               which two entries count as the same place
+//! 44      20    reserved (0)
+//! 64      16*5  section table
+//! ...           sections (container rules: aligned, ordered, zero padding)
+//! ```
+//!
+//! | section | dtype | elems | content |
+//! | --- | --- | --- | --- |
+//! | 0 | F32 / F16 / I8 (as storage) | N * D | descriptors, entry-major |
+//! | 1 | F32 | N (int8) or 0 | per-entry scale: descriptor = scale * int8 values |
+//! | 2 | U32 | N | place id of each entry |
+//! | 3 | F32 | 2 N | position x, y of each entry, metres |
+//! | 4 | F32 | N (flag bit 0) or 0 | heading of each entry, radians |
+//!
+//! Descriptors are stored as the network outputs them (not normalised: the
+//! reference searches raw vectors by Euclidean distance). Int8 storage keeps
+//! one symmetric scale per entry, `scale = max |x| / 127` (a zero vector gets
+//! scale 1), values `round(x / scale)` half away from zero.
+//!
+//! Loading checks, in order: the container prefix (length, magic, version,
+//! declared length, CRC, alignment), every header field, the section table,
+//! each section's dtype and element count against N and D, then every value:
+//! scales finite and positive, positions and headings finite, float
+//! descriptors finite (one pass over them). Any failure is an [`Error`].
+
+use half::f16;
+
+use super::container::{self, check_prefix, read_u32, read_usize, DType, Kind, SectionTable};
+use crate::bytes::cast;
+use crate::error::{Error, Result};
+
+/// The first eight bytes of every database blob.
+pub const MAGIC: [u8; 8] = *b"PANODB\0\0";
+/// The newest database format version this library reads and writes.
+pub const VERSION: u32 = 1;
+/// The oldest database format version this library reads.
+pub const MIN_VERSION: u32 = 1;
+/// Size of the fixed header.
+pub const HEADER_BYTES: usize = 64;
+/// Number of sections of a database blob.
+pub const SECTION_COUNT: usize = 5;
+/// Largest descriptor length: int8 sums of `D` products of two int8 values
+/// stay below `2^31` (`65536 * 128 * 128 = 2^30`).
+pub const MAX_DIM: usize = 65536;
+/// Header flag: section 4 holds one heading per entry.
+pub const FLAG_HEADINGS: u32 = 1;
+/// Alignment of the sections the writer lays out (a cache line, a multiple
+/// of the container's 16).
+pub const SECTION_ALIGN: usize = 64;
+
+/// Section indices.
+pub mod section {
+    /// Descriptors, `N * D` values.
+    pub const DESCRIPTORS: usize = 0;
+    /// Per-entry int8 scales.
+    pub const SCALES: usize = 1;
+    /// Place ids.
+    pub const PLACE_IDS: usize = 2;
+    /// Positions, `x, y` per entry.
+    pub const POSITIONS: usize = 3;
+    /// Headings.
+    pub const HEADINGS: usize = 4;
+}
+
+/// Byte offsets of the header fields.
+pub mod field {
+    pub use crate::format::container::field::{CRC, TOTAL_BYTES, VERSION};
+    /// `section_count`
+    pub const SECTION_COUNT: usize = 20;
+    /// `entries`
+    pub const ENTRIES: usize = 24;
+    /// `dim`
+    pub const DIM: usize = 28;
+    /// `storage`
+    pub const STORAGE: usize = 32;
+    /// `flags`
+    pub const FLAGS: usize = 36;
+    /// `positive_radius`
+    pub const RADIUS: usize = 40;
+    /// First reserved byte (20 of them, zero).
+    pub const RESERVED: usize = 44;
+}
+
+/// The container kind of database blobs.
+pub const KIND: Kind = Kind {
+    magic: MAGIC,
+    min_version: MIN_VERSION,
+    version: VERSION,
+    header_bytes: HEADER_BYTES,
+};
+
+/// How descriptors are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Storage {
+    /// 32-bit floats, searched in f32.
+    F32,
+    /// IEEE half floats, widened to f32 for the search.
+    F16,
+    /// Int8 with one scale per entry, searched with int8 dot products.
+    I8,
+}
+
+impl Storage {
+    /// The header code.
+    pub const fn code(self) -> u32 {
+        match self {
+            Storage::F32 => 0,
+            Storage::F16 => 1,
+            Storage::I8 => 2,
+        }
+    }
+    /// From the header code.
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Storage::F32),
+            1 => Some(Storage::F16),
+            2 => Some(Storage::I8),
+            _ => None,
+        }
+    }
+    /// The dtype of the descriptor section.
+    pub const fn dtype(self) -> DType {
+        match self {
+            Storage::F32 => DType::F32,
+            Storage::F16 => DType::F16,
+            Storage::I8 => DType::I8,
+        }
+    }
+    /// Bytes of one entry in a blob: descriptor, scale, id, position and
+    /// heading if present (section padding not counted).
+    pub const fn bytes_per_entry(self, dim: usize, headings: bool) -> usize {
+        let scale = if matches!(self, Storage::I8) { 4 } else { 0 };
+        dim * self.dtype().size() + scale + 4 + 8 + if headings { 4 } else { 0 }
+    }
+}
+
+/// The validated header fields.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Header {
+    /// Format version.
+    pub version: u32,
+    /// Number of entries.
+    pub entries: usize,
+    /// Descriptor length.
+    pub dim: usize,
+    /// Descriptor storage.
+    pub storage: Storage,
+    /// Whether entries carry a heading.
+    pub headings: bool,
+    /// The positive radius in metres.
+    pub radius: f32,
+}
+
+/// Descriptor values, by storage.
+#[derive(Clone, Copy, Debug)]
+pub enum Descriptors<'a> {
+    /// `N * D` floats.
+    F32(&'a [f32]),
+    /// `N * D` halves.
+    F16(&'a [f16]),
+    /// `N * D` int8 values and `N` scales.
+    I8 {
+        /// The values, entry-major.
+        values: &'a [i8],
+        /// One scale per entry.
+        scales: &'a [f32],
+    },
+}
+
+/// A database blob whose header, sections and values have been validated,
+/// with zero-copy views of its sections.
+#[derive(Clone, Copy, Debug)]
+pub struct DatabaseBlob<'a> {
+    /// The header fields.
+    pub header: Header,
+    /// The descriptors.
+    pub descriptors: Descriptors<'a>,
+    /// Place ids, one per entry.
+    pub place_ids: &'a [u32],
+    /// Positions, `x, y` per entry.
+    pub positions: &'a [f32],
+    /// Headings (empty unless the header says they are present).
+    pub headings: &'a [f32],
+}
+
+impl<'a> DatabaseBlob<'a> {
+    /// Validates `bytes` (which must start at a 16-byte aligned address).
+    pub fn parse(bytes: &'a [u8]) -> Result<Self> {
+        let version = check_prefix(bytes, &KIND)?;
+        let header = parse_header(bytes, version)?;
+        let table = SectionTable::parse(bytes, HEADER_BYTES, SECTION_COUNT)?;
+        let n = header.entries;
+        let nd = n.checked_mul(header.dim).ok_or(Error::BadHeader)?;
+        let scales_len = if header.storage == Storage::I8 { n } else { 0 };
+        let headings_len = if header.headings { n } else { 0 };
+        let view = |index: usize, dtype: DType, elems: usize| {
+            let s = table.get(index)?;
+            if s.dtype != dtype || s.elems != elems {
+                return Err(Error::BadSection);
+            }
+            Ok(s.bytes)
+        };
+        let desc = view(section::DESCRIPTORS, header.storage.dtype(), nd)?;
+        let scales: &[f32] = cast(view(section::SCALES, DType::F32, scales_len)?)?;
+        let place_ids: &[u32] = cast(view(section::PLACE_IDS, DType::U32, n)?)?;
+        let positions: &[f32] = cast(view(section::POSITIONS, DType::F32, 2 * n)?)?;
+        let headings: &[f32] = cast(view(section::HEADINGS, DType::F32, headings_len)?)?;
+        if scales.iter().any(|s| !(s.is_finite() && *s > 0.0))
+            || positions.iter().chain(headings).any(|v| !v.is_finite())
+        {
+            return Err(Error::BadValue);
+        }
+        let descriptors = match header.storage {
+            Storage::F32 => {
+                let v: &[f32] = cast(desc)?;
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::BadValue);
+                }
+                Descriptors::F32(v)
+            }
+            Storage::F16 => {
+                let v: &[f16] = cast(desc)?;
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::BadValue);
+                }
+                Descriptors::F16(v)
+            }
+            Storage::I8 => Descriptors::I8 {
+                values: cast(desc)?,
+                scales,
+            },
+        };
+        Ok(DatabaseBlob {
+            header,
+            descriptors,
+            place_ids,
+            positions,
+            headings,
+        })
+    }
+}
+
+fn parse_header(bytes: &[u8], version: u32) -> Result<Header> {
+    let entries = read_usize(bytes, field::ENTRIES)?;
+    let dim = read_usize(bytes, field::DIM)?;
+    let storage = Storage::from_code(read_u32(bytes, field::STORAGE)?).ok_or(Error::BadHeader)?;
+    let flags = read_u32(bytes, field::FLAGS)?;
+    let radius = f32::from_bits(read_u32(bytes, field::RADIUS)?);
+    let reserved = bytes
+        .get(field::RESERVED..HEADER_BYTES)
+        .ok_or(Error::Truncated)?;
+    if read_usize(bytes, field::SECTION_COUNT)? != SECTION_COUNT
+        || entries == 0
+        || !(1..=MAX_DIM).contains(&dim)
+        || flags & !FLAG_HEADINGS != 0
+        || !(radius.is_finite() && radius > 0.0)
+        || reserved.iter().any(|&b| b != 0)
+    {
+        return Err(Error::BadHeader);
+    }
+    Ok(Header {
+        version,
+        entries,
+        dim,
+        storage,
+        headings: flags & FLAG_HEADINGS != 0,
+        radius,
+    })
+}
+
+/// The entries a database blob is written from.
+#[derive(Clone, Copy, Debug)]
+pub struct Entries<'e> {
+    /// Descriptor length `D`.
+    pub dim: usize,
+    /// `N * D` descriptor values, entry-major (finite).
+    pub descriptors: &'e [f32],
+    /// `N` place ids.
+    pub place_ids: &'e [u32],
+    /// `2 N` positions, `x, y` per entry (finite).
+    pub positions: &'e [f32],
+    /// `N` headings in radians, or `None`.
+    pub headings: Option<&'e [f32]>,
+    /// The positive radius in metres (finite, > 0).
+    pub radius: f32,
+}
+
+impl Entries<'_> {
+    /// Number of entries, or `BadValue` if the slices disagree on it.
+    fn count(&self) -> Result<usize> {
+        let n = self.place_ids.len();
+        let consistent = self.dim > 0
+            && self.dim <= MAX_DIM
+            && n > 0
+            && n.checked_mul(self.dim) == Some(self.descriptors.len())
+            && n.checked_mul(2) == Some(self.positions.len())
+            && self.headings.is_none_or(|h| h.len() == n);
+        if consistent {
+            Ok(n)
+        } else {
+            Err(Error::BadValue)
+        }
+    }
+
+    /// `(dtype, elems)` of every section.
+    fn sections(&self, storage: Storage) -> Result<[(DType, usize); SECTION_COUNT]> {
+        let n = self.count()?;
+        let i8_n = if storage == Storage::I8 { n } else { 0 };
+        Ok([
+            (storage.dtype(), n * self.dim),
+            (DType::F32, i8_n),
+            (DType::U32, n),
+            (DType::F32, 2 * n),
+            (DType::F32, self.headings.map_or(0, |_| n)),
+        ])
+    }
+}
+
+/// `(offset, bytes)` of every section in the writer's layout, and the total.
+fn layout(sections: &[(DType, usize); SECTION_COUNT]) -> Result<([(usize, usize); 5], usize)> {
+    let mut cursor = HEADER_BYTES + SECTION_COUNT * container::SECTION_ENTRY_BYTES;
+    let mut out = [(0, 0); SECTION_COUNT];
+    for (slot, &(dtype, elems)) in out.iter_mut().zip(sections) {
+        let offset = cursor.div_ceil(SECTION_ALIGN) * SECTION_ALIGN;
+        let bytes = elems.checked_mul(dtype.size()).ok_or(Error::BadValue)?;
+        *slot = (offset, bytes);
+        cursor = offset.checked_add(bytes).ok_or(Error::BadValue)?;
+    }
+    if u32::try_from(cursor).is_err() {
+        return Err(Error::BadValue);
+    }
+    Ok((out, cursor))
+}
+
+/// Bytes of the blob [`write()`] makes of `entries` with `storage`.
+pub fn blob_bytes(entries: &Entries<'_>, storage: Storage) -> Result<usize> {
+    Ok(layout(&entries.sections(storage)?)?.1)
+}
+
+/// Writes `entries` as a database blob with `storage` into the start of
+/// `out` (at least [`blob_bytes`] long, else `BufferTooSmall`), quantizing
+/// int8 descriptors with one scale per entry. Returns the blob's length.
+/// Non-finite values or inconsistent lengths are `BadValue`.
+pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<usize> {
+    let sections = entries.sections(storage)?;
+    let (places, total) = layout(&sections)?;
+    let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+    let valid = finite(entries.descriptors)
+        && finite(entries.positions)
+        && entries.headings.is_none_or(finite)
+        && entries.radius.is_finite()
+        && entries.radius > 0.0;
+    if !valid {
+        return Err(Error::BadValue);
+    }
+    let out = out.get_mut(..total).ok_or(Error::BufferTooSmall)?;
+    out.fill(0);
+    let put = |out: &mut [u8], at: usize, v: u32| {
+        if let Some(b) = out.get_mut(at..at + 4) {
+            b.copy_from_slice(&v.to_le_bytes());
+        }
+    };
+    put(out, 8, VERSION);
+    put(out, field::TOTAL_BYTES, total as u32);
+    put(out, field::SECTION_COUNT, SECTION_COUNT as u32);
+    put(out, field::ENTRIES, entries.place_ids.len() as u32);
+    put(out, field::DIM, entries.dim as u32);
+    put(out, field::STORAGE, storage.code());
+    let flags = if entries.headings.is_some() {
+        FLAG_HEADINGS
+    } else {
+        0
+    };
+    put(out, field::FLAGS, flags);
+    put(out, field::RADIUS, entries.radius.to_bits());
+    for (i, (&(dtype, elems), &(offset, bytes))) in sections.iter().zip(&places).enumerate() {
+        let at = HEADER_BYTES + i * container::SECTION_ENTRY_BYTES;
+        put(out, at, dtype.code());
+        put(out, at + 4, offset as u32);
+        put(out, at + 8, bytes as u32);
+        put(out, at + 12, elems as u32);
+    }
+    fn region(out: &mut [u8], place: (usize, usize)) -> Result<&mut [u8]> {
+        out.get_mut(place.0..place.0 + place.1)
+            .ok_or(Error::BufferTooSmall)
+    }
+    let put_f32s = |dst: &mut [u8], v: &[f32]| {
+        for (d, x) in dst.chunks_exact_mut(4).zip(v) {
+            d.copy_from_slice(&x.to_le_bytes());
+        }
+    };
+    let dim = entries.dim;
+    match storage {
+        Storage::F32 => put_f32s(
+            region(out, places[section::DESCRIPTORS])?,
+            entries.descriptors,
+        ),
+        Storage::F16 => {
+            let dst = region(out, places[section::DESCRIPTORS])?;
+            for (d, &x) in dst.chunks_exact_mut(2).zip(entries.descriptors) {
+                let h = f16::from_f32(x);
+                if !h.is_finite() {
+                    return Err(Error::BadValue);
+                }
+                d.copy_from_slice(&h.to_le_bytes());
+            }
+        }
+        Storage::I8 => {
+            let (scale_at, _) = places[section::SCALES];
+            let (desc_at, _) = places[section::DESCRIPTORS];
+            for (e, x) in entries.descriptors.chunks_exact(dim).enumerate() {
+                let scale = entry_scale(x);
+                let dst = out
+                    .get_mut(desc_at + e * dim..desc_at + (e + 1) * dim)
+                    .ok_or(Error::BufferTooSmall)?;
+                // `as u8` keeps the int8 bits.
+                for (d, &v) in dst.iter_mut().zip(x) {
+                    *d = quantize_value(v, scale) as u8;
+                }
+                put(out, scale_at + 4 * e, scale.to_bits());
+            }
+        }
+    }
+    let ids = region(out, places[section::PLACE_IDS])?;
+    for (d, id) in ids.chunks_exact_mut(4).zip(entries.place_ids) {
+        d.copy_from_slice(&id.to_le_bytes());
+    }
+    put_f32s(region(out, places[section::POSITIONS])?, entries.positions);
+    if let Some(h) = entries.headings {
+        put_f32s(region(out, places[section::HEADINGS])?, h);
+    }
+    out[..8].copy_from_slice(&MAGIC);
+    let crc = container::crc32_skipping(out, field::CRC);
+    put(out, field::CRC, crc);
+    Ok(total)
+}
+
+/// The symmetric int8 scale of one vector: `max |x| / 127`, or 1 for a zero
+/// vector (finite, positive for finite input).
+pub fn entry_scale(x: &[f32]) -> f32 {
+    let max = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    if max > 0.0 && max.is_finite() {
+        // max / 127 of a subnormal max can round to zero: keep it positive.
+        (max / 127.0).max(f32::MIN_POSITIVE)
+    } else {
+        1.0
+    }
+}
+
+/// `clamp(round(v / scale), -127, 127)`, half away from zero.
+pub fn quantize_value(v: f32, scale: f32) -> i8 {
+    let y = v / scale;
+    let t = y as i32;
+    let frac = y - t as f32;
+    let r = t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5));
+    r.clamp(-127, 127) as i8
+}
+
+/// Database blobs for the tests of this crate.
+#[cfg(test)]
+pub(crate) mod testing {
+    extern crate std;
+    use super::*;
+    use std::vec::Vec;
+
+    /// A blob in 16-byte aligned memory.
+    pub struct AlignedBlob {
+        words: Vec<u128>,
+        /// Length in bytes.
+        pub len: usize,
+    }
+
+    impl AlignedBlob {
+        /// A zeroed buffer of `len` bytes.
+        pub fn zeroed(len: usize) -> Self {
+            AlignedBlob {
+                words: std::vec![0; len.div_ceil(16)],
+                len,
+            }
+        }
+        /// The bytes.
+        pub fn bytes(&self) -> &[u8] {
+            // SAFETY: `words` holds at least `len` initialised bytes; u8 has
+            // alignment 1 and every bit pattern is valid.
+            unsafe { core::slice::from_raw_parts(self.words.as_ptr().cast(), self.len) }
+        }
+        /// The bytes, mutable.
+        pub fn bytes_mut(&mut self) -> &mut [u8] {
+            // SAFETY: as in `bytes`, and the borrow is unique.
+            unsafe { core::slice::from_raw_parts_mut(self.words.as_mut_ptr().cast(), self.len) }
+        }
+        /// Recomputes the CRC after a mutation.
+        pub fn fix_crc(&mut self) {
+            let crc = container::crc32_skipping(self.bytes(), field::CRC);
+            self.bytes_mut()[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
+        }
+    }
+
+    /// Writes `entries` with `storage` into an aligned buffer.
+    pub fn build(entries: &Entries<'_>, storage: Storage) -> AlignedBlob {
+        let mut blob = AlignedBlob::zeroed(blob_bytes(entries, storage).unwrap());
+        let len = write(entries, storage, blob.bytes_mut()).unwrap();
+        assert_eq!(len, blob.len);
+        blob
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::testing::{build, AlignedBlob};
+    use super::*;
+    use std::vec::Vec;
+
+    const DIM: usize = 4;
+
+    fn sample() -> (Vec<f32>, Vec<u32>, Vec<f32>, Vec<f32>) {
+        let desc: Vec<f32> = (0..3 * DIM).map(|i| (i as f32 - 5.0) * 0.25).collect();
+        (
+            desc,
+            std::vec![7, 8, 9],
+            std::vec![0.0, 0.0, 10.0, 0.0, 20.0, 5.0],
+            std::vec![0.1, 0.2, 0.3],
+        )
+    }
+
+    fn entries<'e>(s: &'e (Vec<f32>, Vec<u32>, Vec<f32>, Vec<f32>), headings: bool) -> Entries<'e> {
+        Entries {
+            dim: DIM,
+            descriptors: &s.0,
+            place_ids: &s.1,
+            positions: &s.2,
+            headings: headings.then_some(&s.3[..]),
+            radius: 20.0,
+        }
+    }
+
+    fn parse(blob: &AlignedBlob) -> Result<DatabaseBlob<'_>> {
+        DatabaseBlob::parse(blob.bytes())
+    }
+
+    #[test]
+    fn round_trip_every_storage() {
+        let s = sample();
+        for storage in [Storage::F32, Storage::F16, Storage::I8] {
+            for headings in [false, true] {
+                let blob = build(&entries(&s, headings), storage);
+                let db = parse(&blob).unwrap();
+                assert_eq!(db.header.entries, 3);
+                assert_eq!(db.header.dim, DIM);
+                assert_eq!(db.header.storage, storage);
+                assert_eq!(db.header.headings, headings);
+                assert_eq!(db.header.radius, 20.0);
+                assert_eq!(db.place_ids, &s.1[..]);
+                assert_eq!(db.positions, &s.2[..]);
+                assert_eq!(db.headings, if headings { &s.3[..] } else { &[] });
+                // Every section starts on the writer's cache line.
+                let table = SectionTable::parse(blob.bytes(), HEADER_BYTES, SECTION_COUNT).unwrap();
+                for i in 0..SECTION_COUNT {
+                    let sec = table.get(i).unwrap();
+                    assert_eq!(
+                        (sec.bytes.as_ptr() as usize - blob.bytes().as_ptr() as usize)
+                            % SECTION_ALIGN,
+                        0
+                    );
+                }
+                match db.descriptors {
+                    Descriptors::F32(v) => assert_eq!(v, &s.0[..]),
+                    Descriptors::F16(v) => {
+                        for (a, b) in v.iter().zip(&s.0) {
+                            assert_eq!(a.to_f32(), *b); // quarters are exact in f16
+                        }
+                    }
+                    Descriptors::I8 { values, scales } => {
+                        for (e, x) in s.0.chunks(DIM).enumerate() {
+                            let max = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                            assert_eq!(scales[e], max / 127.0);
+                            for (q, v) in values[e * DIM..(e + 1) * DIM].iter().zip(x) {
+                                assert!((f32::from(*q) * scales[e] - v).abs() <= scales[e] / 2.0);
+                            }
+                        }
+                        assert!(values.contains(&127) || values.contains(&-127));
+                    }
+                }
+                assert_eq!(
+                    blob.bytes().len(),
+                    blob_bytes(&entries(&s, headings), storage).unwrap()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn bytes_per_entry() {
+        assert_eq!(Storage::I8.bytes_per_entry(256, false), 256 + 4 + 4 + 8);
+        assert_eq!(Storage::F16.bytes_per_entry(256, true), 512 + 4 + 8 + 4);
+        assert_eq!(Storage::F32.bytes_per_entry(256, false), 1024 + 12);
+    }
+
+    #[test]
+    fn writer_rejects_inconsistent_or_non_finite_entries() {
+        let s = sample();
+        let ok = entries(&s, true);
+        let mut buf = AlignedBlob::zeroed(4096);
+        let short = &s.0[..DIM * 2];
+        let nan_desc: Vec<f32> =
+            s.0.iter()
+                .map(|&v| if v == 0.0 { f32::NAN } else { v })
+                .collect();
+        let inf_pos = [0.0, 0.0, f32::INFINITY, 0.0, 1.0, 1.0];
+        let cases: [Entries<'_>; 7] = [
+            Entries {
+                descriptors: short,
+                ..ok
+            },
+            Entries {
+                positions: &s.2[..4],
+                ..ok
+            },
+            Entries {
+                headings: Some(&s.3[..2]),
+                ..ok
+            },
+            Entries { dim: 0, ..ok },
+            Entries {
+                descriptors: &nan_desc,
+                ..ok
+            },
+            Entries {
+                positions: &inf_pos,
+                ..ok
+            },
+            Entries { radius: 0.0, ..ok },
+        ];
+        for (i, e) in cases.iter().enumerate() {
+            assert_eq!(
+                write(e, Storage::F32, buf.bytes_mut()),
+                Err(Error::BadValue),
+                "case {i}"
+            );
+        }
+        let none = Entries {
+            place_ids: &[],
+            descriptors: &[],
+            positions: &[],
+            headings: None,
+            ..ok
+        };
+        assert_eq!(
+            write(&none, Storage::F32, buf.bytes_mut()),
+            Err(Error::BadValue)
+        );
+        let need = blob_bytes(&ok, Storage::F32).unwrap();
+        assert_eq!(
+            write(&ok, Storage::F32, &mut buf.bytes_mut()[..need - 1]),
+            Err(Error::BufferTooSmall)
+        );
+        // f16 overflows to infinity: refused, not stored.
+        let big: Vec<f32> = s.0.iter().map(|v| v * 1e6).collect();
+        assert_eq!(
+            write(
+                &Entries {
+                    descriptors: &big,
+                    ..ok
+                },
+                Storage::F16,
+                buf.bytes_mut()
+            ),
+            Err(Error::BadValue)
+        );
+    }
+
+    /// Writes `bits` at `at`, fixes the CRC and parses.
+    fn mutated(blob: &AlignedBlob, at: usize, bits: u32) -> Result<()> {
+        let mut m = AlignedBlob::zeroed(blob.len);
+        m.bytes_mut().copy_from_slice(blob.bytes());
+        m.bytes_mut()[at..at + 4].copy_from_slice(&bits.to_le_bytes());
+        m.fix_crc();
+        parse(&m).map(|_| ())
+    }
+
+    #[test]
+    fn every_header_and_section_error() {
+        let s = sample();
+        let blob = build(&entries(&s, true), Storage::I8);
+        let b = blob.bytes();
+        // Prefix: truncation, magic, version, length, checksum, alignment.
+        assert_eq!(DatabaseBlob::parse(&b[..63]).err(), Some(Error::Truncated));
+        assert_eq!(
+            DatabaseBlob::parse(&b[..b.len() - 1]).err(),
+            Some(Error::Truncated)
+        );
+        let mut model_magic = AlignedBlob::zeroed(b.len());
+        model_magic.bytes_mut().copy_from_slice(b);
+        model_magic.bytes_mut()[..8].copy_from_slice(b"PANOLOC\0");
+        assert_eq!(parse(&model_magic).err(), Some(Error::BadMagic));
+        assert_eq!(
+            mutated(&blob, field::VERSION, 2),
+            Err(Error::UnsupportedVersion)
+        );
+        assert_eq!(
+            mutated(&blob, field::VERSION, 0),
+            Err(Error::UnsupportedVersion)
+        );
+        let mut longer = AlignedBlob::zeroed(b.len() + 16);
+        longer.bytes_mut()[..b.len()].copy_from_slice(b);
+        assert_eq!(parse(&longer).err(), Some(Error::LengthMismatch));
+        let mut flipped = AlignedBlob::zeroed(b.len());
+        flipped.bytes_mut().copy_from_slice(b);
+        flipped.bytes_mut()[b.len() - 1] ^= 1;
+        assert_eq!(parse(&flipped).err(), Some(Error::BadChecksum));
+        let mut shifted = AlignedBlob::zeroed(b.len() + 1);
+        shifted.bytes_mut()[1..].copy_from_slice(b);
+        assert_eq!(
+            DatabaseBlob::parse(&shifted.bytes()[1..]).err(),
+            Some(Error::Misaligned)
+        );
+
+        // Header fields.
+        for (at, bits) in [
+            (field::SECTION_COUNT, 4),
+            (field::SECTION_COUNT, 6),
+            (field::ENTRIES, 0),
+            (field::DIM, 0),
+            (field::DIM, MAX_DIM as u32 + 1),
+            (field::STORAGE, 3),
+            (field::FLAGS, 2),
+            (field::RADIUS, f32::NAN.to_bits()),
+            (field::RADIUS, f32::INFINITY.to_bits()),
+            (field::RADIUS, (-1.0f32).to_bits()),
+            (field::RADIUS, 0),
+            (field::RESERVED + 8, 1),
+        ] {
+            assert_eq!(
+                mutated(&blob, at, bits),
+                Err(Error::BadHeader),
+                "field {at} = {bits:#x}"
+            );
+        }
+        // Counts that disagree with the sections: entries, dim, storage, flags.
+        assert_eq!(mutated(&blob, field::ENTRIES, 2), Err(Error::BadSection));
+        assert_eq!(
+            mutated(&blob, field::ENTRIES, u32::MAX),
+            Err(Error::BadSection)
+        );
+        assert_eq!(mutated(&blob, field::DIM, 2), Err(Error::BadSection));
+        assert_eq!(
+            mutated(&blob, field::STORAGE, Storage::F32.code()),
+            Err(Error::BadSection)
+        );
+        assert_eq!(mutated(&blob, field::FLAGS, 0), Err(Error::BadSection));
+
+        // Section table entries.
+        let entry = |i: usize, word: usize| HEADER_BYTES + i * 16 + 4 * word;
+        assert_eq!(
+            mutated(&blob, entry(2, 0), DType::F32.code()),
+            Err(Error::BadSection)
+        );
+        assert_eq!(mutated(&blob, entry(2, 0), 99), Err(Error::BadSection));
+        assert_eq!(mutated(&blob, entry(3, 1), 8), Err(Error::BadSection)); // overlaps the table
+        assert_eq!(mutated(&blob, entry(3, 2), 4), Err(Error::BadSection)); // bytes != elems * 4
+        assert_eq!(
+            mutated(&blob, entry(4, 2), u32::MAX),
+            Err(Error::BadSection)
+        );
+        assert_eq!(mutated(&blob, entry(0, 3), 5), Err(Error::BadSection));
+    }
+
+    #[test]
+    fn non_finite_values_are_rejected() {
+        let s = sample();
+        let blob = build(&entries(&s, true), Storage::I8);
+        let table = SectionTable::parse(blob.bytes(), HEADER_BYTES, SECTION_COUNT).unwrap();
+        let at = |i: usize| {
+            table.get(i).unwrap().bytes.as_ptr() as usize - blob.bytes().as_ptr() as usize
+        };
+        for bits in [
+            f32::NAN.to_bits(),
+            f32::INFINITY.to_bits(),
+            0,
+            (-0.5f32).to_bits(),
+        ] {
+            assert_eq!(
+                mutated(&blob, at(section::SCALES) + 4, bits),
+                Err(Error::BadValue)
+            );
+        }
+        for sec in [section::POSITIONS, section::HEADINGS] {
+            assert_eq!(
+                mutated(&blob, at(sec) + 4, f32::NAN.to_bits()),
+                Err(Error::BadValue)
+            );
+            assert_eq!(
+                mutated(&blob, at(sec), f32::NEG_INFINITY.to_bits()),
+                Err(Error::BadValue)
+            );
+        }
+        let f = build(&entries(&s, false), Storage::F32);
+        let table = SectionTable::parse(f.bytes(), HEADER_BYTES, SECTION_COUNT).unwrap();
+        let desc = table.get(section::DESCRIPTORS).unwrap().bytes.as_ptr() as usize
+            - f.bytes().as_ptr() as usize;
+        assert_eq!(
+            mutated(&f, desc + 8, f32::NAN.to_bits()),
+            Err(Error::BadValue)
+        );
+        let h = build(&entries(&s, false), Storage::F16);
+        let table = SectionTable::parse(h.bytes(), HEADER_BYTES, SECTION_COUNT).unwrap();
+        let desc = table.get(section::DESCRIPTORS).unwrap().bytes.as_ptr() as usize
+            - h.bytes().as_ptr() as usize;
+        // 0x7C00 is +inf in f16 (two halves in one word).
+        assert_eq!(mutated(&h, desc, 0x7C00_0000), Err(Error::BadValue));
+    }
+
+    #[test]
+    fn truncations_never_panic() {
+        let s = sample();
+        let blob = build(&entries(&s, true), Storage::I8);
+        for len in 0..blob.len {
+            let mut t = AlignedBlob::zeroed(len);
+            t.bytes_mut().copy_from_slice(&blob.bytes()[..len]);
+            assert!(parse(&t).is_err(), "{len}");
+        }
+    }
+
+    #[test]
+    fn quantize_value_rounds_half_away_and_saturates() {
+        assert_eq!(quantize_value(2.5, 1.0), 3);
+        assert_eq!(quantize_value(-2.5, 1.0), -3);
+        assert_eq!(quantize_value(2.49, 1.0), 2);
+        assert_eq!(quantize_value(1000.0, 1.0), 127);
+        assert_eq!(quantize_value(-1000.0, 1.0), -127);
+        assert_eq!(entry_scale(&[0.0, 0.0]), 1.0);
+        assert_eq!(entry_scale(&[-254.0, 1.0]), 2.0);
+    }
+}

@@ -1,0 +1,646 @@
+//! The place database and its search: a validated view of a database blob
+//! ([`crate::format::database`]), brute-force top-k by squared Euclidean
+//! distance (as faiss `IndexFlatL2`), and a confidence per match.
+//!
+//! # Search
+//!
+//! One pass over the entries; the `K` best are kept in a sorted
+//! `heapless::Vec` (insertion `O(K)`, no heap). Distances are squared
+//! Euclidean, on the raw (not normalised) descriptors. Ties keep the lower
+//! entry index first, so results are deterministic.
+//!
+//! Int8 databases: the query is quantized once with its own symmetric scale
+//! `s_q = max |q| / 127` into a caller-provided scratch of [`Database::dim`]
+//! bytes, and each entry `x = s_x * x_q` is scored as
+//! `|q|^2 - 2 s_q s_x <q_q, x_q> + s_x^2 <x_q, x_q>`, the two sums exact in
+//! `i32` ([`crate::kernels::distance::dot_norm_i8`]), rescaled in f32.
+//!
+//! # Confidence
+//!
+//! A match's confidence is `1 - sqrt(d / d_else)`, clamped to `[0, 1]`, where
+//! `d` is its squared distance and `d_else` the squared distance of the best
+//! entry lying farther than the positive radius from the match's position
+//! (the "second place elsewhere"): 1 means no other place comes close, 0
+//! means another place matches as well or better (so for any match but the
+//! first whose place differs from a better one, 0). `d_else` is looked up in
+//! the `K` candidates of the search: exact when one of them lies elsewhere;
+//! when none does and the database has more than `K` entries, the `K`-th
+//! distance is used, a lower bound of `d_else`, so the confidence is a lower
+//! bound too (never over-confident). With all entries among the candidates
+//! and none elsewhere, the confidence is 1.
+
+use heapless::Vec;
+
+use crate::error::{Error, Result};
+use crate::format::database::{DatabaseBlob, Descriptors, Header, Storage};
+use crate::kernels::distance::{dot_norm_i8, squared_l2, squared_l2_f16};
+
+/// A validated database, borrowing its blob (typically `&'static` flash).
+#[derive(Clone, Copy, Debug)]
+pub struct Database<'a> {
+    blob: DatabaseBlob<'a>,
+}
+
+/// One database entry's metadata.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Entry {
+    /// Place id.
+    pub place_id: u32,
+    /// Position `x, y` in metres.
+    pub position: [f32; 2],
+    /// Heading in radians, if the database stores headings.
+    pub heading: Option<f32>,
+}
+
+/// One search result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Match {
+    /// Entry index in the database.
+    pub index: usize,
+    /// The entry's place id, position and heading.
+    pub entry: Entry,
+    /// Squared Euclidean distance to the query (as faiss `IndexFlatL2`).
+    pub distance: f32,
+    /// Confidence in `[0, 1]` (see the [module docs](self)).
+    pub confidence: f32,
+}
+
+/// A query ready to be scored against every entry.
+#[derive(Clone, Copy, Debug)]
+enum Prepared<'q> {
+    Float(&'q [f32]),
+    Int8 { q: &'q [i8], scale: f32, norm: f32 },
+}
+
+impl<'a> Database<'a> {
+    /// Validates `bytes` (header, checksum, sections, every value). `bytes`
+    /// must start at a 16-byte aligned address.
+    pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
+        Ok(Database {
+            blob: DatabaseBlob::parse(bytes)?,
+        })
+    }
+
+    /// The header fields.
+    pub fn header(&self) -> &Header {
+        &self.blob.header
+    }
+
+    /// Number of entries (at least 1).
+    pub fn len(&self) -> usize {
+        self.blob.header.entries
+    }
+
+    /// Always false: a database blob has at least one entry.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Descriptor length.
+    pub fn dim(&self) -> usize {
+        self.blob.header.dim
+    }
+
+    /// Descriptor storage.
+    pub fn storage(&self) -> Storage {
+        self.blob.header.storage
+    }
+
+    /// The positive radius in metres the database was built with.
+    pub fn radius(&self) -> f32 {
+        self.blob.header.radius
+    }
+
+    /// Bytes of query scratch [`Database::top_k`] needs: the dimension for
+    /// int8 storage, else 0.
+    pub fn scratch_bytes(&self) -> usize {
+        match self.storage() {
+            Storage::I8 => self.dim(),
+            Storage::F32 | Storage::F16 => 0,
+        }
+    }
+
+    /// Entry `index`'s metadata, or `InvalidArgument` past the end.
+    pub fn entry(&self, index: usize) -> Result<Entry> {
+        let place_id = *self
+            .blob
+            .place_ids
+            .get(index)
+            .ok_or(Error::InvalidArgument)?;
+        let p = self
+            .blob
+            .positions
+            .get(2 * index..2 * index + 2)
+            .ok_or(Error::InvalidArgument)?;
+        Ok(Entry {
+            place_id,
+            position: [p[0], p[1]],
+            heading: self.blob.headings.get(index).copied(),
+        })
+    }
+
+    /// Entry `index`'s position (`[0, 0]` past the end; callers pass valid
+    /// indices).
+    fn position(&self, index: usize) -> [f32; 2] {
+        match self.blob.positions.get(2 * index..2 * index + 2) {
+            Some(p) => [p[0], p[1]],
+            None => [0.0; 2],
+        }
+    }
+
+    /// Writes entry `index`'s descriptor, as stored (int8 values times their
+    /// scale), into `out` (`dim` floats, else `WrongOutputSize`).
+    pub fn descriptor(&self, index: usize, out: &mut [f32]) -> Result<()> {
+        let d = self.dim();
+        if out.len() != d {
+            return Err(Error::WrongOutputSize);
+        }
+        let range = index
+            .checked_mul(d)
+            .and_then(|s| Some(s..s.checked_add(d)?))
+            .ok_or(Error::InvalidArgument)?;
+        match self.blob.descriptors {
+            Descriptors::F32(v) => out.copy_from_slice(v.get(range).ok_or(Error::InvalidArgument)?),
+            Descriptors::F16(v) => {
+                let v = v.get(range).ok_or(Error::InvalidArgument)?;
+                out.iter_mut().zip(v).for_each(|(o, x)| *o = x.to_f32());
+            }
+            Descriptors::I8 { values, scales } => {
+                let v = values.get(range).ok_or(Error::InvalidArgument)?;
+                let s = *scales.get(index).ok_or(Error::InvalidArgument)?;
+                out.iter_mut()
+                    .zip(v)
+                    .for_each(|(o, &x)| *o = s * f32::from(x));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks `query` and, for int8 storage, quantizes it into `scratch`.
+    fn prepare<'q>(&self, query: &'q [f32], scratch: &'q mut [i8]) -> Result<Prepared<'q>> {
+        if query.len() != self.dim() {
+            return Err(Error::WrongInputSize);
+        }
+        if query.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFiniteInput);
+        }
+        match self.storage() {
+            Storage::F32 | Storage::F16 => Ok(Prepared::Float(query)),
+            Storage::I8 => {
+                let q = scratch
+                    .get_mut(..query.len())
+                    .ok_or(Error::BufferTooSmall)?;
+                let scale = crate::format::database::entry_scale(query);
+                for (o, &v) in q.iter_mut().zip(query) {
+                    *o = crate::format::database::quantize_value(v, scale);
+                }
+                let norm = query.iter().map(|v| v * v).sum();
+                Ok(Prepared::Int8 { q, scale, norm })
+            }
+        }
+    }
+
+    /// Calls `f(index, squared distance)` for every entry in index order:
+    /// the one pass that [`Database::top_k`] and sequence localization make.
+    /// `scratch` must hold [`Database::scratch_bytes`] bytes.
+    pub fn for_each_distance(
+        &self,
+        query: &[f32],
+        scratch: &mut [i8],
+        mut f: impl FnMut(usize, f32),
+    ) -> Result<()> {
+        let d = self.dim();
+        match (self.prepare(query, scratch)?, self.blob.descriptors) {
+            (Prepared::Float(q), Descriptors::F32(v)) => {
+                for (i, x) in v.chunks_exact(d).enumerate() {
+                    f(i, squared_l2(q, x));
+                }
+            }
+            (Prepared::Float(q), Descriptors::F16(v)) => {
+                for (i, x) in v.chunks_exact(d).enumerate() {
+                    f(i, squared_l2_f16(q, x));
+                }
+            }
+            (Prepared::Int8 { q, scale, norm }, Descriptors::I8 { values, scales }) => {
+                for (i, (x, &s)) in values.chunks_exact(d).zip(scales).enumerate() {
+                    let (dot, xx) = dot_norm_i8(q, x);
+                    let dist = norm + s * (s * xx as f32 - 2.0 * scale * dot as f32);
+                    f(i, clean(dist));
+                }
+            }
+            _ => return Err(Error::BadHeader),
+        }
+        Ok(())
+    }
+
+    /// The `K` entries nearest to `query` (fewer if the database is
+    /// smaller), nearest first, with confidences for the database's positive
+    /// radius. `scratch` must hold [`Database::scratch_bytes`] bytes.
+    pub fn top_k<const K: usize>(
+        &self,
+        query: &[f32],
+        scratch: &mut [i8],
+    ) -> Result<Vec<Match, K>> {
+        self.top_k_within(query, scratch, self.radius())
+    }
+
+    /// [`Database::top_k`] with confidences for another positive `radius`
+    /// (metres, finite and positive, else `InvalidArgument`).
+    pub fn top_k_within<const K: usize>(
+        &self,
+        query: &[f32],
+        scratch: &mut [i8],
+        radius: f32,
+    ) -> Result<Vec<Match, K>> {
+        if !(radius.is_finite() && radius > 0.0) {
+            return Err(Error::InvalidArgument);
+        }
+        let mut best: Vec<(usize, f32), K> = Vec::new();
+        self.for_each_distance(query, scratch, |i, d| insert(&mut best, i, d))?;
+        let exhaustive = best.len() == self.len();
+        let mut out = Vec::new();
+        for (rank, &(index, distance)) in best.iter().enumerate() {
+            let confidence = self.confidence(&best, rank, radius, exhaustive);
+            let m = Match {
+                index,
+                entry: self.entry(index)?,
+                distance,
+                confidence,
+            };
+            // Cannot fail: `out` has the capacity of `best`.
+            out.push(m).map_err(|_| Error::BufferTooSmall)?;
+        }
+        Ok(out)
+    }
+
+    /// The confidence of candidate `rank` of `candidates` (index, squared
+    /// distance, nearest first), as the module docs define it: `exhaustive`
+    /// says whether the candidates are every entry of the database.
+    pub fn confidence(
+        &self,
+        candidates: &[(usize, f32)],
+        rank: usize,
+        radius: f32,
+        exhaustive: bool,
+    ) -> f32 {
+        let Some(&(index, distance)) = candidates.get(rank) else {
+            return 0.0;
+        };
+        let here = self.position(index);
+        let r2 = radius * radius;
+        let elsewhere = candidates.iter().find(|(j, _)| {
+            let p = self.position(*j);
+            let (dx, dy) = (p[0] - here[0], p[1] - here[1]);
+            dx * dx + dy * dy > r2
+        });
+        let d_else = match (elsewhere, candidates.last()) {
+            (Some(&(_, d)), _) => d,
+            (None, _) if exhaustive => return 1.0,
+            (None, Some(&(_, worst))) => worst,
+            (None, None) => return 0.0,
+        };
+        ratio_confidence(distance, d_else)
+    }
+}
+
+/// `1 - sqrt(d / d_else)` clamped to `[0, 1]`; 0 if `d_else` is 0.
+pub fn ratio_confidence(d: f32, d_else: f32) -> f32 {
+    if d_else.is_nan() || d_else <= 0.0 {
+        return 0.0;
+    }
+    let r = libm::sqrtf(d / d_else);
+    if r.is_nan() {
+        0.0
+    } else {
+        (1.0 - r).clamp(0.0, 1.0)
+    }
+}
+
+/// A rescaled int8 distance: negative rounding residue to 0, NaN (from
+/// overflowing huge values) to infinity.
+fn clean(d: f32) -> f32 {
+    if d >= 0.0 {
+        d
+    } else if d < 0.0 {
+        0.0
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// Inserts `(index, d)` into the sorted `best` if it is among the `K`
+/// nearest; entries come in index order, so an equal distance goes after
+/// the ones already there (the lower index wins a tie).
+fn insert<const K: usize>(best: &mut Vec<(usize, f32), K>, index: usize, d: f32) {
+    if best.is_full() {
+        match best.last() {
+            Some(&(_, worst)) if d < worst => {
+                best.pop();
+            }
+            _ => return,
+        }
+    }
+    let at = best.iter().position(|&(_, e)| e > d).unwrap_or(best.len());
+    // Cannot fail: there is room after the check above.
+    let _ = best.insert(at, (index, d));
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::format::database::testing::{build, AlignedBlob};
+    use crate::format::database::Entries;
+    use crate::kernels::test_rng::Rng;
+    use std::vec::Vec;
+
+    /// `n` random entries of `dim` values, each scaled by a random norm, on
+    /// a line 10 m apart.
+    fn random(n: usize, dim: usize, seed: u32) -> (Vec<f32>, Vec<u32>, Vec<f32>) {
+        let mut rng = Rng(seed);
+        let mut desc = std::vec![0.0; n * dim];
+        rng.fill(&mut desc);
+        for x in desc.chunks_mut(dim) {
+            let s = 0.5 + rng.f32().abs() * 4.0;
+            x.iter_mut().for_each(|v| *v *= s);
+        }
+        let ids = (0..n as u32).map(|i| 1000 + i).collect();
+        let pos = (0..n).flat_map(|i| [10.0 * i as f32, 0.0]).collect();
+        (desc, ids, pos)
+    }
+
+    fn blob(d: &(Vec<f32>, Vec<u32>, Vec<f32>), dim: usize, storage: Storage) -> AlignedBlob {
+        let e = Entries {
+            dim,
+            descriptors: &d.0,
+            place_ids: &d.1,
+            positions: &d.2,
+            headings: None,
+            radius: 15.0,
+        };
+        build(&e, storage)
+    }
+
+    /// Squared distances by a plain f64 loop, nearest first (stable).
+    fn brute(desc: &[f32], dim: usize, q: &[f32]) -> Vec<(usize, f64)> {
+        let mut d: Vec<(usize, f64)> = desc
+            .chunks(dim)
+            .map(|x| x.iter().zip(q).map(|(a, b)| ((a - b) as f64).powi(2)).sum())
+            .enumerate()
+            .collect();
+        d.sort_by(|a, b| a.1.total_cmp(&b.1));
+        d
+    }
+
+    #[test]
+    fn f32_top_k_is_the_brute_force_order() {
+        let dim = 32;
+        let data = random(200, dim, 3);
+        let b = blob(&data, dim, Storage::F32);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        assert_eq!(db.scratch_bytes(), 0);
+        let mut rng = Rng(99);
+        for _ in 0..20 {
+            let mut q = std::vec![0.0; dim];
+            rng.fill(&mut q);
+            let got = db.top_k::<5>(&q, &mut []).unwrap();
+            let want = brute(&data.0, dim, &q);
+            assert_eq!(got.len(), 5);
+            for (m, w) in got.iter().zip(&want) {
+                assert_eq!(m.index, w.0);
+                assert!((m.distance as f64 - w.1).abs() <= 1e-5 * w.1);
+                assert_eq!(m.entry.place_id, 1000 + w.0 as u32);
+                assert_eq!(m.entry.position, [10.0 * w.0 as f32, 0.0]);
+            }
+        }
+    }
+
+    #[test]
+    fn ties_keep_the_lower_index_first() {
+        // Entries 1, 3 and 4 are identical; 0 and 2 are farther.
+        let dim = 4;
+        let x = [1.0, 2.0, 3.0, 4.0];
+        let far = [9.0; 4];
+        let desc: Vec<f32> = [far, x, far, x, x].concat();
+        let data = (
+            desc,
+            std::vec![0, 1, 2, 3, 4],
+            (0..10).map(|i| i as f32 * 10.0).collect(),
+        );
+        for storage in [Storage::F32, Storage::F16, Storage::I8] {
+            let b = blob(&data, dim, storage);
+            let db = Database::from_blob(b.bytes()).unwrap();
+            let mut scratch = [0i8; 4];
+            let got = db.top_k::<4>(&x, &mut scratch).unwrap();
+            let idx: Vec<usize> = got.iter().map(|m| m.index).collect();
+            assert_eq!(idx, [1, 3, 4, 0], "{storage:?}");
+            // Only two of the three: the later index is dropped.
+            let got = db.top_k::<2>(&x, &mut scratch).unwrap();
+            assert_eq!(got.iter().map(|m| m.index).collect::<Vec<_>>(), [1, 3]);
+            assert!(db.top_k::<0>(&x, &mut scratch).unwrap().is_empty());
+        }
+    }
+
+    #[test]
+    fn fewer_entries_than_k() {
+        let dim = 8;
+        let data = random(3, dim, 5);
+        let b = blob(&data, dim, Storage::F32);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        let got = db.top_k::<10>(&data.0[..dim], &mut []).unwrap();
+        assert_eq!(got.len(), 3);
+        assert_eq!(got[0].index, 0);
+        assert_eq!(got[0].distance, 0.0);
+    }
+
+    #[test]
+    fn query_errors() {
+        let dim = 8;
+        let data = random(10, dim, 5);
+        let b = blob(&data, dim, Storage::I8);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        let q = &data.0[..dim];
+        let mut scratch = [0i8; 8];
+        assert_eq!(db.scratch_bytes(), 8);
+        assert_eq!(
+            db.top_k::<3>(&q[..7], &mut scratch).err(),
+            Some(Error::WrongInputSize)
+        );
+        let mut nan = q.to_vec();
+        nan[2] = f32::NAN;
+        assert_eq!(
+            db.top_k::<3>(&nan, &mut scratch).err(),
+            Some(Error::NonFiniteInput)
+        );
+        nan[2] = f32::INFINITY;
+        assert_eq!(
+            db.top_k::<3>(&nan, &mut scratch).err(),
+            Some(Error::NonFiniteInput)
+        );
+        assert_eq!(
+            db.top_k::<3>(q, &mut scratch[..7]).err(),
+            Some(Error::BufferTooSmall)
+        );
+        for r in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            assert_eq!(
+                db.top_k_within::<3>(q, &mut scratch, r).err(),
+                Some(Error::InvalidArgument)
+            );
+        }
+        assert_eq!(db.entry(10).err(), Some(Error::InvalidArgument));
+        let mut out = [0.0; 8];
+        assert_eq!(
+            db.descriptor(10, &mut out).err(),
+            Some(Error::InvalidArgument)
+        );
+        assert_eq!(
+            db.descriptor(0, &mut out[..7]).err(),
+            Some(Error::WrongOutputSize)
+        );
+        db.descriptor(9, &mut out).unwrap();
+        assert!(db.top_k::<3>(q, &mut scratch).is_ok());
+    }
+
+    #[test]
+    fn int8_agrees_with_f32_search() {
+        let dim = 64;
+        let n = 500;
+        let data = random(n, dim, 21);
+        let bf = blob(&data, dim, Storage::F32);
+        let bi = blob(&data, dim, Storage::I8);
+        let bh = blob(&data, dim, Storage::F16);
+        let f = Database::from_blob(bf.bytes()).unwrap();
+        let i = Database::from_blob(bi.bytes()).unwrap();
+        let h = Database::from_blob(bh.bytes()).unwrap();
+        let mut rng = Rng(5);
+        let mut scratch = std::vec![0i8; dim];
+        let (mut same_i8, mut same_f16, queries) = (0, 0, 200);
+        let (mut worst_rel, mut sum_rel) = (0.0f32, 0.0f32);
+        for _ in 0..queries {
+            // Queries near an entry (as a revisit), with noise.
+            let e = rng.below(n);
+            let q: Vec<f32> = data.0[e * dim..(e + 1) * dim]
+                .iter()
+                .map(|v| v + 0.8 * rng.f32())
+                .collect();
+            let a = f.top_k::<1>(&q, &mut []).unwrap()[0];
+            let b = i.top_k::<1>(&q, &mut scratch).unwrap()[0];
+            let c = h.top_k::<1>(&q, &mut []).unwrap()[0];
+            same_i8 += usize::from(a.index == b.index);
+            same_f16 += usize::from(a.index == c.index);
+            // The int8 distance of the f32 winner is exactly the distance of
+            // the dequantized vectors plus the query's own rounding energy.
+            let mut d_i8 = 0.0;
+            i.for_each_distance(&q, &mut scratch, |k, d| {
+                if k == a.index {
+                    d_i8 = d;
+                }
+            })
+            .unwrap();
+            let s_q = crate::format::database::entry_scale(&q);
+            let q_hat: Vec<f64> = q
+                .iter()
+                .map(|&v| {
+                    f64::from(crate::format::database::quantize_value(v, s_q)) * f64::from(s_q)
+                })
+                .collect();
+            let mut x_hat = std::vec![0.0f32; dim];
+            i.descriptor(a.index, &mut x_hat).unwrap();
+            let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>();
+            let q_norm = norm(&mut q.iter().map(|&v| f64::from(v)));
+            let want = q_norm - norm(&mut q_hat.iter().copied())
+                + norm(&mut q_hat.iter().zip(&x_hat).map(|(a, &b)| a - f64::from(b)));
+            let scale = q_norm + norm(&mut x_hat.iter().map(|&v| f64::from(v)));
+            assert!(
+                (f64::from(d_i8) - want).abs() <= 1e-5 * scale,
+                "{d_i8} vs {want}"
+            );
+            let rel = (d_i8 - a.distance).abs() / a.distance;
+            worst_rel = worst_rel.max(rel);
+            sum_rel += rel;
+        }
+        std::println!(
+            "int8 vs f32: top-1 {same_i8}/{queries}, distance error mean {:.4}, worst {worst_rel:.4}",
+            sum_rel / queries as f32
+        );
+        assert_eq!(same_f16, queries);
+        assert!(
+            same_i8 >= queries * 98 / 100,
+            "int8 top-1 agreement {same_i8}/{queries}"
+        );
+        // Quantization noise: each term of the sum errs by about
+        // |x| * scale / sqrt(12); the mean stays within 2 % here.
+        assert!(
+            sum_rel / (queries as f32) < 0.02,
+            "int8 distance error {sum_rel}"
+        );
+    }
+
+    #[test]
+    fn confidence_is_the_second_place_elsewhere_ratio() {
+        // Positions: entries 0, 1 at x = 0 and 5 (one place for radius 15),
+        // entry 2 at x = 100. Distances from the query: 1, 4, 16.
+        let dim = 1;
+        let data = (
+            std::vec![1.0, 2.0, 4.0],
+            std::vec![10, 10, 20],
+            std::vec![0.0, 0.0, 5.0, 0.0, 100.0, 0.0],
+        );
+        let b = blob(&data, dim, Storage::F32);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        let m = db.top_k::<3>(&[0.0], &mut []).unwrap();
+        assert_eq!(
+            m.iter().map(|m| m.distance).collect::<Vec<_>>(),
+            [1.0, 4.0, 16.0]
+        );
+        // Best: 1 - sqrt(1 / 16); entry 1 is within the radius, not "elsewhere".
+        assert_eq!(m[0].confidence, 0.75);
+        assert_eq!(m[1].confidence, 0.5);
+        // Entry 2: the better entries lie elsewhere.
+        assert_eq!(m[2].confidence, 0.0);
+        // With a radius covering everything, nothing is elsewhere: sure.
+        let all = db.top_k_within::<3>(&[0.0], &mut [], 1000.0).unwrap();
+        assert_eq!(all[0].confidence, 1.0);
+        // Truncated to two candidates (none elsewhere): the 2nd distance
+        // bounds d_else from below, 1 - sqrt(1 / 4).
+        let two = db.top_k::<2>(&[0.0], &mut []).unwrap();
+        assert_eq!(two[0].confidence, 0.5);
+        assert!(two[0].confidence <= m[0].confidence);
+        // One candidate: no bound beyond itself.
+        assert_eq!(db.top_k::<1>(&[0.0], &mut []).unwrap()[0].confidence, 0.0);
+        // A query that matches a place elsewhere equally well: 0.
+        let data = (
+            std::vec![1.0, -1.0],
+            std::vec![1, 2],
+            std::vec![0.0, 0.0, 100.0, 0.0],
+        );
+        let b = blob(&data, dim, Storage::F32);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        assert_eq!(db.top_k::<2>(&[0.0], &mut []).unwrap()[0].confidence, 0.0);
+        assert_eq!(ratio_confidence(0.0, 0.0), 0.0);
+        assert_eq!(ratio_confidence(0.0, 2.0), 1.0);
+        assert_eq!(ratio_confidence(1.0, f32::INFINITY), 1.0);
+        assert_eq!(ratio_confidence(f32::INFINITY, f32::INFINITY), 0.0);
+    }
+
+    #[test]
+    fn huge_values_never_give_nan_distances() {
+        let dim = 4;
+        let data = (
+            std::vec![3e38, -3e38, 3e38, -3e38, 0.0, 0.0, 0.0, 1.0],
+            std::vec![1, 2],
+            std::vec![0.0; 4],
+        );
+        for storage in [Storage::F32, Storage::I8] {
+            let b = blob(&data, dim, storage);
+            let db = Database::from_blob(b.bytes()).unwrap();
+            let mut scratch = [0i8; 4];
+            db.for_each_distance(&[-3e38, 3e38, -3e38, 3e38], &mut scratch, |_, d| {
+                assert!(d >= 0.0, "{d}")
+            })
+            .unwrap();
+            let m = db.top_k::<2>(&[0.0, 0.0, 0.0, 1.0], &mut scratch).unwrap();
+            assert_eq!(m[0].index, 1);
+        }
+    }
+}
