@@ -4,6 +4,10 @@
 pub mod blob_file;
 pub mod calibrate;
 pub mod checkpoint;
+pub mod database;
+pub mod dataset;
+pub mod db;
+pub mod eval;
 pub mod features;
 pub mod fold;
 pub mod import;

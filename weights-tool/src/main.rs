@@ -107,6 +107,147 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Place databases: build, inspect, query, evaluate.
+    Db {
+        #[command(subcommand)]
+        command: DbCommand,
+    },
+}
+
+/// Descriptor storage of a database.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum DbPrecisionArg {
+    /// 32-bit floats.
+    F32,
+    /// 16-bit floats.
+    F16,
+    /// Int8 with one scale per entry.
+    Int8,
+}
+
+impl DbPrecisionArg {
+    fn storage(self) -> panoloc::format::database::Storage {
+        use panoloc::format::database::Storage;
+        match self {
+            DbPrecisionArg::F32 => Storage::F32,
+            DbPrecisionArg::F16 => Storage::F16,
+            DbPrecisionArg::Int8 => Storage::I8,
+        }
+    }
+}
+
+/// Which rows of `poses.csv` to use.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum SplitArg {
+    /// The test split.
+    Test,
+    /// The training split.
+    Train,
+    /// Every row.
+    All,
+}
+
+impl SplitArg {
+    fn name(self) -> &'static str {
+        match self {
+            SplitArg::Test => "test",
+            SplitArg::Train => "train",
+            SplitArg::All => "all",
+        }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum DbCommand {
+    /// Embeds the sub-maps of the chosen rows of poses.csv with a point
+    /// model blob and writes a database blob.
+    Build {
+        /// The point-cloud model blob.
+        #[arg(long)]
+        model: PathBuf,
+        /// Directory of `<id>.bin` sub-maps (KITTI float32 x,y,z,intensity,
+        /// normalised, exactly the model's point count).
+        #[arg(long)]
+        submaps: PathBuf,
+        /// `poses.csv` (header `id,x,y,heading,traversal,split`).
+        #[arg(long)]
+        poses: PathBuf,
+        /// Where to write the database.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Descriptor storage.
+        #[arg(long, value_enum, default_value = "f32")]
+        precision: DbPrecisionArg,
+        /// Traversal whose rows make the database.
+        #[arg(long, default_value = "map")]
+        traversal: String,
+        /// Split of the rows.
+        #[arg(long, value_enum, default_value = "test")]
+        split: SplitArg,
+        /// Positive radius in metres stored in the database (default:
+        /// `positive_radius_m` of world.json beside poses.csv, else 20).
+        #[arg(long)]
+        radius: Option<f32>,
+    },
+    /// Describes a database: entries, dimension, precision, sizes, ranges.
+    Inspect {
+        /// The database blob.
+        db: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The nearest database entries of each input (image or point cloud).
+    Query {
+        /// The model blob the inputs are embedded with.
+        #[arg(long)]
+        model: PathBuf,
+        /// The database blob.
+        #[arg(long)]
+        db: PathBuf,
+        /// Inputs, as `embed` reads them.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// Number of entries per input.
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+        top_k: u32,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Recall@1/5/10/20 and @1% of a data set directory (poses.csv,
+    /// images/<id>.png, submaps/<id>.bin, optional world.json): 2D->3D and
+    /// 3D->2D with both models, 2D->2D with the image model, 3D->3D with the
+    /// point model.
+    Eval {
+        /// The image model blob.
+        #[arg(long)]
+        image_model: Option<PathBuf>,
+        /// The point-cloud model blob.
+        #[arg(long)]
+        point_model: Option<PathBuf>,
+        /// The data set directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Traversal of the queries.
+        #[arg(long, default_value = "query")]
+        query_traversal: String,
+        /// Traversal of the database.
+        #[arg(long, default_value = "map")]
+        db_traversal: String,
+        /// Split of both.
+        #[arg(long, value_enum, default_value = "test")]
+        split: SplitArg,
+        /// Positive radius in metres (default: world.json, else 20).
+        #[arg(long)]
+        radius: Option<f32>,
+        /// Storage of the searched databases.
+        #[arg(long, value_enum, default_value = "f32")]
+        precision: DbPrecisionArg,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -267,6 +408,96 @@ fn run(cli: Cli) -> Result<()> {
                 model.descriptor_len(),
                 output.display()
             );
+        }
+        Command::Db { command } => run_db(command)?,
+    }
+    Ok(())
+}
+
+fn run_db(command: DbCommand) -> Result<()> {
+    use weights_tool::{database, db};
+    match command {
+        DbCommand::Build {
+            model,
+            submaps,
+            poses,
+            output,
+            precision,
+            traversal,
+            split,
+            radius,
+        } => {
+            let blob = db::build(&db::BuildOptions {
+                model,
+                submaps,
+                poses,
+                storage: precision.storage(),
+                traversal,
+                split: split.name().into(),
+                radius,
+            })?;
+            std::fs::write(&output, blob.bytes())
+                .with_context(|| format!("writing {}", output.display()))?;
+            let r = database::inspect(blob.bytes())?;
+            println!(
+                "wrote {}: {} entries of {} values ({}), {} bytes",
+                output.display(),
+                r.entries,
+                r.dim,
+                r.precision,
+                r.total_bytes
+            );
+        }
+        DbCommand::Inspect { db, json } => {
+            let r = database::inspect(AlignedBytes::read(&db)?.bytes())
+                .with_context(|| db.display().to_string())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", database::render(&r));
+            }
+        }
+        DbCommand::Query {
+            model,
+            db: db_path,
+            inputs,
+            top_k,
+            json,
+        } => {
+            let blob = AlignedBytes::read(&db_path)?;
+            let results = db::query(&model, &blob, &inputs, top_k as usize)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&results)?);
+            } else {
+                print!("{}", db::render_query(&results));
+            }
+        }
+        DbCommand::Eval {
+            image_model,
+            point_model,
+            data,
+            query_traversal,
+            db_traversal,
+            split,
+            radius,
+            precision,
+            json,
+        } => {
+            let report = db::evaluate(&db::EvalOptions {
+                image_model,
+                point_model,
+                data,
+                query_traversal,
+                db_traversal,
+                split: split.name().into(),
+                radius,
+                storage: precision.storage(),
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", db::render_eval(&report));
+            }
         }
     }
     Ok(())
