@@ -46,7 +46,10 @@ fn main() {
         .find(|a| !a.starts_with("--"))
         .and_then(|a| a.parse().ok())
         .unwrap_or(100_000);
-    println!("dim {DIM}, {QUERIES} queries for agreement; time = best per query, top-10");
+    println!(
+        "dim {DIM}, {QUERIES} queries for agreement; time = best per query, top-10; int8 kernel {}",
+        panoloc::kernels::distance::DOT_KERNEL
+    );
     for n in [1_000, 10_000, 100_000] {
         if n > max_n {
             continue;

@@ -18,9 +18,9 @@ pub fn squared_l2(a: &[f32], b: &[f32]) -> f32 {
     let bc = b.chunks_exact(LANES);
     let (ar, br) = (ac.remainder(), bc.remainder());
     for (x, y) in ac.zip(bc) {
-        for l in 0..LANES {
-            let d = x[l] - y[l];
-            acc[l] += d * d;
+        for (acc, (x, y)) in acc.iter_mut().zip(x.iter().zip(y)) {
+            let d = x - y;
+            *acc += d * d;
         }
     }
     for (l, (x, y)) in ar.iter().zip(br).enumerate() {
@@ -38,9 +38,9 @@ pub fn squared_l2_f16(a: &[f32], b: &[f16]) -> f32 {
     let bc = b.chunks_exact(LANES);
     let (ar, br) = (ac.remainder(), bc.remainder());
     for (x, y) in ac.zip(bc) {
-        for l in 0..LANES {
-            let d = x[l] - y[l].to_f32();
-            acc[l] += d * d;
+        for (acc, (x, y)) in acc.iter_mut().zip(x.iter().zip(y)) {
+            let d = x - y.to_f32();
+            *acc += d * d;
         }
     }
     for (l, (x, y)) in ar.iter().zip(br).enumerate() {
@@ -63,27 +63,106 @@ pub fn dot_norm_i8_reference(q: &[i8], x: &[i8]) -> (i32, i32) {
     (dot, norm)
 }
 
-/// Lanes of [`dot_norm_i8`]'s partial sums.
+/// Lanes of [`dot_norm_i8_portable`]'s partial sums.
 const I8_LANES: usize = 16;
 
-/// [`dot_norm_i8_reference`], bit for bit (integer sums are exact in any
-/// order), with 16 independent partial sums of `i16` products so
-/// that the compiler vectorises it (`pmaddwd` on x86, `smlal` on Arm).
-pub fn dot_norm_i8(q: &[i8], x: &[i8]) -> (i32, i32) {
+/// [`dot_norm_i8_reference`] with 16 independent partial sums of `i16`
+/// products: the portable variant (integer sums are exact in any order, so
+/// it is bit-exact with the reference).
+pub fn dot_norm_i8_portable(q: &[i8], x: &[i8]) -> (i32, i32) {
     let mut dot = [0i32; I8_LANES];
     let mut norm = [0i32; I8_LANES];
     let qc = q.chunks_exact(I8_LANES);
     let xc = x.chunks_exact(I8_LANES);
     let (qr, xr) = (qc.remainder(), xc.remainder());
     for (a, b) in qc.zip(xc) {
-        for l in 0..I8_LANES {
+        let lanes = dot.iter_mut().zip(norm.iter_mut());
+        for ((dot, norm), (&a, &b)) in lanes.zip(a.iter().zip(b)) {
             // |a * b| <= 2^14: exact in i16.
-            dot[l] += i32::from(i16::from(a[l]) * i16::from(b[l]));
-            norm[l] += i32::from(i16::from(b[l]) * i16::from(b[l]));
+            *dot += i32::from(i16::from(a) * i16::from(b));
+            *norm += i32::from(i16::from(b) * i16::from(b));
         }
     }
     let (d, n) = dot_norm_i8_reference(qr, xr);
     (dot.iter().sum::<i32>() + d, norm.iter().sum::<i32>() + n)
+}
+
+/// The fastest variant of [`dot_norm_i8_reference`] for the build target,
+/// bit-exact with it: SSE2 `pmaddwd` on x86_64, else
+/// [`dot_norm_i8_portable`].
+pub fn dot_norm_i8(q: &[i8], x: &[i8]) -> (i32, i32) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+    {
+        sse2::dot_norm(q, x)
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+    {
+        dot_norm_i8_portable(q, x)
+    }
+}
+
+/// Name of the variant [`dot_norm_i8`] runs.
+pub const DOT_KERNEL: &str = if cfg!(all(target_arch = "x86_64", target_feature = "sse2")) {
+    "sse2"
+} else {
+    "portable"
+};
+
+/// SSE2: 16 bytes of each vector per step, sign-extended to two `i16`
+/// vectors, multiplied and summed in adjacent pairs by `pmaddwd` (exactly:
+/// two products of at most `2^14` each), accumulated in 4 `i32` lanes.
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+mod sse2 {
+    use core::arch::x86_64::{
+        __m128i, _mm_add_epi32, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
+        _mm_storeu_si128, _mm_unpackhi_epi8, _mm_unpacklo_epi8,
+    };
+
+    /// The low and high 8 bytes of `v`, sign-extended to `i16` lanes.
+    #[inline(always)]
+    fn widen(v: __m128i) -> (__m128i, __m128i) {
+        // SAFETY: register-only SSE2, enabled for the build (cfg on this
+        // module). Each byte goes into the high half of its i16 lane, then
+        // an arithmetic shift back down sign-extends it.
+        unsafe {
+            (
+                _mm_srai_epi16::<8>(_mm_unpacklo_epi8(v, v)),
+                _mm_srai_epi16::<8>(_mm_unpackhi_epi8(v, v)),
+            )
+        }
+    }
+
+    fn sum(v: __m128i) -> i32 {
+        let mut lanes = [0i32; 4];
+        // SAFETY: an unaligned store of 16 bytes into a `[i32; 4]`.
+        unsafe { _mm_storeu_si128(lanes.as_mut_ptr().cast(), v) };
+        lanes.iter().sum()
+    }
+
+    /// `(sum q * x, sum x * x)` over the common length.
+    pub fn dot_norm(q: &[i8], x: &[i8]) -> (i32, i32) {
+        let qc = q.chunks_exact(16);
+        let xc = x.chunks_exact(16);
+        let (qr, xr) = (qc.remainder(), xc.remainder());
+        // SAFETY: each load reads the 16 bytes of a 16-byte chunk
+        // (`_mm_loadu_si128` has no alignment requirement); the rest is
+        // register-only SSE2, enabled for the build.
+        let (dot, norm) = unsafe {
+            let mut dot = _mm_setzero_si128();
+            let mut norm = _mm_setzero_si128();
+            for (a, b) in qc.zip(xc) {
+                let (a0, a1) = widen(_mm_loadu_si128(a.as_ptr().cast()));
+                let (b0, b1) = widen(_mm_loadu_si128(b.as_ptr().cast()));
+                dot = _mm_add_epi32(dot, _mm_madd_epi16(a0, b0));
+                dot = _mm_add_epi32(dot, _mm_madd_epi16(a1, b1));
+                norm = _mm_add_epi32(norm, _mm_madd_epi16(b0, b0));
+                norm = _mm_add_epi32(norm, _mm_madd_epi16(b1, b1));
+            }
+            (sum(dot), sum(norm))
+        };
+        let (d, n) = super::dot_norm_i8_reference(qr, xr);
+        (dot + d, norm + n)
+    }
 }
 
 #[cfg(test)]
@@ -120,13 +199,16 @@ mod tests {
         for len in [0, 1, 15, 16, 17, 64, 256, 1000, 4099] {
             let q = rng.i8s(len);
             let x = rng.i8s(len);
-            assert_eq!(dot_norm_i8(&q, &x), dot_norm_i8_reference(&q, &x), "{len}");
+            let want = dot_norm_i8_reference(&q, &x);
+            assert_eq!(dot_norm_i8(&q, &x), want, "{len}");
+            assert_eq!(dot_norm_i8_portable(&q, &x), want, "{len}");
         }
         // Extremes: -128 * -128 at the largest length the format allows.
         let len = crate::format::database::MAX_DIM;
         let q = std::vec![-128i8; len];
         let (dot, norm) = dot_norm_i8(&q, &q);
         assert_eq!((dot, norm), dot_norm_i8_reference(&q, &q));
+        assert_eq!((dot, norm), dot_norm_i8_portable(&q, &q));
         assert_eq!(dot, 1 << 30);
         let x = std::vec![127i8; len];
         assert_eq!(
