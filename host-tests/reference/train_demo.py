@@ -56,9 +56,11 @@ IMAGE_CFG = {"widths": (16, 32, 64, 128), "K": 16, "D": 128}
 POINT_CFG = {"tnet": (32, 64, 256, 128, 64), "feat": (32, 32, 32, 64, 128), "K": 16, "D": 128}
 RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spherical, attention)
 
-TRAIN = {"steps": 1000, "batch": 4, "n_neg": 5, "margin": 0.1, "lr": 1e-3, "weight_decay": 1e-4,
+TRAIN = {"pretrain_steps": 400, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
+         "steps": 600, "batch": 4, "n_neg": 5, "margin": 0.1, "joint_lr": 1e-4, "weight_decay": 1e-4,
          "neg_dist_m": 25.0, "mine_every": 100, "mine_pool": 300, "train_points": 512}
-N_GOLDEN = 6
+N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
+N_CALIB = 16  # training-split inputs for int8 calibration in the tests
 
 
 # ----------------------------------------------------------------------------
@@ -251,17 +253,104 @@ def make_tuples(ds, train, cache, rng, cfg):
     return tuples
 
 
+def report(name, when, img, pt, ds):
+    r = evaluate(img, pt, ds)["recall"]
+    print(f"  {name}: {when}: " + ", ".join(f"{k} @1 {v['@1']:.1f}" for k, v in r.items()), flush=True)
+
+
+def info_nce(za, zb, mask, tau):
+    logits = (za @ zb.t() / tau).masked_fill(mask, -1e4)
+    target = torch.arange(len(za))
+    return (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target)) / 2
+
+
+def pretrain(img, pt, ds, train, cfg, rng, name):
+    """Both branches first, on normalised descriptors: the reference starts its image encoder
+    from a place-recognition model pretrained on Mapillary (train.ini resumepath), and random
+    encoders trained with the joint loss alone collapse (the image descriptor goes constant,
+    its triplets sit at their margin). Symmetric InfoNCE between an image and a sub-map of
+    each place from two different drives within half the positive radius, across and
+    within the modalities (places closer than neg_dist_m are not each other's negatives),
+    plus the reference's L_je, which brings the two branches' raw descriptors of a place
+    together: the evaluation compares raw descriptors by L2, so their norms must agree."""
+    params = list(img.parameters()) + list(pt.parameters())
+    opt = torch.optim.Adam(params, lr=cfg["lr"])
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg["pretrain_steps"])
+    xy = ds.xy[train]
+    trav = ds.traversal[train]
+    t0 = time.time()
+    for step in range(cfg["pretrain_steps"]):
+        a = rng.choice(len(train), cfg["pretrain_batch"], replace=False)
+        b = []
+        for i in a:
+            near = np.nonzero((np.linalg.norm(xy - xy[i], axis=1) <= ds.radius / 2) & (trav != trav[i]))[0]
+            b.append(rng.choice(near) if len(near) else i)
+        idx = train[np.concatenate([a, b])]
+        n = len(a)
+        images, points = augmented(ds, idx, [[k, n + k] for k in range(n)], rng)
+        img.train()
+        pt.train()
+        vi = img(image_tensor(images))
+        vp = pt(point_tensor(subsample(points, cfg, rng)))
+        zi, zp = F.normalize(vi, dim=1), F.normalize(vp, dim=1)
+        d = np.linalg.norm(xy[a][:, None] - xy[a][None], axis=-1)
+        mask = torch.from_numpy((d <= cfg["neg_dist_m"]) & ~np.eye(n, dtype=bool))
+        tau = cfg["tau"]
+        loss = (info_nce(zi[:n], zp[n:], mask, tau) + info_nce(zp[:n], zi[n:], mask, tau)
+                + info_nce(zi[:n], zi[n:], mask, tau) + info_nce(zp[:n], zp[n:], mask, tau)
+                + (vi - vp).norm(dim=1).mean())  # the reference's L_je: the evaluation is raw L2
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 10.0)
+        opt.step()
+        sched.step()
+        if step % 100 == 0 or step == cfg["pretrain_steps"] - 1:
+            print(f"  {name}: pretrain step {step}, loss {loss.item():.4f} [{time.time() - t0:.0f} s]", flush=True)
+        if step % 250 == 249:
+            report(name, f"pretrain step {step}", img, pt, ds)
+
+
+def turned(images, points, shift):
+    """The views of a vehicle turned left by 360 * shift / W degrees: the panorama rolled by
+    `shift` columns (column c looks 180 - 360 c / W degrees from the heading, counter-clockwise
+    positive) and the sub-map, in the vehicle frame, rotated the other way about z."""
+    W = images.shape[2]
+    a = 2 * math.pi * shift / W
+    c, s = math.cos(a), math.sin(a)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32)  # p_new = p R(-a)^T
+    return np.roll(images, shift, axis=2), points @ rot
+
+
+def augmented(ds, idx, groups, rng):
+    """Images and sub-maps of `idx`, each group of indices (the views that must match each
+    other) turned by one random angle: headings the drives never took."""
+    images, points = ds.images[idx].copy(), ds.points[idx].copy()
+    for g in groups:
+        images[g], points[g] = turned(images[g], points[g], int(rng.integers(ds.W)))
+    return images, points
+
+
+def subsample(points, cfg, rng):
+    """A random `train_points` of each sub-map's points (PointNetVLAD is permutation
+    invariant): halves the point branch's training cost and is an augmentation;
+    evaluation uses every point."""
+    keep = np.stack([rng.choice(points.shape[1], cfg["train_points"], replace=False) for _ in points])
+    return np.take_along_axis(points, keep[:, :, None], axis=1)
+
+
 def train_run(name, spherical, attention, ds, cfg, threads):
     torch.manual_seed(SEED)
     rng = np.random.default_rng(SEED)
     torch.set_num_threads(threads)
     img, pt = build_models(ds, spherical, attention, rng)
+    train = ds.select("train")
+    pretrain(img, pt, ds, train, cfg, rng, name)
+    report(name, "after pretraining", img, pt, ds)
     params = list(img.parameters()) + list(pt.parameters())
-    opt_i = torch.optim.Adam(img.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-    opt_p = torch.optim.Adam(pt.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    opt_i = torch.optim.Adam(img.parameters(), lr=cfg["joint_lr"], weight_decay=cfg["weight_decay"])
+    opt_p = torch.optim.Adam(pt.parameters(), lr=cfg["joint_lr"], weight_decay=cfg["weight_decay"])
     scheds = [torch.optim.lr_scheduler.CosineAnnealingLR(o, cfg["steps"]) for o in (opt_i, opt_p)]
     crit = nn.TripletMarginLoss(margin=cfg["margin"], p=2, reduction="sum")
-    train = ds.select("train")
     t0 = time.time()
     cache = None
     for step in range(cfg["steps"]):
@@ -271,13 +360,13 @@ def train_run(name, spherical, attention, ds, cfg, threads):
         B, nn_ = len(tuples), cfg["n_neg"]
         order = [t[0] for t in tuples] + [t[1] for t in tuples] + [i for t in tuples for i in t[2]]
         idx = train[np.array(order)]
+        # query, positive and negatives of a tuple turned together
+        groups = [[k, B + k] + list(range(2 * B + k * nn_, 2 * B + (k + 1) * nn_)) for k in range(B)]
+        images, points = augmented(ds, idx, groups, rng)
         img.train()
         pt.train()
-        vi = img(image_tensor(ds.images[idx]))
-        # a random half of each sub-map's points (PointNetVLAD is permutation invariant): halves
-        # the point branch's training cost, and is an augmentation; evaluation uses all points
-        keep = np.stack([rng.choice(ds.N, cfg["train_points"], replace=False) for _ in idx])
-        vp = pt(point_tensor(np.take_along_axis(ds.points[idx], keep[:, :, None], axis=1)))
+        vi = img(image_tensor(images))
+        vp = pt(point_tensor(subsample(points, cfg, rng)))
         iq, ip, ineg = torch.split(vi, [B, B, B * nn_])
         pq, pp, pneg = torch.split(vp, [B, B, B * nn_])
         rep = lambda t: t.repeat_interleave(nn_, dim=0)  # noqa: E731  (one row per negative)
@@ -297,10 +386,8 @@ def train_run(name, spherical, attention, ds, cfg, threads):
             print(f"  {name}: step {step}, loss {loss.item():.4f} (cm {l_cm.item() / (B * nn_):.4f}, "
                   f"sm {l_sm.item() / (B * nn_):.4f}, je {l_je.item() / B:.4f}) [{time.time() - t0:.0f} s]",
                   flush=True)
-        if step % 500 == 499:
-            r = evaluate(img, pt, ds)["recall"]
-            print(f"  {name}: step {step}: 2D->3D @1 {r['2D->3D']['@1']:.1f}, 3D->3D @1 {r['3D->3D']['@1']:.1f}, "
-                  f"2D->2D @1 {r['2D->2D']['@1']:.1f}", flush=True)
+        if step % 250 == 249:
+            report(name, f"step {step}", img, pt, ds)
     img.eval()
     pt.eval()
     return img, pt, opt_i, opt_p, time.time() - t0
@@ -328,12 +415,17 @@ def write_goldens(ds, out_dir, models):
     pick = q[np.linspace(0, len(q) - 1, N_GOLDEN).round().astype(int)]
     np.save(os.path.join(out_dir, "images.npy"), ds.images[pick])
     np.save(os.path.join(out_dir, "points.npy"), ds.points[pick].astype(np.float32))
+    train = ds.select("train", "map")
+    calib = train[np.linspace(0, len(train) - 1, N_CALIB).round().astype(int)]
+    np.save(os.path.join(out_dir, "calib_images.npy"), ds.images[calib])
+    np.save(os.path.join(out_dir, "calib_points.npy"), ds.points[calib].astype(np.float32))
     torch.set_num_threads(1)
     for name, (img, pt) in models.items():
         np.save(os.path.join(out_dir, f"expected_image_{name}.npy"), embed(img, ds, pick, "image"))
         np.save(os.path.join(out_dir, f"expected_point_{name}.npy"), embed(pt, ds, pick, "points"))
     with open(os.path.join(out_dir, "manifest.json"), "w") as f:
-        json.dump({"ids": [int(i) for i in ds.ids[pick]], "torch": torch.__version__,
+        json.dump({"ids": [int(i) for i in ds.ids[pick]], "calib_ids": [int(i) for i in ds.ids[calib]],
+                   "torch": torch.__version__,
                    "image": dict(IMAGE_CFG, H=ds.H, W=ds.W), "point": dict(POINT_CFG, N=ds.N)},
                   f, indent=1)
 
@@ -344,6 +436,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(REPO, "examples", "demo-world", "models"))
     ap.add_argument("--golden", default=os.path.join(REPO, "host-tests", "golden", "demo"))
     ap.add_argument("--steps", type=int, default=TRAIN["steps"])
+    ap.add_argument("--pretrain-steps", type=int, default=TRAIN["pretrain_steps"])
     ap.add_argument("--runs", default=",".join(r[0] for r in RUNS))
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     args = ap.parse_args()
@@ -352,7 +445,7 @@ def main():
         subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--out", data],
                        cwd=REPO, check=True)
     ds = DataSet(data)
-    cfg = dict(TRAIN, steps=args.steps)
+    cfg = dict(TRAIN, steps=args.steps, pretrain_steps=args.pretrain_steps)
     os.makedirs(args.out, exist_ok=True)
     models, summary = {}, {}
     for name, spherical, attention in RUNS:

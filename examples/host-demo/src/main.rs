@@ -1,82 +1,101 @@
-//! The main job on the bundled data, end to end: convert the bundled reference
-//! checkpoints (an AE-Spherical image model and an AE-PointNetVLAD point model,
-//! small widths, 64 x 128 images, 512 points) into blobs, load them with the
-//! no_std `panoloc` core, embed the bundled 360 images and point clouds, and
-//! print the descriptors.
+//! The main job on bundled data: localize every held-out query image of the
+//! demo world in a database of LiDAR sub-map descriptors, with the bundled
+//! demo models at int8, and draw the result (see the library docs).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
+use std::process::ExitCode;
 
-use anyhow::{anyhow, Result};
-use panoloc::format::Precision;
-use weights_tool::{convert, AlignedBytes, ImportOptions};
+use anyhow::Result;
+use clap::Parser;
+use panoloc_demo::{run, write_map, Options};
 
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../host-tests/golden")
-        .join(name)
+/// Localizes the demo world's held-out query drive in its LiDAR map.
+#[derive(Parser, Debug)]
+struct Cli {
+    /// Localize only the first N queries.
+    #[arg(long)]
+    queries: Option<usize>,
+    /// Where to write the PNG map of the result.
+    #[arg(long, default_value = "target/demo-localization.png")]
+    map: PathBuf,
+    /// Exit non-zero if single-shot recall@1 (in %) is below this.
+    #[arg(long)]
+    min_recall: Option<f64>,
 }
 
-fn embed_and_print(checkpoint: &str, inputs: &[Vec<f32>], what: &str) -> Result<()> {
-    let opts = ImportOptions {
-        input_size: (64, 128),
-        points: 512,
-        no_attention: false,
+fn main() -> Result<ExitCode> {
+    let cli = Cli::parse();
+    let opts = Options {
+        max_queries: cli.queries,
+        ..Options::default()
     };
-    let (blob, stats, variant) = convert(&golden(checkpoint), &opts, Precision::F32)?;
-    let blob = AlignedBytes::new(&blob);
-    let model = panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("{e}"))?;
+    let report = run(&opts)?;
+    let [image, points, db] = report.flash_bytes;
     println!(
-        "{checkpoint}: {} -> blob of {} bytes, arena {} bytes, descriptor {} floats",
-        variant.name(),
-        stats.blob_bytes,
-        model.arena_bytes(),
-        model.descriptor_len()
+        "demo world: {} database places (mapping drive, held-out region), {} query images",
+        report.database_entries,
+        report.queries.len()
     );
-    let mut arena = vec![0u8; model.arena_bytes()];
-    let mut desc = vec![0.0; model.descriptor_len()];
-    for (i, input) in inputs.iter().enumerate() {
-        match model.header().branch {
-            panoloc::Branch::Image => model.embed_image(input, &mut arena, &mut desc),
-            panoloc::Branch::Points => model.embed_points(input, &mut arena, &mut desc),
+    println!(
+        "int8 blobs: image {image} B (arena {} B), points {points} B; database {db} B; flash total {} B",
+        report.image_arena_bytes,
+        image + points + db
+    );
+    println!(
+        "{:>6} {:>17} {:>7} {:>8} {:>6} {:>7} {:>8} {:>8}",
+        "query", "true x, y (m)", "match", "error m", "conf", "filter", "error m", "time ms"
+    );
+    for r in &report.queries {
+        println!(
+            "{:>6} {:>8.1},{:>8.1} {:>7} {:>8.1} {:>6.2} {:>7} {:>8.1} {:>8.2}",
+            r.pose.id,
+            r.pose.x,
+            r.pose.y,
+            r.matched.entry.place_id,
+            r.error_m,
+            r.matched.confidence,
+            r.filtered.entry.place_id,
+            r.filtered_error_m,
+            r.time.as_secs_f64() * 1e3
+        );
+    }
+    let rc = &report.recall;
+    let pct = |v: Option<f64>| v.map_or(f64::NAN, |v| v * 100.0);
+    println!(
+        "\n2D->3D recall ({} m rule, {} queries, {} database entries, chance {:.1} %):",
+        report.radius_m,
+        rc.evaluated,
+        rc.database,
+        rc.chance * 100.0
+    );
+    println!(
+        "  single shot: @1 {:.1} %  @5 {:.1} %  @10 {:.1} %  @1% (N={}) {:.1} %",
+        pct(rc.at(1)),
+        pct(rc.at(5)),
+        pct(rc.at(10)),
+        rc.one_percent_n,
+        rc.recall_one_percent * 100.0
+    );
+    println!(
+        "  sequence filter: @1 {:.1} %",
+        report.sequence_recall_at_1 * 100.0
+    );
+    let per_query = report.stages[3].as_secs_f64() * 1e3 / report.queries.len().max(1) as f64;
+    println!(
+        "time: world {:.1} s, conversion {:.1} s, database {:.1} s, localization {:.1} s ({per_query:.1} ms per query)",
+        report.stages[0].as_secs_f64(),
+        report.stages[1].as_secs_f64(),
+        report.stages[2].as_secs_f64(),
+        report.stages[3].as_secs_f64()
+    );
+    write_map(&report, &cli.map)?;
+    println!("map of the result: {}", cli.map.display());
+    if let Some(min) = cli.min_recall {
+        let got = pct(rc.at(1));
+        if !(got >= min) {
+            eprintln!("recall@1 {got:.1} % is below --min-recall {min} %");
+            return Ok(ExitCode::FAILURE);
         }
-        .map_err(|e| anyhow!("{e}"))?;
-        let norm = desc.iter().map(|v| v * v).sum::<f32>().sqrt();
-        let head: Vec<String> = desc.iter().take(6).map(|v| format!("{v:+.4}")).collect();
-        println!("  {what} {i:2}: norm {norm:.4}  [{}, ...]", head.join(", "));
     }
-    Ok(())
-}
-
-fn main() -> Result<()> {
-    let images = host_inputs::images()?;
-    let clouds = host_inputs::clouds()?;
-    embed_and_print("image_ae_spherical.pth.tar", &images, "image")?;
-    embed_and_print("point_ae.ckpt", &clouds, "cloud")?;
-    Ok(())
-}
-
-/// Reading the bundled inputs.
-mod host_inputs {
-    use super::*;
-    use weights_tool::inputs::{normalize_rgb, read_npy};
-
-    /// The bundled 360 images (`images.npy`, u8 RGB `[m, h, w, 3]`),
-    /// normalised as the reference does.
-    pub fn images() -> Result<Vec<Vec<f32>>> {
-        let (shape, rgb) = read_npy::<u8>(&golden("images.npy"))?;
-        let (h, w) = (shape[1], shape[2]);
-        Ok(rgb
-            .chunks_exact(h * w * 3)
-            .map(|px| normalize_rgb(px, h, w))
-            .collect())
-    }
-
-    /// The bundled point clouds (`points.npy`, f32 `[m, n, 3]`).
-    pub fn clouds() -> Result<Vec<Vec<f32>>> {
-        let (shape, data) = read_npy::<f32>(&golden("points.npy"))?;
-        Ok(data
-            .chunks_exact(shape[1] * 3)
-            .map(<[f32]>::to_vec)
-            .collect())
-    }
+    Ok(ExitCode::SUCCESS)
 }
