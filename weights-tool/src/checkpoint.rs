@@ -7,7 +7,11 @@
 //! handful of known torch globals (`torch._utils._rebuild_tensor_v2`,
 //! `_rebuild_parameter`, `torch.*Storage`, `collections.OrderedDict`, ...) are
 //! interpreted, as data. Every size read from the input is bounded by the input
-//! length, so malformed input gives an error, never a panic or a huge allocation.
+//! length, so malformed input gives an error, never a panic or a huge allocation:
+//! zip entries are read with their declared size as the limit, all entries together
+//! may inflate to at most [`INFLATE_RATIO`] times the file size, the pickle may
+//! build at most [`MAX_PICKLE_OBJECTS`] objects, and only the storages of the
+//! tensors the caller keeps are decoded.
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use std::collections::HashMap;
@@ -24,20 +28,43 @@ pub struct Tensor {
 /// The state dict of a checkpoint: parameter name -> tensor, ordered by name.
 pub type StateDict = std::collections::BTreeMap<String, Tensor>;
 
+/// How many bytes all zip entries of a checkpoint may inflate to together, as a
+/// multiple of the file size (plus [`INFLATE_SLACK`]). `torch.save` stores entries
+/// uncompressed (ratio 1); deflated float weights compress by well under 2:1, so
+/// only a decompression bomb needs more.
+pub const INFLATE_RATIO: u64 = 16;
+/// Bytes every checkpoint may inflate to on top of [`INFLATE_RATIO`] times its size.
+pub const INFLATE_SLACK: u64 = 1 << 20;
+/// Most objects (and stack or memo entries) a checkpoint's pickle may create. A
+/// ResNet-18 state dict with Adam state takes about 10,000.
+pub const MAX_PICKLE_OBJECTS: usize = 1 << 20;
+
 /// Reads `path`: a torch.save zip file (any file name: .pth, .pth.tar, .ckpt, .pt) or a
 /// `.safetensors` file (told apart by content, not by name: zip magic `PK\x03\x04` vs
 /// safetensors' 8-byte header length + `{`).
 pub fn load(path: &std::path::Path) -> anyhow::Result<StateDict> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    load_bytes(&bytes).with_context(|| format!("loading checkpoint {}", path.display()))
+    load_filtered(path, &|_| true)
 }
 
-/// Same from bytes in memory.
+/// Reads `path` like [`load`], keeping (and decoding the data of) only the
+/// tensors whose name (after a leading `module.`) `keep` accepts.
+pub fn load_filtered(path: &std::path::Path, keep: &dyn Fn(&str) -> bool) -> Result<StateDict> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    load_bytes_filtered(&bytes, keep)
+        .with_context(|| format!("loading checkpoint {}", path.display()))
+}
+
+/// Same as [`load`] from bytes in memory.
 pub fn load_bytes(bytes: &[u8]) -> anyhow::Result<StateDict> {
+    load_bytes_filtered(bytes, &|_| true)
+}
+
+/// Same as [`load_filtered`] from bytes in memory.
+pub fn load_bytes_filtered(bytes: &[u8], keep: &dyn Fn(&str) -> bool) -> Result<StateDict> {
     if bytes.starts_with(b"PK\x03\x04") {
-        load_torch_zip(bytes).context("reading torch.save zip archive")
+        load_torch_zip(bytes, keep).context("reading torch.save zip archive")
     } else if bytes.len() >= 9 && bytes[8] == b'{' {
-        load_safetensors(bytes).context("reading safetensors file")
+        load_safetensors(bytes, keep).context("reading safetensors file")
     } else if bytes.first() == Some(&0x80) {
         bail!(
             "legacy (pre-1.6, non-zip) torch.save format is not supported; \
@@ -130,9 +157,14 @@ fn element_budget(input_len: usize) -> usize {
     input_len.saturating_mul(4).saturating_add(1 << 16)
 }
 
+/// `name` with a leading `module.` (DataParallel) stripped.
+fn bare_name(name: &str) -> &str {
+    name.strip_prefix("module.").unwrap_or(name)
+}
+
 /// Inserts `t` under `name` with a leading `module.` (DataParallel) stripped.
 fn insert(out: &mut StateDict, name: &str, t: Tensor) -> Result<()> {
-    let name = name.strip_prefix("module.").unwrap_or(name);
+    let name = bare_name(name);
     ensure!(
         !out.contains_key(name),
         "duplicate parameter name `{name}` (after stripping a leading `module.`)"
@@ -151,7 +183,7 @@ fn checked_numel(shape: &[usize]) -> Result<usize> {
 // ---------------------------------------------------------------------------------------
 // safetensors
 
-fn load_safetensors(bytes: &[u8]) -> Result<StateDict> {
+fn load_safetensors(bytes: &[u8], keep: &dyn Fn(&str) -> bool) -> Result<StateDict> {
     use safetensors::Dtype as D;
     let st = safetensors::SafeTensors::deserialize(bytes)
         .map_err(|e| anyhow!("invalid safetensors data: {e:?}"))?;
@@ -159,6 +191,9 @@ fn load_safetensors(bytes: &[u8]) -> Result<StateDict> {
     let mut tensors = st.tensors();
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
     for (name, view) in tensors {
+        if !keep(bare_name(&name)) {
+            continue;
+        }
         let dtype = match view.dtype() {
             D::F32 => DType::F32,
             D::F16 => DType::F16,
@@ -187,11 +222,10 @@ fn load_safetensors(bytes: &[u8]) -> Result<StateDict> {
 // ---------------------------------------------------------------------------------------
 // torch.save zip archives
 
-fn load_torch_zip(bytes: &[u8]) -> Result<StateDict> {
+fn load_torch_zip(bytes: &[u8], keep: &dyn Fn(&str) -> bool) -> Result<StateDict> {
     let mut archive =
         zip::ZipArchive::new(Cursor::new(bytes)).context("not a readable zip archive")?;
-    // Deflate expands at most ~1032:1; torch stores entries uncompressed anyway.
-    let entry_cap = (bytes.len() as u64).saturating_mul(1100);
+    let mut inflate = InflateBudget::for_file(bytes.len());
 
     let pkl_names: Vec<String> = archive
         .file_names()
@@ -211,7 +245,11 @@ fn load_torch_zip(bytes: &[u8]) -> Result<StateDict> {
 
     let byteorder_name = format!("{prefix}byteorder");
     if archive.index_for_name(&byteorder_name).is_some() {
-        let bo = read_entry(&mut archive, &byteorder_name, 64)?;
+        let bo = read_entry(
+            &mut archive,
+            &byteorder_name,
+            &mut InflateBudget::exactly(64),
+        )?;
         ensure!(
             bo.trim_ascii() == b"little",
             "byte order `{}` is not supported (only little-endian checkpoints)",
@@ -219,19 +257,22 @@ fn load_torch_zip(bytes: &[u8]) -> Result<StateDict> {
         );
     }
 
-    let pkl_bytes = read_entry(&mut archive, &pkl_name, entry_cap)?;
+    let pkl_bytes = read_entry(&mut archive, &pkl_name, &mut inflate)?;
     let pickle =
         pickle::parse(&pkl_bytes).with_context(|| format!("decoding pickle `{pkl_name}`"))?;
 
     let mut storages = Storages {
         archive,
         prefix,
-        entry_cap,
+        inflate,
         cache: HashMap::new(),
     };
     let mut budget = element_budget(bytes.len());
     let mut out = StateDict::new();
     for (name, value) in torch::state_dict_entries(&pickle)? {
+        if !keep(bare_name(name)) {
+            continue;
+        }
         let tref = match torch::tensor_ref(&pickle, value, 0)
             .with_context(|| format!("tensor `{name}`"))?
         {
@@ -261,30 +302,64 @@ fn load_torch_zip(bytes: &[u8]) -> Result<StateDict> {
     Ok(out)
 }
 
-/// Reads a whole zip entry, at most `cap` bytes (CRC checked by the zip crate at EOF).
+/// How many more bytes the zip entries of one checkpoint may inflate to.
+struct InflateBudget {
+    left: u64,
+    total: u64,
+}
+
+impl InflateBudget {
+    /// [`INFLATE_RATIO`] times `file_len` plus [`INFLATE_SLACK`].
+    fn for_file(file_len: usize) -> Self {
+        Self::exactly(
+            (file_len as u64)
+                .saturating_mul(INFLATE_RATIO)
+                .saturating_add(INFLATE_SLACK),
+        )
+    }
+
+    fn exactly(total: u64) -> Self {
+        InflateBudget { left: total, total }
+    }
+}
+
+/// Reads a whole zip entry, which must hold exactly the size it declares: at most
+/// that many bytes (plus one, to detect more) are inflated, and the declared size
+/// is taken from `budget` before anything is read. The CRC is checked by the zip
+/// crate at the end of the entry.
 fn read_entry(
     archive: &mut zip::ZipArchive<Cursor<&[u8]>>,
     name: &str,
-    cap: u64,
+    budget: &mut InflateBudget,
 ) -> Result<Vec<u8>> {
     let mut f = archive
         .by_name(name)
         .with_context(|| format!("opening zip entry `{name}`"))?;
+    let declared = f.size();
     ensure!(
-        f.size() <= cap,
-        "zip entry `{name}` declares {} bytes, more than this file can hold",
-        f.size()
+        declared <= budget.left,
+        "zip entry `{name}` declares {declared} bytes, more than the {} bytes left of the \
+         checkpoint's decompression budget ({} bytes: {INFLATE_RATIO} times the file size \
+         plus {INFLATE_SLACK})",
+        budget.left,
+        budget.total
     );
-    let mut buf = Vec::new();
+    budget.left -= declared;
+    let mut buf = Vec::with_capacity(usize::try_from(declared).unwrap_or(0));
     (&mut f)
-        .take(cap)
+        .take(declared.saturating_add(1))
         .read_to_end(&mut buf)
         .with_context(|| format!("reading zip entry `{name}`"))?;
     ensure!(
-        buf.len() as u64 == f.size(),
-        "zip entry `{name}`: read {} bytes, expected {}",
-        buf.len(),
-        f.size()
+        buf.len() as u64 == declared,
+        "zip entry `{name}` inflates to {}{} bytes, but declares {declared}",
+        if buf.len() as u64 > declared {
+            "more than "
+        } else {
+            ""
+        },
+        buf.len()
+            .min(usize::try_from(declared).unwrap_or(usize::MAX))
     );
     Ok(buf)
 }
@@ -293,7 +368,7 @@ fn read_entry(
 struct Storages<'a> {
     archive: zip::ZipArchive<Cursor<&'a [u8]>>,
     prefix: String,
-    entry_cap: u64,
+    inflate: InflateBudget,
     cache: HashMap<(String, DType), Rc<Vec<f32>>>,
 }
 
@@ -304,7 +379,7 @@ impl Storages<'_> {
             return Ok(s.clone());
         }
         let name = format!("{}data/{}", self.prefix, t.key);
-        let raw = read_entry(&mut self.archive, &name, self.entry_cap)
+        let raw = read_entry(&mut self.archive, &name, &mut self.inflate)
             .with_context(|| format!("storage `{}`", t.key))?;
         let data = t
             .dtype
@@ -808,6 +883,13 @@ pub(crate) mod pickle {
         fn run(&mut self) -> Result<V> {
             loop {
                 let at = self.pos;
+                ensure!(
+                    self.nodes.len() <= super::MAX_PICKLE_OBJECTS
+                        && self.stack.len() <= super::MAX_PICKLE_OBJECTS
+                        && self.memo.len() <= super::MAX_PICKLE_OBJECTS,
+                    "the pickle builds more than {} objects (at offset {at}): not a checkpoint",
+                    super::MAX_PICKLE_OBJECTS
+                );
                 let op = self.u8().map_err(|_| anyhow!("pickle ends without STOP"))?;
                 match op {
                     0x80 => {
@@ -1123,6 +1205,96 @@ mod tests {
             w.write_all(data).unwrap();
         }
         w.finish().unwrap().into_inner()
+    }
+
+    fn make_deflated_zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
+        let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated);
+        for (name, data) in entries {
+            w.start_file(*name, opts).unwrap();
+            w.write_all(data).unwrap();
+        }
+        w.finish().unwrap().into_inner()
+    }
+
+    #[test]
+    fn checkpoint_deflate_bomb_is_refused_before_inflating() {
+        // 20 MB of EMPTY_DICT opcodes deflate to about 20 KB.
+        let mut pkl = vec![0x80, 2];
+        pkl.extend(std::iter::repeat_n(b'}', 20_000_000));
+        pkl.push(b'.');
+        let bytes = make_deflated_zip(&[("bomb/data.pkl", &pkl)]);
+        assert!(bytes.len() < 100_000, "{}", bytes.len());
+        let err = format!("{:#}", load_bytes(&bytes).unwrap_err());
+        assert!(err.contains("decompression budget"), "{err}");
+    }
+
+    #[test]
+    fn checkpoint_entry_is_read_up_to_its_declared_size() {
+        let big = vec![b'N'; 1 << 20];
+        let mut bytes = make_deflated_zip(&[("liar/data.pkl", &big)]);
+        // Declare 100 bytes in the local header and the central directory.
+        bytes[22..26].copy_from_slice(&100u32.to_le_bytes());
+        let cd = bytes.windows(4).position(|w| w == b"PK\x01\x02").unwrap();
+        bytes[cd + 24..cd + 28].copy_from_slice(&100u32.to_le_bytes());
+        let err = format!("{:#}", load_bytes(&bytes).unwrap_err());
+        assert!(
+            err.contains("inflates to more than 100 bytes, but declares 100"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn checkpoint_pickle_object_budget() {
+        let mut pkl = vec![0x80, 2];
+        pkl.extend(std::iter::repeat_n(b'}', MAX_PICKLE_OBJECTS + 2));
+        pkl.push(b'.');
+        let err = format!("{:#}", pickle::parse(&pkl).unwrap_err());
+        assert!(err.contains("more than 1048576 objects"), "{err}");
+        let err = format!(
+            "{:#}",
+            load_bytes(&make_zip(&[("many/data.pkl".into(), pkl)])).unwrap_err()
+        );
+        assert!(err.contains("objects"), "{err}");
+    }
+
+    #[test]
+    fn checkpoint_only_kept_storages_are_decoded() {
+        // `bare_module.pt` with its storage 0 entry replaced by one far larger than
+        // the budget allows: loading everything fails, loading without the tensors
+        // on that storage does not read it.
+        let mut entries = zip_entries(&std::fs::read(fixture("bare_module.pt")).unwrap());
+        let all = load_bytes(&make_zip(&entries)).unwrap();
+        let i = entries
+            .iter()
+            .position(|(n, _)| n.ends_with("/data/0"))
+            .unwrap();
+        let mut pkl = Vec::new();
+        entries[i].1 = vec![0u8; 40 << 20];
+        for (name, data) in &entries {
+            if name.ends_with("data.pkl") {
+                pkl = data.clone();
+            }
+        }
+        assert!(!pkl.is_empty());
+        let names: Vec<(&str, &[u8])> = entries
+            .iter()
+            .map(|(n, d)| (n.as_str(), d.as_slice()))
+            .collect();
+        let bytes = make_deflated_zip(&names);
+        let err = format!("{:#}", load_bytes(&bytes).unwrap_err());
+        assert!(err.contains("decompression budget"), "{err}");
+        // Which tensors live on storage 0: those that fail alone.
+        let on_zero: Vec<&String> = all
+            .keys()
+            .filter(|k| load_bytes_filtered(&bytes, &|n| n == k.as_str()).is_err())
+            .collect();
+        assert!(!on_zero.is_empty());
+        let rest =
+            load_bytes_filtered(&bytes, &|n| !on_zero.iter().any(|k| k.as_str() == n)).unwrap();
+        assert_eq!(rest.len(), all.len() - on_zero.len());
+        assert!(rest.iter().all(|(k, t)| all[k] == *t));
     }
 
     #[test]

@@ -105,6 +105,16 @@ impl Variant {
     }
 }
 
+/// Module prefixes of the tensors an import reads (every AE-CrossModal variant).
+const MODEL_PREFIXES: [&str; 5] = ["encoder.", "pool.", "attention.", "point_net.", "net_vlad."];
+
+/// Whether the import of some variant may read the tensor `name`: checkpoints
+/// are loaded with this filter so that other tensors (optimizer state, extra
+/// heads) are never decoded.
+pub fn is_model_tensor(name: &str) -> bool {
+    MODEL_PREFIXES.iter().any(|p| name.starts_with(p))
+}
+
 /// Typed access to a state dict with errors that name the tensor.
 struct Tensors<'a>(&'a StateDict);
 

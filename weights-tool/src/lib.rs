@@ -26,13 +26,19 @@ pub use blob_file::AlignedBytes;
 pub use import::{ImportOptions, Variant};
 pub use write::BlobStats;
 
+/// Reads the tensors of a checkpoint that a conversion may use (see
+/// [`import::is_model_tensor`]); the data of the others is never decoded.
+pub fn load_model_checkpoint(path: &Path) -> Result<checkpoint::StateDict> {
+    checkpoint::load_filtered(path, &import::is_model_tensor)
+}
+
 /// Reads a checkpoint and converts it to a blob.
 pub fn convert(
     checkpoint: &Path,
     opts: &ImportOptions,
     precision: Precision,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
-    let sd = checkpoint::load(checkpoint)?;
+    let sd = load_model_checkpoint(checkpoint)?;
     let variant = Variant::detect(&sd)?;
     let net = import::import(&sd, opts)?;
     let (blob, stats) = write::write_blob(&net, precision)?;
@@ -47,7 +53,12 @@ pub fn convert_int8(
     calibration: &[Vec<f32>],
     u8_input: bool,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
-    convert_int8_state_dict(&checkpoint::load(checkpoint)?, opts, calibration, u8_input)
+    convert_int8_state_dict(
+        &load_model_checkpoint(checkpoint)?,
+        opts,
+        calibration,
+        u8_input,
+    )
 }
 
 /// Converts a loaded state dict to an int8 blob, with activation scales

@@ -149,7 +149,7 @@ fn run(cli: Cli) -> Result<()> {
                 if calib.is_empty() {
                     bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
                 }
-                let sd = weights_tool::checkpoint::load(&checkpoint)?;
+                let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
                 let branch = weights_tool::Variant::detect(&sd)?.branch();
                 let inputs = load_inputs(&calib, branch, [input_size.0, input_size.1], points, 0)?;
                 weights_tool::convert_int8_state_dict(&sd, &opts, &inputs, u8_input)
@@ -201,7 +201,7 @@ fn run(cli: Cli) -> Result<()> {
             u8_input,
             json,
         } => {
-            let sd = weights_tool::checkpoint::load(&checkpoint)?;
+            let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
             let opts = ImportOptions {
                 input_size,
                 points,
