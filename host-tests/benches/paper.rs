@@ -19,6 +19,7 @@ const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
     points: 4096,
     no_attention: false,
+    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
 };
 
 fn best_of(reps: usize, mut f: impl FnMut()) -> Duration {

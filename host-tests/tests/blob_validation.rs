@@ -29,6 +29,7 @@ const OPTS: ImportOptions = ImportOptions {
     input_size: (64, 128),
     points: 512,
     no_attention: false,
+    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
 };
 
 // ---------------------------------------------------------------------------

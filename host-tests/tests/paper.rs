@@ -11,6 +11,7 @@ const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
     points: 4096,
     no_attention: false,
+    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
 };
 
 #[test]

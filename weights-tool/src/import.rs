@@ -19,6 +19,55 @@ pub struct ImportOptions {
     pub points: usize,
     /// Leave out the squeeze-and-excitation even if its weights are present.
     pub no_attention: bool,
+    /// Refuse a conversion whose estimated memory ([`conversion_bytes`]) is
+    /// larger than this many bytes.
+    pub max_memory: u64,
+}
+
+/// The default of [`ImportOptions::max_memory`]: 4 GiB.
+pub const DEFAULT_MAX_MEMORY: u64 = 4 << 30;
+
+/// A rough upper estimate of the host memory converting `net` takes: three
+/// copies of its weights (network, sections, blob), the largest spherical
+/// sampling table while it is built (16 bytes per output pixel and tap) and
+/// the two largest activations (an f32 calibration run).
+pub fn conversion_bytes(net: &Network) -> u64 {
+    let mut weights = 0u64;
+    let mut table = 0u64;
+    for node in &net.layers {
+        let floats = match &node.layer {
+            Layer::Conv { weight, bias, .. } => weight.len() + bias.len(),
+            Layer::Dense { weight, bias, .. } => weight.len() + bias.as_ref().map_or(0, Vec::len),
+            Layer::SqueezeExcite { fc1, fc2, .. } => fc1.len() + fc2.len(),
+            Layer::NetVlad {
+                assign,
+                bias,
+                centroids,
+                ..
+            } => assign.len() + centroids.len() + bias.as_ref().map_or(0, Vec::len),
+            Layer::Gating { weight, bias, .. } => weight.len() + bias.len(),
+            _ => 0,
+        };
+        weights = weights.saturating_add(4 * floats as u64);
+        let win = match &node.layer {
+            Layer::Conv { win, .. } | Layer::MaxPool { win, .. } => Some(win),
+            _ => None,
+        };
+        if let Some(win) = win.filter(|w| w.sampling == Sampling::Spherical) {
+            let (oh, ow) = win.out();
+            let bytes = [oh, ow, win.k, win.k, 16]
+                .iter()
+                .fold(1u64, |a, &d| a.saturating_mul(d as u64));
+            table = table.max(bytes);
+        }
+    }
+    let mut values: Vec<u64> = net.values.iter().map(|&v| 4 * v as u64).collect();
+    values.sort_unstable_by(|a, b| b.cmp(a));
+    let activations: u64 = values.iter().take(2).sum();
+    weights
+        .saturating_mul(3)
+        .saturating_add(table)
+        .saturating_add(activations)
 }
 
 /// What the checkpoint holds.
@@ -138,6 +187,7 @@ impl Tensors<'_> {
             "tensor `{name}`: expected shape {shape:?}, found {:?}",
             t.shape
         );
+        check_values(name, &t.data)?;
         Ok(&t.data)
     }
 
@@ -153,17 +203,77 @@ impl Tensors<'_> {
 
     fn bn(&self, prefix: &str, c: usize) -> Result<Affine> {
         let p = |n: &str| format!("{prefix}.{n}");
+        let var = self.get(&p("running_var"), &[c])?;
+        if let Some(i) = var.iter().position(|&v| v < 0.0) {
+            bail!(
+                "tensor `{}`: element {i} is {}, a negative variance (a corrupt checkpoint)",
+                p("running_var"),
+                var[i]
+            );
+        }
         Ok(Affine::batch_norm(
             self.get(&p("weight"), &[c])?,
             self.get(&p("bias"), &[c])?,
             self.get(&p("running_mean"), &[c])?,
-            self.get(&p("running_var"), &[c])?,
+            var,
         ))
     }
 }
 
-/// Builds the network of `sd` for the given options.
+/// Largest weight magnitude an import accepts. Trained weights and BatchNorm
+/// statistics are many orders of magnitude smaller; values beyond this come
+/// from corrupt files and would only overflow or vanish in f16/int8.
+pub const MAX_ABS_WEIGHT: f32 = 1e6;
+
+/// Refuses non-finite or absurdly large values, naming the tensor and the
+/// element: `core`'s ReLU turns NaN into 0, so such a weight would give a
+/// plausible but wrong descriptor rather than an error.
+fn check_values(name: &str, data: &[f32]) -> Result<()> {
+    if let Some(i) = data
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > MAX_ABS_WEIGHT)
+    {
+        bail!(
+            "tensor `{name}`: element {i} is {:e}; weights must be finite and within \
+             {MAX_ABS_WEIGHT:e} in magnitude (a corrupt checkpoint?)",
+            data[i]
+        );
+    }
+    Ok(())
+}
+
+/// Builds the network of `sd` for the given options; refuses one whose
+/// conversion would need more than `opts.max_memory` bytes.
 pub fn import(sd: &StateDict, opts: &ImportOptions) -> Result<Network> {
+    let net = build(sd, opts)?;
+    let need = conversion_bytes(&net);
+    ensure!(
+        need <= opts.max_memory,
+        "converting this network needs about {} MiB ({need} bytes: weights, spherical \
+         sampling tables, the largest activations), more than the limit of {} MiB; \
+         choose a smaller input size or raise --max-memory",
+        need >> 20,
+        opts.max_memory >> 20
+    );
+    Ok(net)
+}
+
+/// The bytes a blob's arena, addressed with 32-bit offsets, can hold.
+const ARENA_LIMIT: usize = u32::MAX as usize;
+
+/// Checks that an input of `floats` values (as `what`) fits a blob's arena.
+fn check_input_floats(floats: Option<usize>, what: &str) -> Result<()> {
+    ensure!(
+        floats
+            .and_then(|f| f.checked_mul(4))
+            .is_some_and(|b| b <= ARENA_LIMIT),
+        "{what}: the input alone would exceed the blob format's arena limit of {ARENA_LIMIT} \
+         bytes (32-bit offsets)"
+    );
+    Ok(())
+}
+
+fn build(sd: &StateDict, opts: &ImportOptions) -> Result<Network> {
     match Variant::detect(sd)? {
         Variant::Image {
             spherical,
@@ -320,6 +430,10 @@ impl Builder {
 
 fn image(t: &Tensors, spherical: bool, attention: bool, (h, w): (usize, usize)) -> Result<Network> {
     ensure!(h >= 8 && w >= 8, "input size {h}x{w} is too small");
+    check_input_floats(
+        h.checked_mul(w).and_then(|p| p.checked_mul(3)),
+        &format!("input size {h}x{w}"),
+    )?;
     let mut b = Builder {
         net: Network::new(Branch::Image, [3, h, w], 3 * h * w),
         cur: 0,
@@ -550,6 +664,7 @@ fn transform_net(
 
 fn points(t: &Tensors, attention: bool, n: usize) -> Result<Network> {
     ensure!(n >= 1, "the point count must be at least 1");
+    check_input_floats(n.checked_mul(3), &format!("{n} points"))?;
     let mut b = Builder {
         net: Network::new(Branch::Points, [n, 3, 0], n * 3),
         cur: 0,

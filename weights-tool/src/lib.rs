@@ -10,6 +10,7 @@ pub mod import;
 pub mod inputs;
 pub mod inspect;
 pub mod network;
+pub mod output;
 pub mod plan;
 pub mod quantize;
 pub mod quantize_net;
@@ -38,9 +39,17 @@ pub fn convert(
     opts: &ImportOptions,
     precision: Precision,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
-    let sd = load_model_checkpoint(checkpoint)?;
-    let variant = Variant::detect(&sd)?;
-    let net = import::import(&sd, opts)?;
+    convert_state_dict(&load_model_checkpoint(checkpoint)?, opts, precision)
+}
+
+/// Converts a loaded state dict to a blob of `precision` (f32 or f16).
+pub fn convert_state_dict(
+    sd: &checkpoint::StateDict,
+    opts: &ImportOptions,
+    precision: Precision,
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    let variant = Variant::detect(sd)?;
+    let net = import::import(sd, opts)?;
     let (blob, stats) = write::write_blob(&net, precision)?;
     Ok((blob, stats, variant))
 }
@@ -79,14 +88,62 @@ pub fn convert_int8_state_dict(
     Ok((blob, stats, variant))
 }
 
+/// Limits on what running a blob on the host may take.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RunLimits {
+    /// Largest arena to allocate, in bytes.
+    pub max_arena_bytes: usize,
+    /// Largest number of multiply-accumulates of one inference (as `inspect`
+    /// counts them).
+    pub max_macs: u64,
+}
+
+impl Default for RunLimits {
+    /// 1 GiB of arena (a 512x1024 ResNet-18 needs about 11 MB) and 10^11
+    /// MACs per inference (the same model takes about 2 * 10^10).
+    fn default() -> Self {
+        RunLimits {
+            max_arena_bytes: 1 << 30,
+            max_macs: 100_000_000_000,
+        }
+    }
+}
+
 /// Runs a blob on each input with `panoloc` and returns the descriptors
 /// concatenated (`inputs.len() * descriptor_len` floats). Images are given
 /// normalised (CHW f32); a u8-input blob gets them back as u8 RGB, which is
-/// exact for tensors that came from u8 pixels.
+/// exact for tensors that came from u8 pixels. Uses [`RunLimits::default`].
 pub fn embed_all(blob: &AlignedBytes, inputs: &[Vec<f32>]) -> Result<Vec<f32>> {
+    embed_all_within(blob, inputs, &RunLimits::default())
+}
+
+/// [`embed_all`] refusing a blob whose arena or work exceeds `limits`.
+pub fn embed_all_within(
+    blob: &AlignedBytes,
+    inputs: &[Vec<f32>],
+    limits: &RunLimits,
+) -> Result<Vec<f32>> {
     let model =
         panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
-    let mut arena = vec![0u8; model.arena_bytes()];
+    anyhow::ensure!(
+        model.arena_bytes() <= limits.max_arena_bytes,
+        "the blob asks for a {} byte arena, more than the limit of {} bytes (raise it with \
+         --max-arena)",
+        model.arena_bytes(),
+        limits.max_arena_bytes
+    );
+    let macs = inspect::inspect(blob.bytes())?.macs;
+    anyhow::ensure!(
+        macs <= limits.max_macs,
+        "one inference of this blob takes {macs} multiply-accumulates, more than the limit of \
+         {} (raise it with --max-macs)",
+        limits.max_macs
+    );
+    let mut arena = Vec::new();
+    arena
+        .try_reserve_exact(model.arena_bytes())
+        .map_err(|e| anyhow!("allocating the {} byte arena: {e}", model.arena_bytes()))?;
+    arena.resize(model.arena_bytes(), 0u8);
     let mut out = vec![0.0; inputs.len() * model.descriptor_len()];
     for (input, desc) in inputs
         .iter()

@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use panoloc::format::Precision;
-use weights_tool::{convert, embed_all, inputs, inspect, AlignedBytes, ImportOptions};
+use weights_tool::output::Outputs;
+use weights_tool::{inputs, inspect, AlignedBytes, ImportOptions, RunLimits, Variant};
 
 /// Converts AE-CrossModal PyTorch checkpoints into panoloc flash blobs,
 /// inspects blobs and runs them on the host.
@@ -37,12 +38,16 @@ enum Command {
         /// Where to write the blob.
         #[arg(short, long)]
         output: PathBuf,
-        /// Image input size HxW.
-        #[arg(long, default_value = "512x1024", value_parser = parse_size)]
-        input_size: (usize, usize),
-        /// Number of points of the point branch.
-        #[arg(long, default_value_t = 4096)]
-        points: usize,
+        /// Image input size HxW (image checkpoints; default 512x1024, the
+        /// reference's: a checkpoint does not record its input size).
+        #[arg(long, value_parser = parse_size)]
+        input_size: Option<(usize, usize)>,
+        /// Number of points (point checkpoints; default 4096, the reference's).
+        #[arg(long)]
+        points: Option<usize>,
+        /// Refuse a conversion estimated to need more host memory than this many MiB.
+        #[arg(long, default_value_t = DEFAULT_MAX_MEMORY_MIB)]
+        max_memory: u64,
         /// Weight precision.
         #[arg(long, value_enum, default_value = "f32")]
         precision: PrecisionArg,
@@ -79,18 +84,32 @@ enum Command {
         /// Inputs to compare on.
         #[arg(long, num_args = 1.., required = true)]
         inputs: Vec<PathBuf>,
-        /// Image input size HxW.
-        #[arg(long, default_value = "512x1024", value_parser = parse_size)]
-        input_size: (usize, usize),
-        /// Number of points of the point branch.
-        #[arg(long, default_value_t = 4096)]
-        points: usize,
+        /// Image input size HxW (image checkpoints; default 512x1024).
+        #[arg(long, value_parser = parse_size)]
+        input_size: Option<(usize, usize)>,
+        /// Number of points (point checkpoints; default 4096).
+        #[arg(long)]
+        points: Option<usize>,
         /// Compare an int8 blob taking raw u8 RGB input.
         #[arg(long)]
         u8_input: bool,
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// Fail (exit code 1) if any input's int8 descriptor has a cosine to the
+        /// float descriptor below this.
+        #[arg(long)]
+        min_cosine: Option<f32>,
+        /// Fail if the fraction of inputs whose nearest other input (by
+        /// descriptor) is the same for int8 as for float is below this (0..=1).
+        #[arg(long)]
+        min_top1: Option<f32>,
+        /// Write the verified int8 blob here (only if every gate passes).
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+        /// Refuse a conversion estimated to need more host memory than this many MiB.
+        #[arg(long, default_value_t = DEFAULT_MAX_MEMORY_MIB)]
+        max_memory: u64,
     },
     /// Runs a blob on inputs and writes the descriptors as `.npy` `[inputs, D]`.
     Embed {
@@ -106,7 +125,120 @@ enum Command {
         /// Seed of the random point subset drawn from larger KITTI scans.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Refuse a blob whose arena is larger than this many bytes.
+        #[arg(long, default_value_t = RunLimits::default().max_arena_bytes)]
+        max_arena: usize,
+        /// Refuse a blob whose inference takes more multiply-accumulates than this.
+        #[arg(long, default_value_t = RunLimits::default().max_macs)]
+        max_macs: u64,
     },
+}
+
+/// Default of `--max-memory`, in MiB.
+const DEFAULT_MAX_MEMORY_MIB: u64 = weights_tool::import::DEFAULT_MAX_MEMORY >> 20;
+/// Image input size used when `--input-size` is not given (the reference's).
+const DEFAULT_INPUT_SIZE: (usize, usize) = (512, 1024);
+/// Point count used when `--points` is not given (the reference's).
+const DEFAULT_POINTS: usize = 4096;
+
+/// The import options for `variant` from the size options the user gave:
+/// refuses options that do not apply to the variant and says which size is
+/// used and why.
+fn import_options(
+    variant: Variant,
+    input_size: Option<(usize, usize)>,
+    points: Option<usize>,
+    u8_input: bool,
+    no_attention: bool,
+    max_memory_mib: u64,
+) -> Result<ImportOptions> {
+    let name = variant.name();
+    match variant {
+        Variant::Image { spherical, .. } => {
+            if points.is_some() {
+                bail!("--points is for point-cloud checkpoints; this is an image checkpoint ({name}): give --input-size HxW instead");
+            }
+            let (h, w) = match input_size {
+                Some(hw) => hw,
+                None => {
+                    eprintln!(
+                        "note: input size {}x{} (HxW), the reference's default: a checkpoint does not record the size it was trained at; pass --input-size HxW if the model takes another",
+                        DEFAULT_INPUT_SIZE.0, DEFAULT_INPUT_SIZE.1
+                    );
+                    DEFAULT_INPUT_SIZE
+                }
+            };
+            if spherical && h > w {
+                bail!("input size {h}x{w}: a spherical model takes equirectangular images, W = 2H; --input-size is HxW (were H and W swapped?)");
+            }
+            if spherical && w != 2 * h {
+                eprintln!("warning: input size {h}x{w} is not 2:1; a spherical model expects equirectangular images (W = 2H)");
+            }
+        }
+        Variant::Points { .. } => {
+            if input_size.is_some() {
+                bail!("--input-size is for image checkpoints; this is a point-cloud checkpoint ({name}): give --points N instead");
+            }
+            if u8_input {
+                bail!("--u8-input is for image checkpoints; this is a point-cloud checkpoint ({name})");
+            }
+            if points.is_none() {
+                eprintln!(
+                    "note: {DEFAULT_POINTS} points, the reference's default: a checkpoint does not record its point count; pass --points N if the model takes another"
+                );
+            }
+        }
+    }
+    Ok(ImportOptions {
+        input_size: input_size.unwrap_or(DEFAULT_INPUT_SIZE),
+        points: points.unwrap_or(DEFAULT_POINTS),
+        no_attention,
+        max_memory: max_memory_mib.saturating_mul(1 << 20),
+    })
+}
+
+/// Refuses calibration inputs that cannot calibrate: values far outside a
+/// normalised image or a cloud in metres (one such input sets every range),
+/// or a set in which every input is constant in each channel (an all-black
+/// image, all-zero points), which carries no activation statistics; warns
+/// about single constant inputs.
+fn check_calibration(
+    paths: &[PathBuf],
+    inputs: &[Vec<f32>],
+    branch: panoloc::Branch,
+) -> Result<()> {
+    /// Largest magnitude accepted in a calibration input.
+    const MAX_ABS: f32 = 1e4;
+    let mut constant = 0;
+    for (i, input) in inputs.iter().enumerate() {
+        let from = paths
+            .get(i.min(paths.len() - 1))
+            .map_or(String::new(), |p| p.display().to_string());
+        let peak = input.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        if peak > MAX_ABS {
+            bail!("calibration input {i} ({from}) has values up to {peak:e}, far outside a normalised image or a point cloud in metres (limit {MAX_ABS:e}): it would set every quantization range");
+        }
+        let channel = |c: usize| -> Vec<f32> {
+            match branch {
+                panoloc::Branch::Image => {
+                    input[c * input.len() / 3..(c + 1) * input.len() / 3].to_vec()
+                }
+                panoloc::Branch::Points => input.iter().skip(c).step_by(3).copied().collect(),
+            }
+        };
+        let flat = (0..3).all(|c| {
+            let ch = channel(c);
+            ch.iter().all(|&v| v == ch[0])
+        });
+        if flat {
+            constant += 1;
+            eprintln!("warning: calibration input {i} ({from}) is constant in every channel (a blank image or all-equal points); it carries no activation statistics");
+        }
+    }
+    if constant == inputs.len() {
+        bail!("every calibration input is constant in each channel: int8 ranges measured on them would be meaningless; give real inputs (the images or clouds the model will see)");
+    }
+    Ok(())
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -126,6 +258,7 @@ fn run(cli: Cli) -> Result<()> {
             output,
             input_size,
             points,
+            max_memory,
             precision,
             calib,
             u8_input,
@@ -137,60 +270,78 @@ fn run(cli: Cli) -> Result<()> {
                 PrecisionArg::F16 => Precision::F16,
                 PrecisionArg::Int8 => Precision::Int8,
             };
-            let opts = ImportOptions {
-                input_size,
-                points,
-                no_attention,
-            };
             if u8_input && precision != Precision::Int8 {
                 bail!("--u8-input is for int8 image blobs (--precision int8)");
             }
+            if !calib.is_empty() && precision != Precision::Int8 {
+                bail!("--calib is only used by --precision int8 (activation scales); a {precision:?} conversion needs no calibration inputs");
+            }
+            if precision == Precision::Int8 && calib.is_empty() {
+                bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
+            }
+            let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
+            let variant = Variant::detect(&sd)
+                .with_context(|| format!("converting {}", checkpoint.display()))?;
+            let opts = import_options(
+                variant,
+                input_size,
+                points,
+                u8_input,
+                no_attention,
+                max_memory,
+            )?;
             let converted = if precision == Precision::Int8 {
-                if calib.is_empty() {
-                    bail!("--precision int8 needs calibration inputs (--calib FILE...): activation scales are measured by running the float model on them");
-                }
-                let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
-                let branch = weights_tool::Variant::detect(&sd)?.branch();
-                let inputs = load_inputs(&calib, branch, [input_size.0, input_size.1], points, 0)?;
+                let branch = variant.branch();
+                let inputs = load_inputs(
+                    &calib,
+                    branch,
+                    [opts.input_size.0, opts.input_size.1],
+                    opts.points,
+                    0,
+                )?;
+                check_calibration(&calib, &inputs, branch)?;
                 weights_tool::convert_int8_state_dict(&sd, &opts, &inputs, u8_input)
             } else {
-                convert(&checkpoint, &opts, precision)
+                weights_tool::convert_state_dict(&sd, &opts, precision)
             };
             let (blob, stats, variant) =
                 converted.with_context(|| format!("converting {}", checkpoint.display()))?;
             if no_attention
                 && matches!(
                     variant,
-                    weights_tool::Variant::Image {
+                    Variant::Image {
                         attention: true,
                         ..
-                    } | weights_tool::Variant::Points { attention: true }
+                    } | Variant::Points { attention: true }
                 )
             {
                 eprintln!("warning: --no-attention leaves out the squeeze-and-excitation weights this checkpoint carries; if they were trained, the descriptors change completely");
             }
             let report = inspect::inspect(AlignedBytes::new(&blob).bytes())?;
-            std::fs::write(&output, &blob)
-                .with_context(|| format!("writing {}", output.display()))?;
-            println!(
-                "{}: {} -> {} ({} bytes flash, {} bytes arena; live peak {} bytes)",
-                checkpoint.display(),
-                report.variant,
-                output.display(),
-                stats.blob_bytes,
-                stats.arena_bytes,
-                stats.peak_live_bytes
-            );
-            if let Some(path) = emit_rs {
-                std::fs::write(
-                    &path,
+            let mut read: Vec<&std::path::Path> = vec![&checkpoint];
+            read.extend(calib.iter().map(PathBuf::as_path));
+            let mut outputs = Outputs::new(&read);
+            outputs.add(&output, &blob)?;
+            if let Some(path) = &emit_rs {
+                outputs.add(
+                    path,
                     constants_rs(
                         &report,
                         stats.arena_bytes + panoloc::format::ARENA_ALIGN - 1,
                     ),
-                )
-                .with_context(|| format!("writing {}", path.display()))?;
+                )?;
             }
+            outputs.commit()?;
+            println!(
+                "{}: {} -> {} (input {:?}; {} bytes flash, {} bytes arena; live peak {} bytes)",
+                checkpoint.display(),
+                report.variant,
+                output.display(),
+                report.input_shape,
+                stats.blob_bytes,
+                stats.arena_bytes,
+                stats.peak_live_bytes
+            );
         }
         Command::Verify {
             checkpoint,
@@ -200,19 +351,21 @@ fn run(cli: Cli) -> Result<()> {
             points,
             u8_input,
             json,
+            min_cosine,
+            min_top1,
+            output,
+            max_memory,
         } => {
             let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
-            let opts = ImportOptions {
-                input_size,
-                points,
-                no_attention: false,
-            };
+            let variant = Variant::detect(&sd)?;
+            let opts = import_options(variant, input_size, points, u8_input, false, max_memory)?;
             let net = weights_tool::import::import(&sd, &opts)?;
-            let hw = [input_size.0, input_size.1];
-            let calib = load_inputs(&calib, net.branch, hw, points, 0)?;
-            let inputs = load_inputs(&paths, net.branch, hw, points, 0)?;
-            let calibration = weights_tool::calibrate::calibrate(&net, &calib)?;
-            let features = weights_tool::features::feature_ranges(&net, &calib)?;
+            let hw = [opts.input_size.0, opts.input_size.1];
+            let calib_inputs = load_inputs(&calib, net.branch, hw, opts.points, 0)?;
+            check_calibration(&calib, &calib_inputs, net.branch)?;
+            let inputs = load_inputs(&paths, net.branch, hw, opts.points, 0)?;
+            let calibration = weights_tool::calibrate::calibrate(&net, &calib_inputs)?;
+            let features = weights_tool::features::feature_ranges(&net, &calib_inputs)?;
             let qnet = weights_tool::quantize_net::quantize_network(
                 &net,
                 &calibration,
@@ -228,9 +381,49 @@ fn run(cli: Cli) -> Result<()> {
                     println!("{:<40} {:<16} {:>9.2}", l.name, l.kind, l.sqnr_db);
                 }
                 println!(
-                    "descriptor: cosine mean {:.4}, min {:.4}; max relative L2 {:.4}",
-                    v.cosine_mean, v.cosine_min, v.max_rel_l2
+                    "descriptor: cosine mean {:.4}, min {:.4}; max relative L2 {:.4}; top-1 agreement {:.4} over {} inputs",
+                    v.cosine_mean, v.cosine_min, v.max_rel_l2, v.top1_agreement, inputs.len()
                 );
+            }
+            let mut failed = Vec::new();
+            if let Some(min) = min_cosine {
+                if v.cosine_min.is_nan() || v.cosine_min < min {
+                    let worst = v
+                        .cosines
+                        .iter()
+                        .enumerate()
+                        .min_by(|a, b| a.1.total_cmp(b.1))
+                        .map_or(0, |(i, _)| i);
+                    failed.push(format!(
+                        "cosine {:.4} of input {worst} is below --min-cosine {min}",
+                        v.cosine_min
+                    ));
+                }
+            }
+            if let Some(min) = min_top1 {
+                if inputs.len() < 3 {
+                    failed.push(format!(
+                        "--min-top1 needs at least 3 inputs, got {}",
+                        inputs.len()
+                    ));
+                } else if v.top1_agreement < min {
+                    failed.push(format!(
+                        "top-1 agreement {:.4} is below --min-top1 {min}",
+                        v.top1_agreement
+                    ));
+                }
+            }
+            if !failed.is_empty() {
+                bail!("verification failed: {}", failed.join("; "));
+            }
+            if let Some(path) = output {
+                let (blob, _) = weights_tool::write::write_blob(&qnet, Precision::Int8)?;
+                let mut read: Vec<&std::path::Path> = vec![&checkpoint];
+                read.extend(calib.iter().chain(&paths).map(PathBuf::as_path));
+                let mut outputs = Outputs::new(&read);
+                outputs.add(&path, &blob)?;
+                outputs.commit()?;
+                eprintln!("wrote the verified int8 blob to {}", path.display());
             }
         }
         Command::Inspect { blob, json } => {
@@ -246,6 +439,8 @@ fn run(cli: Cli) -> Result<()> {
             inputs: paths,
             output,
             seed,
+            max_arena,
+            max_macs,
         } => {
             let bytes = AlignedBytes::read(&blob)?;
             let model = panoloc::Model::from_blob(bytes.bytes())
@@ -258,8 +453,20 @@ fn run(cli: Cli) -> Result<()> {
                 h.input_dims[0],
                 seed,
             )?;
-            let out = embed_all(&bytes, &tensors)?;
-            inputs::write_npy_f32(&output, tensors.len(), model.descriptor_len(), &out)?;
+            let limits = RunLimits {
+                max_arena_bytes: max_arena,
+                max_macs,
+            };
+            let out = weights_tool::embed_all_within(&bytes, &tensors, &limits)
+                .with_context(|| format!("running {}", blob.display()))?;
+            let mut read: Vec<&std::path::Path> = vec![&blob];
+            read.extend(paths.iter().map(PathBuf::as_path));
+            let mut outputs = Outputs::new(&read);
+            outputs.add(
+                &output,
+                inputs::npy_f32_bytes(tensors.len(), model.descriptor_len(), &out)?,
+            )?;
+            outputs.commit()?;
             println!(
                 "wrote {} descriptor{} of {} floats to {}",
                 tensors.len(),
@@ -272,7 +479,8 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-/// Loads the inputs of `branch`: images of `hw`, or clouds of `points` points.
+/// Loads the inputs of `branch` (each file may hold a batch): images of
+/// `hw`, or clouds of `points` points.
 fn load_inputs(
     paths: &[PathBuf],
     branch: panoloc::Branch,
@@ -283,13 +491,14 @@ fn load_inputs(
     if paths.is_empty() {
         bail!("no inputs");
     }
-    paths
-        .iter()
-        .map(|path| match branch {
-            panoloc::Branch::Image => inputs::load_image(path, hw[0], hw[1]),
-            panoloc::Branch::Points => inputs::load_points(path, points, seed),
-        })
-        .collect()
+    let mut all = Vec::new();
+    for path in paths {
+        all.extend(match branch {
+            panoloc::Branch::Image => inputs::load_images(path, hw[0], hw[1])?,
+            panoloc::Branch::Points => inputs::load_clouds(path, points, seed)?,
+        });
+    }
+    Ok(all)
 }
 
 /// The Rust source written by `convert --emit-rs`.

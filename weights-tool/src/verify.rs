@@ -35,6 +35,30 @@ pub struct Verification {
     pub max_rel_l2: f32,
     /// Cosine similarity of each input's descriptors, in input order.
     pub cosines: Vec<f32>,
+    /// Retrieval among the inputs: the fraction of inputs whose nearest other
+    /// input (largest descriptor dot product) is the same with the int8 as
+    /// with the float descriptors (1 with fewer than 3 inputs).
+    pub top1_agreement: f32,
+}
+
+/// For each descriptor (rows of `d` floats), the index of the nearest other one.
+fn nearest_others(descriptors: &[Vec<f32>]) -> Vec<usize> {
+    (0..descriptors.len())
+        .map(|i| {
+            (0..descriptors.len())
+                .filter(|&j| j != i)
+                .map(|j| {
+                    let dot: f32 = descriptors[i]
+                        .iter()
+                        .zip(&descriptors[j])
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    (j, dot)
+                })
+                .max_by(|a, b| a.1.total_cmp(&b.1))
+                .map_or(i, |(j, _)| j)
+        })
+        .collect()
 }
 
 fn read_f32(arena: &[u8], at: usize, len: usize) -> Vec<f32> {
@@ -131,6 +155,7 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
     let qparams = int8_params(int8);
     let mut energy: HashMap<&str, (f64, f64)> = HashMap::new();
     let (mut cosines, mut max_rel) = (Vec::new(), 0.0f32);
+    let (mut wants, mut gots) = (Vec::new(), Vec::new());
     for input in inputs {
         let mut reference: HashMap<&str, Vec<f32>> = HashMap::new();
         let want = fr.run(input, |i, arena, stats| {
@@ -178,7 +203,15 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
             .sqrt();
         cosines.push(cos);
         max_rel = max_rel.max(err / norm(&want));
+        wants.push(want);
+        gots.push(got);
     }
+    let top1_agreement = if inputs.len() < 3 {
+        1.0
+    } else {
+        let (a, b) = (nearest_others(&wants), nearest_others(&gots));
+        a.iter().zip(&b).filter(|(x, y)| x == y).count() as f32 / inputs.len() as f32
+    };
     let layers = int8
         .layers
         .iter()
@@ -197,5 +230,6 @@ pub fn verify(float: &Network, int8: &Network, inputs: &[Vec<f32>]) -> Result<Ve
         cosine_min: cosines.iter().copied().fold(f32::INFINITY, f32::min),
         max_rel_l2: max_rel,
         cosines,
+        top1_agreement,
     })
 }

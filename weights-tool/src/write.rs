@@ -40,6 +40,7 @@ struct Sections {
 impl Sections {
     fn add(&mut self, dtype: DType, bytes: Vec<u8>, elems: usize) -> u32 {
         self.list.push((dtype, bytes, elems));
+        // Section ids are checked against MAX_SECTIONS before the blob is laid out.
         (self.list.len() - 1) as u32
     }
 
@@ -166,12 +167,29 @@ fn act_flags(act: Act) -> u32 {
     }
 }
 
-fn geometry(win: &Window) -> u32 {
+/// The packed kernel, stride and padding word (8 bits each).
+fn geometry(win: &Window) -> Result<u32> {
     let pad = match win.sampling {
         Sampling::Plain { pad } => pad,
         Sampling::Spherical => 0,
     };
-    (win.k | win.stride << 8 | pad << 16) as u32
+    anyhow::ensure!(
+        win.k <= 255 && win.stride <= 255 && pad <= 255,
+        "kernel {}, stride {} or padding {pad} exceeds the format's limit of 255",
+        win.k,
+        win.stride
+    );
+    Ok((win.k | win.stride << 8 | pad << 16) as u32)
+}
+
+/// `v` as a 32-bit blob field, or an error naming `what` and the limit.
+fn u32_field(v: usize, what: &str) -> Result<u32> {
+    u32::try_from(v).map_err(|_| {
+        anyhow::anyhow!(
+            "{what} of {v} exceeds the blob format's 32-bit limit of {}",
+            u32::MAX
+        )
+    })
 }
 
 fn spherical(win: &Window) -> bool {
@@ -183,13 +201,14 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
     let mut w = [NONE; 16];
     w[15] = 0;
     w[10] = 0;
-    let dims = |w: &mut [u32; 16], d: &[usize]| {
+    let dims = |w: &mut [u32; 16], d: &[usize]| -> Result<()> {
         for (i, &v) in d.iter().enumerate() {
-            w[6 + i] = v as u32;
+            w[6 + i] = u32_field(v, "an op dimension")?;
         }
         for slot in w.iter_mut().take(10).skip(6 + d.len()) {
             *slot = 0;
         }
+        Ok(())
     };
     match layer {
         Layer::Conv {
@@ -209,8 +228,8 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[win.h, win.w, *cin, *cout]);
-            w[10] = geometry(win);
+            dims(&mut w, &[win.h, win.w, *cin, *cout])?;
+            w[10] = geometry(win)?;
             w[11] = s.weights(weight);
             w[12] = s.f32s(bias);
             if spherical(win) {
@@ -221,8 +240,8 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxPool { win, c, .. } => {
             w[0] = opcode::MAX_POOL;
             w[1] = 0;
-            dims(&mut w, &[win.h, win.w, *c]);
-            w[10] = geometry(win);
+            dims(&mut w, &[win.h, win.w, *c])?;
+            w[10] = geometry(win)?;
             if spherical(win) {
                 w[1] |= flag::SPHERICAL;
                 (w[13], _) = s.tables(win, false)?;
@@ -239,19 +258,19 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::DENSE;
             w[1] = act_flags(*act);
-            dims(&mut w, &[*rows, *inp, *out]);
+            dims(&mut w, &[*rows, *inp, *out])?;
             w[11] = s.weights(weight);
             w[12] = s.opt_f32s(bias);
         }
         Layer::Transform { rows, d, .. } => {
             w[0] = opcode::TRANSFORM;
             w[1] = 0;
-            dims(&mut w, &[*rows, *d]);
+            dims(&mut w, &[*rows, *d])?;
         }
         Layer::MaxRows { rows, c, .. } => {
             w[0] = opcode::MAX_ROWS;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c]);
+            dims(&mut w, &[*rows, *c])?;
         }
         Layer::SqueezeExcite {
             rows,
@@ -263,7 +282,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::SQUEEZE_EXCITE;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c, *hidden]);
+            dims(&mut w, &[*rows, *c, *hidden])?;
             w[11] = s.weights(fc1);
             w[12] = s.weights(fc2);
         }
@@ -279,7 +298,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::NETVLAD;
             w[1] = if *normalize { flag::NORMALIZE_INPUT } else { 0 };
-            dims(&mut w, &[*n, *c, *k]);
+            dims(&mut w, &[*n, *c, *k])?;
             // Soft assignment is sensitive to its (alpha-scaled) weights, and
             // they are small: NetVLAD keeps f32 at every precision.
             w[11] = s.f32s(assign);
@@ -291,7 +310,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::GATING;
             w[1] = 0;
-            dims(&mut w, &[*d]);
+            dims(&mut w, &[*d])?;
             w[11] = s.weights(weight);
             w[12] = s.f32s(bias);
         }
@@ -302,7 +321,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 opcode::DEQUANTIZE
             };
             w[1] = 0;
-            dims(&mut w, &[*len]);
+            dims(&mut w, &[*len])?;
             w[15] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
         }
         Layer::ConvI8 {
@@ -325,8 +344,8 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[win.h, win.w, *cin, *cout]);
-            w[10] = geometry(win);
+            dims(&mut w, &[win.h, win.w, *cin, *cout])?;
+            w[10] = geometry(win)?;
             w[11] = s.i8s(&weight.values);
             w[12] = s.i32s(&quantize_bias(bias, *input, weight, win.k * win.k * cin));
             if spherical(win) {
@@ -360,8 +379,8 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxPoolI8 { win, c, q, .. } => {
             w[0] = opcode::MAX_POOL_I8;
             w[1] = 0;
-            dims(&mut w, &[win.h, win.w, *c]);
-            w[10] = geometry(win);
+            dims(&mut w, &[win.h, win.w, *c])?;
+            w[10] = geometry(win)?;
             if spherical(win) {
                 w[1] |= flag::SPHERICAL;
                 (w[13], _) = s.tables(win, false)?;
@@ -386,7 +405,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[*rows, *inp, *out]);
+            dims(&mut w, &[*rows, *inp, *out])?;
             w[11] = s.i8s(&weight.values);
             let mut real_bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
             if let DenseOutput::Channels(ch) = output {
@@ -426,7 +445,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxRowsI8 { rows, c, .. } => {
             w[0] = opcode::MAX_ROWS_I8;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c]);
+            dims(&mut w, &[*rows, *c])?;
         }
         Layer::GatingI8 {
             d,
@@ -437,7 +456,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::GATING_I8;
             w[1] = 0;
-            dims(&mut w, &[*d]);
+            dims(&mut w, &[*d])?;
             w[11] = s.i8s(&weight.values);
             w[12] = s.i32s(&quantize_bias(bias, *input, weight, *d));
             let requant = requants(*input, weight, None);
@@ -454,7 +473,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::SQUEEZE_EXCITE_I8;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c, *hidden]);
+            dims(&mut w, &[*rows, *c, *hidden])?;
             w[11] = s.f32s(fc1);
             w[12] = s.f32s(fc2);
             w[15] = s.params(&[], &channel_pairs(features, *c)?);
@@ -471,7 +490,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::NETVLAD_I8;
             w[1] = 0;
-            dims(&mut w, &[*n, *c, *k]);
+            dims(&mut w, &[*n, *c, *k])?;
             // The kernel reads the assignment cluster-major.
             let (c, k) = (*c, *k);
             let cluster_major: Vec<f32> = (0..k * c).map(|i| assign[(i % c) * k + i / c]).collect();
@@ -554,6 +573,9 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         }));
     }
     let p = plan(&buffers);
+    u32_field(p.arena_bytes, "the arena size in bytes")
+        .context("the network's activations do not fit a blob's 4 GiB arena")?;
+    // Every offset lies below the arena size, which fits 32 bits.
     let offset = |b: usize| p.offsets[b] as u32;
     for (i, (r, layer)) in records
         .iter_mut()
@@ -574,6 +596,12 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     }
     sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
 
+    anyhow::ensure!(
+        sections.list.len() <= format::MAX_SECTIONS,
+        "the blob would have {} sections, more than the format's limit of {}",
+        sections.list.len(),
+        format::MAX_SECTIONS
+    );
     // Layout: header, section table, sections on cache lines (the format
     // needs 16 bytes; 64 keeps the kernels' 64-byte weight loads whole).
     let table_end = HEADER_BYTES + sections.list.len() * SECTION_ENTRY_BYTES;
@@ -583,9 +611,9 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         let entry = HEADER_BYTES + i * SECTION_ENTRY_BYTES;
         for (j, v) in [
             dtype.code(),
-            blob.len() as u32,
-            bytes.len() as u32,
-            *elems as u32,
+            u32_field(blob.len(), "a section offset").context("blob larger than 4 GiB")?,
+            u32_field(bytes.len(), "a section length").context("blob larger than 4 GiB")?,
+            u32_field(*elems, "a section's element count")?,
         ]
         .iter()
         .enumerate()
@@ -594,6 +622,12 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         }
         blob.extend_from_slice(bytes);
     }
+    let input_dims = net
+        .input_dims
+        .iter()
+        .map(|&d| u32_field(d, "an input dimension"))
+        .collect::<Result<Vec<_>>>()?;
+    let descriptor_len = u32_field(net.descriptor_len(), "the descriptor length")?;
     let total = u32::try_from(blob.len()).context("blob larger than 4 GiB")?;
     let mut put = |at: usize, v: u32| blob[at..at + 4].copy_from_slice(&v.to_le_bytes());
     let flags = precision.code() << 8
@@ -625,11 +659,11 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     put(field::SECTION_COUNT, sections.list.len() as u32);
     put(field::ARENA_BYTES, p.arena_bytes as u32);
     put(field::INPUT_OFFSET, offset(net.input));
-    for (i, d) in net.input_dims.iter().enumerate() {
-        put(field::INPUT_DIMS + 4 * i, *d as u32);
+    for (i, d) in input_dims.into_iter().enumerate() {
+        put(field::INPUT_DIMS + 4 * i, d);
     }
     put(field::OUTPUT_OFFSET, offset(net.output));
-    put(field::DESCRIPTOR_LEN, net.descriptor_len() as u32);
+    put(field::DESCRIPTOR_LEN, descriptor_len);
     put(field::RESERVED, 0);
     blob[..8].copy_from_slice(&format::MAGIC);
     let crc = format::crc32_skipping(&blob, field::CRC);

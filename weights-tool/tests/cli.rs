@@ -300,6 +300,20 @@ fn write_safetensors(path: &Path, tensors: &Tensors) {
     std::fs::write(path, bytes).unwrap();
 }
 
+/// Writes a u8 `.npy` file.
+fn write_npy_u8(path: &Path, shape: &[u64], data: &[u8]) {
+    use npyz::WriterBuilder;
+    let file = std::fs::File::create(path).unwrap();
+    let mut w = npyz::WriteOptions::<u8>::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(std::io::BufWriter::new(file))
+        .begin_nd()
+        .unwrap();
+    w.extend(data.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
+
 /// Writes `n` KITTI records (x, y, z, intensity) to `path`.
 fn write_kitti(path: &Path, n: usize) {
     let bytes: Vec<u8> = (0..n)
@@ -667,9 +681,14 @@ fn embed_rejects_wrong_shapes() {
     let err = run_err(&["embed", s(&image_blob), s(&hwc), "-o", s(&out)]);
     assert!(err.contains("[3, 64, 128]"), "{err}");
 
-    let u8_batch = golden("images.npy");
-    let err = run_err(&["embed", s(&image_blob), s(&u8_batch), "-o", s(&out)]);
-    assert!(err.contains("images.npy") && err.contains("f32"), "{err}");
+    // u8 RGB batches are accepted (see tests/hostile.rs), of the blob's size only.
+    let u8_small = dir.path().join("u8_small.npy");
+    write_npy_u8(&u8_small, &[2, 32, 64, 3], &vec![7; 2 * 32 * 64 * 3]);
+    let err = run_err(&["embed", s(&image_blob), s(&u8_small), "-o", s(&out)]);
+    assert!(
+        err.contains("u8_small.npy") && err.contains("u8") && err.contains("[2, 32, 64, 3]"),
+        "{err}"
+    );
 
     let point_blob = convert(dir.path(), "point_plain.ckpt", "p.blob");
     let few = dir.path().join("few.npy");

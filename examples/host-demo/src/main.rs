@@ -21,6 +21,7 @@ fn embed_and_print(checkpoint: &str, inputs: &[Vec<f32>], what: &str) -> Result<
         input_size: (64, 128),
         points: 512,
         no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
     };
     let (blob, stats, variant) = convert(&golden(checkpoint), &opts, Precision::F32)?;
     let blob = AlignedBytes::new(&blob);
