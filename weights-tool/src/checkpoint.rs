@@ -122,7 +122,7 @@ impl DType {
     fn decode(self, raw: &[u8]) -> Result<Vec<f32>> {
         let size = self.size();
         ensure!(
-            raw.len() % size == 0,
+            raw.len().is_multiple_of(size),
             "data length {} is not a multiple of the element size {size}",
             raw.len()
         );
@@ -831,7 +831,7 @@ pub(crate) mod pickle {
             Ok(())
         }
         fn set_items(&mut self, target: V, items: Vec<V>) -> Result<()> {
-            ensure!(items.len() % 2 == 0, "SETITEMS with an odd number of items");
+            ensure!(items.len().is_multiple_of(2), "SETITEMS with an odd number of items");
             match self.node_mut(target)? {
                 Node::Dict(d) => d.extend(items.chunks_exact(2).map(|kv| (kv[0], kv[1]))),
                 Node::Call(..) | Node::Global(..) => {}

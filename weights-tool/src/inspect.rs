@@ -42,6 +42,8 @@ pub struct Report {
     pub input_shape: Vec<usize>,
     /// Descriptor length.
     pub descriptor_len: usize,
+    /// What the input must be, as `embed` prepares it.
+    pub preprocessing: String,
     /// Ops.
     pub ops: Vec<OpInfo>,
     /// Bytes of weights, biases and int8 parameters.
@@ -232,6 +234,7 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
             panoloc::Branch::Points => h.input_dims[..2].to_vec(),
         },
         descriptor_len: h.descriptor_len,
+        preprocessing: preprocessing(&h),
         macs: ops.iter().map(|o| o.macs).sum(),
         ops,
         weight_bytes,
@@ -267,11 +270,30 @@ fn int8_output(blob: &Blob<'_>, r: &[u32; 16]) -> (Option<f32>, Option<i32>) {
     }
 }
 
+/// The input preprocessing a blob expects.
+fn preprocessing(h: &panoloc::Header) -> String {
+    let m = crate::inputs::MEAN;
+    let sd = crate::inputs::STD;
+    match h.branch {
+        panoloc::Branch::Image if h.u8_input => {
+            "raw u8 RGB, HWC; the normalisation (v / 255 - mean) / std is folded into the first layer"
+                .into()
+        }
+        panoloc::Branch::Image => format!(
+            "RGB as f32 CHW, (v / 255 - mean) / std per channel, mean {m:?}, std {sd:?} (the reference's)"
+        ),
+        panoloc::Branch::Points => format!(
+            "{} points (x, y, z) in metres as the sensor gives them, not centred or scaled; KITTI scans: a seeded random subset of {} without replacement, intensity dropped",
+            h.input_dims[0], h.input_dims[0]
+        ),
+    }
+}
+
 /// The report as an aligned text table.
 pub fn render(r: &Report) -> String {
     let mut s = format!(
-        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
-        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, "#", "op", "input", "output", "params", "MACs", "int8 scale / zp"
+        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\ninput preprocessing: {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
+        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, r.preprocessing, "#", "op", "input", "output", "params", "MACs", "int8 scale / zp"
     );
     for o in &r.ops {
         s += &format!(

@@ -6,6 +6,7 @@ pub mod calibrate;
 pub mod checkpoint;
 pub mod features;
 pub mod fold;
+pub mod fuzzing;
 pub mod import;
 pub mod inputs;
 pub mod inspect;

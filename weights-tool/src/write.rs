@@ -8,7 +8,7 @@ use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTIO
 /// Alignment of every section in a written blob: a cache line (a multiple of
 /// the format's `ALIGN`).
 const SECTION_ALIGN: usize = 64;
-const _: () = assert!(SECTION_ALIGN % ALIGN == 0);
+const _: () = assert!(SECTION_ALIGN.is_multiple_of(ALIGN));
 use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
 

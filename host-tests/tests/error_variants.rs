@@ -1,0 +1,140 @@
+//! Every variant of `panoloc::Error`, each produced once through the public
+//! API from a small converted blob (the exhaustive corruption tests are in
+//! `blob_validation.rs`). `Unsupported` (a big-endian CPU) is produced only
+//! when the tests run on such a target, e.g. under
+//! `cargo miri test --target s390x-unknown-linux-gnu`.
+
+use panoloc::format::{self, field, HEADER_BYTES};
+use panoloc::{Error, Model};
+use weights_tool::{convert, AlignedBytes, ImportOptions};
+
+const OPTS: ImportOptions = ImportOptions {
+    input_size: (64, 128),
+    points: 512,
+    no_attention: false,
+    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+};
+
+fn golden(name: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("golden")
+        .join(name)
+}
+
+fn blob(name: &str) -> Vec<u8> {
+    convert(&golden(name), &OPTS, format::Precision::F32)
+        .unwrap()
+        .0
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+
+/// Sets a little-endian word and fixes the checksum.
+fn patch(mut b: Vec<u8>, at: usize, v: u32) -> Vec<u8> {
+    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+    let crc = format::crc32_skipping(&b, field::CRC);
+    b[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
+    b
+}
+
+fn load(b: &[u8]) -> Result<(), Error> {
+    Model::from_blob(AlignedBytes::new(b).bytes()).map(|_| ())
+}
+
+/// Byte offset of word `w` of op record `i`.
+fn op_word(b: &[u8], i: usize, w: usize) -> usize {
+    let ops = u32_at(b, HEADER_BYTES + 4) as usize;
+    ops + i * format::OP_RECORD_BYTES + 4 * w
+}
+
+#[test]
+fn blob_validation_errors() {
+    let b = blob("image_scnn.pth.tar");
+    assert_eq!(load(&b), Ok(()));
+    assert_eq!(load(&b[..40]), Err(Error::Truncated));
+    let mut m = b.clone();
+    m[0] ^= 1;
+    assert_eq!(load(&m), Err(Error::BadMagic));
+    assert_eq!(
+        load(&patch(b.clone(), field::VERSION, 99)),
+        Err(Error::UnsupportedVersion)
+    );
+    let mut long = b.clone();
+    long.extend([0; 16]);
+    assert_eq!(load(&long), Err(Error::LengthMismatch));
+    let mut flipped = b.clone();
+    let last = flipped.len() - 1;
+    flipped[last] ^= 0x40;
+    assert_eq!(load(&flipped), Err(Error::BadChecksum));
+    assert_eq!(
+        load(&patch(b.clone(), field::BRANCH, 7)),
+        Err(Error::BadHeader)
+    );
+    // Section 1 starting inside the header.
+    assert_eq!(
+        load(&patch(b.clone(), HEADER_BYTES + 16 + 4, 16)),
+        Err(Error::BadSection)
+    );
+    assert_eq!(
+        load(&patch(b.clone(), op_word(&b, 0, 0), 0xFFFF)),
+        Err(Error::BadGraph)
+    );
+    // The stem's nearest-neighbour rows table: a row index far outside the image.
+    let rows = u32_at(&b, op_word(&b, 0, 13)) as usize;
+    let rows_at = u32_at(&b, HEADER_BYTES + 16 * rows + 4) as usize;
+    assert_eq!(
+        load(&patch(b.clone(), rows_at, 0x7FFF_FFFF)),
+        Err(Error::BadTable)
+    );
+    let aligned = AlignedBytes::new(&[&[0u8][..], &b].concat());
+    assert_eq!(
+        Model::from_blob(&aligned.bytes()[1..]).map(|_| ()),
+        Err(Error::Misaligned)
+    );
+}
+
+#[test]
+#[cfg(target_endian = "big")]
+fn big_endian_targets_are_unsupported() {
+    let b = blob("image_scnn.pth.tar");
+    assert_eq!(load(&b), Err(Error::Unsupported));
+}
+
+#[test]
+fn inference_errors() {
+    let image = AlignedBytes::new(&blob("image_resnet.pth.tar"));
+    let m = Model::from_blob(image.bytes()).unwrap();
+    let input = vec![0.1f32; 3 * 64 * 128];
+    let mut arena = vec![0u8; m.arena_bytes()];
+    let mut out = vec![0.0; m.descriptor_len()];
+    m.embed_image(&input, &mut arena, &mut out).unwrap();
+    assert_eq!(
+        m.embed_image(&input[1..], &mut arena, &mut out),
+        Err(Error::WrongInputSize)
+    );
+    assert_eq!(
+        m.embed_image(&input, &mut arena, &mut out[1..]),
+        Err(Error::WrongOutputSize)
+    );
+    let mut nan = input.clone();
+    nan[5] = f32::NAN;
+    assert_eq!(
+        m.embed_image(&nan, &mut arena, &mut out),
+        Err(Error::NonFiniteInput)
+    );
+    let mut small = vec![0u8; m.arena_bytes() / 2];
+    assert_eq!(
+        m.embed_image(&input, &mut small, &mut out),
+        Err(Error::ArenaTooSmall)
+    );
+    assert_eq!(
+        m.embed_points(&vec![0.0; 512 * 3], &mut arena, &mut out),
+        Err(Error::WrongBranch)
+    );
+    assert_eq!(
+        m.embed_image_u8(&vec![0u8; 3 * 64 * 128], &mut arena, &mut out),
+        Err(Error::WrongInputType)
+    );
+}

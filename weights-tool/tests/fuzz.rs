@@ -1,0 +1,295 @@
+//! Deterministic mutation fuzzing of the host-side parsers (the entry points
+//! of `weights_tool::fuzzing`, which the libFuzzer targets of `fuzz/` also
+//! call). Seeds are the checkpoint fixtures, inputs that once crashed or
+//! exhausted memory (a deflate bomb, an entry larger than it declares, a
+//! pickle of a million objects), a converted blob and generated `.npy`,
+//! PNG and JPEG files. Every execution must return within 2 s without
+//! panicking; a failing input is written to `target/fuzz-findings/`.
+//!
+//! By default each target runs for `PANOLOC_FUZZ_SECS` = 4 seconds (CI);
+//! set it to e.g. 3600 to fuzz for an hour, and `PANOLOC_FUZZ_SEED` to vary
+//! the sequence. The number of executions is printed.
+
+use std::io::Write;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use weights_tool::fuzzing;
+
+fn budget() -> Duration {
+    let secs = std::env::var("PANOLOC_FUZZ_SECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(4.0);
+    Duration::from_secs_f64(secs)
+}
+
+fn seed() -> u64 {
+    std::env::var("PANOLOC_FUZZ_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10)
+}
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures")
+            .join(name),
+    )
+    .unwrap()
+}
+
+fn golden(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../host-tests/golden")
+        .join(name)
+}
+
+/// Values that often sit on a boundary of a length or count check.
+const INTERESTING: [u32; 10] = [
+    0,
+    1,
+    0x7F,
+    0x80,
+    0xFF,
+    0xFFFF,
+    0x7FFF_FFFF,
+    0x8000_0000,
+    0xFFFF_FFFF,
+    0x1000_0000,
+];
+
+/// One random mutation of `data` (some bytes changed, a range removed,
+/// duplicated or spliced from another seed, an interesting word written).
+fn mutate(rng: &mut ChaCha8Rng, data: &mut Vec<u8>, other: &[u8]) {
+    if data.is_empty() {
+        data.push(rng.gen());
+        return;
+    }
+    match rng.gen_range(0..7) {
+        0 => {
+            for _ in 0..rng.gen_range(1..8) {
+                let i = rng.gen_range(0..data.len());
+                data[i] ^= 1 << rng.gen_range(0..8);
+            }
+        }
+        1 => {
+            for _ in 0..rng.gen_range(1..4) {
+                let i = rng.gen_range(0..data.len());
+                data[i] = rng.gen();
+            }
+        }
+        2 => {
+            let i = rng.gen_range(0..data.len());
+            let v = INTERESTING[rng.gen_range(0..INTERESTING.len())].to_le_bytes();
+            for (j, b) in v.iter().enumerate().take(data.len() - i) {
+                data[i + j] = *b;
+            }
+        }
+        3 => {
+            let cut = rng.gen_range(0..data.len());
+            data.truncate(cut);
+        }
+        4 => {
+            let a = rng.gen_range(0..data.len());
+            let b = rng.gen_range(a..=data.len().min(a + 64));
+            data.drain(a..b);
+        }
+        5 => {
+            let a = rng.gen_range(0..data.len());
+            let b = rng.gen_range(a..=data.len().min(a + 64));
+            let chunk = data[a..b].to_vec();
+            let at = rng.gen_range(0..=data.len());
+            data.splice(at..at, chunk);
+        }
+        _ => {
+            if !other.is_empty() {
+                let a = rng.gen_range(0..other.len());
+                let b = rng.gen_range(a..=other.len().min(a + 256));
+                let at = rng.gen_range(0..=data.len());
+                data.splice(at..at, other[a..b].iter().copied());
+            }
+        }
+    }
+}
+
+/// Runs `target` on mutations of `seeds` for the time budget; panics (after
+/// saving the input) on a panic or an execution over 2 s.
+fn fuzz(name: &str, seeds: &[Vec<u8>], target: fn(&[u8])) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed() ^ name.len() as u64);
+    let (start, budget) = (Instant::now(), budget());
+    let (mut execs, mut slowest) = (0u64, Duration::ZERO);
+    for s in seeds {
+        check(name, s, target, &mut slowest);
+        execs += 1;
+    }
+    while start.elapsed() < budget {
+        let mut data = seeds[rng.gen_range(0..seeds.len())].clone();
+        let other = &seeds[rng.gen_range(0..seeds.len())];
+        for _ in 0..rng.gen_range(1..5) {
+            mutate(&mut rng, &mut data, other);
+        }
+        check(name, &data, target, &mut slowest);
+        execs += 1;
+    }
+    println!(
+        "fuzz {name}: {execs} executions in {:.1} s, slowest {:.3} s, no findings",
+        start.elapsed().as_secs_f64(),
+        slowest.as_secs_f64()
+    );
+}
+
+fn check(name: &str, data: &[u8], target: fn(&[u8]), slowest: &mut Duration) {
+    let t = Instant::now();
+    let result = catch_unwind(AssertUnwindSafe(|| target(data)));
+    let took = t.elapsed();
+    *slowest = (*slowest).max(took);
+    if result.is_err() || took > Duration::from_secs(2) {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/fuzz-findings");
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(format!("{name}-{:08x}.bin", panoloc::format::crc32(data)));
+        std::fs::write(&path, data).unwrap();
+        panic!(
+            "fuzz {name}: {} on the input saved as {}",
+            if result.is_err() {
+                "panic".to_string()
+            } else {
+                format!("{:.1} s execution", took.as_secs_f64())
+            },
+            path.display()
+        );
+    }
+}
+
+fn deflated_zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated);
+    for (name, data) in entries {
+        w.start_file(*name, opts).unwrap();
+        w.write_all(data).unwrap();
+    }
+    w.finish().unwrap().into_inner()
+}
+
+/// The data.pkl of a checkpoint fixture.
+fn pickle_of(zip_bytes: &[u8]) -> Vec<u8> {
+    let mut a = zip::ZipArchive::new(std::io::Cursor::new(zip_bytes)).unwrap();
+    let name = a
+        .file_names()
+        .find(|n| n.ends_with("data.pkl"))
+        .unwrap()
+        .to_string();
+    let mut buf = Vec::new();
+    std::io::Read::read_to_end(&mut a.by_name(&name).unwrap(), &mut buf).unwrap();
+    buf
+}
+
+fn crash_seeds() -> Vec<Vec<u8>> {
+    let mut bomb = vec![0x80, 2];
+    bomb.extend(std::iter::repeat_n(b'}', 2_000_000));
+    bomb.push(b'.');
+    let mut liar = deflated_zip(&[("liar/data.pkl", &vec![b'N'; 100_000])]);
+    liar[22..26].copy_from_slice(&100u32.to_le_bytes());
+    let cd = liar.windows(4).position(|w| w == b"PK\x01\x02").unwrap();
+    liar[cd + 24..cd + 28].copy_from_slice(&100u32.to_le_bytes());
+    vec![deflated_zip(&[("bomb/data.pkl", &bomb)]), liar]
+}
+
+#[test]
+fn fuzz_checkpoint_reader() {
+    let mut seeds = vec![
+        fixture("ckpt_dict.pth.tar"),
+        fixture("bare_module.pt"),
+        fixture("bare_module_proto5.pt"),
+        fixture("tiny.safetensors"),
+    ];
+    seeds.extend(crash_seeds());
+    fuzz("checkpoint", &seeds, fuzzing::checkpoint);
+}
+
+#[test]
+fn fuzz_pickle_reader() {
+    let mut seeds: Vec<Vec<u8>> = [
+        "ckpt_dict.pth.tar",
+        "bare_module.pt",
+        "bare_module_proto5.pt",
+    ]
+    .iter()
+    .map(|n| pickle_of(&fixture(n)))
+    .collect();
+    // A pickle of more objects than the budget allows.
+    let mut many = vec![0x80, 2];
+    many.extend(std::iter::repeat_n(
+        b'}',
+        weights_tool::checkpoint::MAX_PICKLE_OBJECTS + 2,
+    ));
+    many.push(b'.');
+    fuzzing::pickle(&many);
+    seeds
+        .push(b"\x80\x02}q\x00(X\x01\x00\x00\x00acos\nsystem\nX\x02\x00\x00\x00ls\x85Ru.".to_vec());
+    fuzz("pickle", &seeds, fuzzing::pickle);
+}
+
+#[test]
+fn fuzz_blob_loader() {
+    let opts = weights_tool::ImportOptions {
+        input_size: (16, 32),
+        points: 64,
+        no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    };
+    let seeds: Vec<Vec<u8>> = ["image_scnn.pth.tar", "point_plain.ckpt"]
+        .iter()
+        .flat_map(|n| {
+            [
+                panoloc::format::Precision::F32,
+                panoloc::format::Precision::F16,
+            ]
+            .map(|p| weights_tool::convert(&golden(n), &opts, p).unwrap().0)
+        })
+        .collect();
+    fuzz("blob", &seeds, fuzzing::blob);
+}
+
+#[test]
+fn fuzz_input_readers() {
+    let npy = |fortran: bool, shape: &[u64]| -> Vec<u8> {
+        use npyz::WriterBuilder;
+        let mut bytes = Vec::new();
+        let n: u64 = shape.iter().product();
+        let opts = npyz::WriteOptions::<f32>::new()
+            .default_dtype()
+            .shape(shape);
+        let opts = if fortran {
+            opts.order(npyz::Order::Fortran)
+        } else {
+            opts
+        };
+        let mut w = opts
+            .writer(std::io::Cursor::new(&mut bytes))
+            .begin_nd()
+            .unwrap();
+        w.extend((0..n).map(|i| i as f32 * 0.5)).unwrap();
+        w.finish().unwrap();
+        bytes
+    };
+    let img = image::RgbImage::from_fn(24, 12, |x, y| image::Rgb([x as u8 * 9, y as u8 * 20, 77]));
+    let encode = |f: image::ImageFormat| {
+        let mut c = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut c, f).unwrap();
+        c.into_inner()
+    };
+    let seeds = vec![
+        npy(false, &[3, 4, 8]),
+        npy(true, &[2, 3, 4, 8]),
+        npy(false, &[16, 3]),
+        encode(image::ImageFormat::Png),
+        encode(image::ImageFormat::Jpeg),
+    ];
+    fuzz("input", &seeds, fuzzing::input);
+}
