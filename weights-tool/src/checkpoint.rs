@@ -831,7 +831,10 @@ pub(crate) mod pickle {
             Ok(())
         }
         fn set_items(&mut self, target: V, items: Vec<V>) -> Result<()> {
-            ensure!(items.len().is_multiple_of(2), "SETITEMS with an odd number of items");
+            ensure!(
+                items.len().is_multiple_of(2),
+                "SETITEMS with an odd number of items"
+            );
             match self.node_mut(target)? {
                 Node::Dict(d) => d.extend(items.chunks_exact(2).map(|kv| (kv[0], kv[1]))),
                 Node::Call(..) | Node::Global(..) => {}

@@ -29,7 +29,8 @@ pub const DEFAULT_MAX_MEMORY: u64 = 4 << 30;
 
 /// A rough upper estimate of the host memory converting `net` takes: three
 /// copies of its weights (network, sections, blob), the largest spherical
-/// sampling table while it is built (16 bytes per output pixel and tap) and
+/// sampling table while it is built (20 bytes per output pixel and tap:
+/// measured peaks of SCNN at 1024x2048 and 2048x4096 are 7-8 % under this) and
 /// the two largest activations (an f32 calibration run).
 pub fn conversion_bytes(net: &Network) -> u64 {
     let mut weights = 0u64;
@@ -55,7 +56,7 @@ pub fn conversion_bytes(net: &Network) -> u64 {
         };
         if let Some(win) = win.filter(|w| w.sampling == Sampling::Spherical) {
             let (oh, ow) = win.out();
-            let bytes = [oh, ow, win.k, win.k, 16]
+            let bytes = [oh, ow, win.k, win.k, 20]
                 .iter()
                 .fold(1u64, |a, &d| a.saturating_mul(d as u64));
             table = table.max(bytes);
