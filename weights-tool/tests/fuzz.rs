@@ -3,7 +3,7 @@
 //! call). Seeds are the checkpoint fixtures, inputs that once crashed or
 //! exhausted memory (a deflate bomb, an entry larger than it declares, a
 //! pickle of a million objects), a converted blob and generated `.npy`,
-//! PNG and JPEG files. Every execution must return within 2 s without
+//! PNG and JPEG files. Every execution must return within 5 s without
 //! panicking; a failing input is written to `target/fuzz-findings/`.
 //!
 //! By default each target runs for `PANOLOC_FUZZ_SECS` = 4 seconds (CI);
@@ -118,7 +118,8 @@ fn mutate(rng: &mut ChaCha8Rng, data: &mut Vec<u8>, other: &[u8]) {
 }
 
 /// Runs `target` on mutations of `seeds` for the time budget; panics (after
-/// saving the input) on a panic or an execution over 2 s.
+/// saving the input) on a panic or an execution over 5 s (a hang; the
+/// slowest seen is printed, about 2 s for a blob on a loaded 2-core machine).
 fn fuzz(name: &str, seeds: &[Vec<u8>], target: fn(&[u8])) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed() ^ name.len() as u64);
     let (start, budget) = (Instant::now(), budget());
@@ -148,7 +149,7 @@ fn check(name: &str, data: &[u8], target: fn(&[u8]), slowest: &mut Duration) {
     let result = catch_unwind(AssertUnwindSafe(|| target(data)));
     let took = t.elapsed();
     *slowest = (*slowest).max(took);
-    if result.is_err() || took > Duration::from_secs(2) {
+    if result.is_err() || took > Duration::from_secs(5) {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/fuzz-findings");
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join(format!("{name}-{:08x}.bin", panoloc::format::crc32(data)));
