@@ -31,6 +31,7 @@ fn options() -> ImportOptions {
         input_size: (shape[1], shape[2]),
         points: pshape[1],
         no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
     }
 }
 

@@ -154,6 +154,7 @@ pub fn run(opts: &Options) -> Result<Report> {
         input_size: (h, w),
         points: config.points,
         no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
     };
     let (image_blob, _, _) = convert_int8(&opts.image_checkpoint, &import, &calib_images, true)
         .with_context(|| format!("converting {}", opts.image_checkpoint.display()))?;
