@@ -56,8 +56,8 @@ IMAGE_CFG = {"widths": (16, 32, 64, 128), "K": 16, "D": 128}
 POINT_CFG = {"tnet": (32, 64, 256, 128, 64), "feat": (32, 32, 32, 64, 128), "K": 16, "D": 128}
 RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spherical, attention)
 
-TRAIN = {"pretrain_steps": 400, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
-         "steps": 600, "batch": 4, "n_neg": 5, "margin": 0.1, "joint_lr": 1e-4, "weight_decay": 1e-4,
+TRAIN = {"pretrain_steps": 1500, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
+         "steps": 500, "batch": 4, "n_neg": 5, "margin": 0.1, "joint_lr": 1e-4, "weight_decay": 1e-4,
          "neg_dist_m": 25.0, "mine_every": 100, "mine_pool": 300, "train_points": 512}
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
@@ -306,7 +306,7 @@ def pretrain(img, pt, ds, train, cfg, rng, name):
         sched.step()
         if step % 100 == 0 or step == cfg["pretrain_steps"] - 1:
             print(f"  {name}: pretrain step {step}, loss {loss.item():.4f} [{time.time() - t0:.0f} s]", flush=True)
-        if step % 250 == 249:
+        if step % 500 == 499:
             report(name, f"pretrain step {step}", img, pt, ds)
 
 
