@@ -6,6 +6,16 @@
 //! The grid has 7 north-south streets (`xs`, west to east) and 6 east-west streets (`ys`, south
 //! to north); the outer ones are narrow ring roads that are seen but not driven. Blocks are
 //! indexed `(bx, by)` from the south-west, 6 x 5 of them; [`KINDS`] fixes which kind each is.
+//!
+//! The drive snakes along the four inner east-west streets (east, north, west, north, east,
+//! north, west) and leaves the grid west along the northern street. With the default seed
+//! (map pose ids; query ids are similar, offset by the map's count):
+//! - easy, varied: ids 2-22 (downtown both sides), 75-135, 163-250 (downtown, houses);
+//! - open, little structure: ids 27-46 (field on the right), 53-70 (park left, field right),
+//!   140-157 (park), 255-274 (parking lot left);
+//! - repetitive, aliased: ids 280-298 (identical row houses both sides) in training, and in
+//!   the held-out northern street ids 344-381 (the same row houses both sides), then 387-407
+//!   (parking lot, semi-open) and 412-457 (varied, easy).
 
 use crate::geom::{Rect, Vec3};
 use crate::ground::{GroundKind, GroundMap};
