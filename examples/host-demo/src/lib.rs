@@ -38,6 +38,8 @@ pub struct Options {
     pub max_queries: Option<usize>,
     /// Training-split places used to calibrate the int8 blobs.
     pub calibration: usize,
+    /// The sequence filter's likelihood temperature (descriptor distance).
+    pub temperature: f32,
 }
 
 impl Default for Options {
@@ -47,6 +49,7 @@ impl Default for Options {
             point_checkpoint: model_path("point_ae_spherical.ckpt"),
             max_queries: None,
             calibration: 16,
+            temperature: 0.02,
         }
     }
 }
@@ -189,7 +192,7 @@ pub fn run(opts: &Options) -> Result<Report> {
         headings: Some(map.iter().map(|p| p.heading).collect()),
     };
     let radius = config.positive_radius_m;
-    let db_blob = build_blob(&entries, Storage::Int8, radius)?;
+    let db_blob = build_blob(&entries, Storage::I8, radius)?;
     let db = Database::from_blob(db_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
     let t_database = t2.elapsed();
 
@@ -200,7 +203,7 @@ pub fn run(opts: &Options) -> Result<Report> {
     let mut scratch = vec![0i8; db.scratch_bytes()];
     let mut buffer = vec![0.0f32; Localizer::buffer_len(db.len())];
     let filter = FilterConfig {
-        temperature: 0.05,
+        temperature: opts.temperature,
         floor: 1e-3,
     };
     let mut localizer =

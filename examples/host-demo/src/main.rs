@@ -18,6 +18,9 @@ struct Cli {
     /// Where to write the PNG map of the result.
     #[arg(long, default_value = "target/demo-localization.png")]
     map: PathBuf,
+    /// Likelihood temperature of the sequence filter (descriptor distance).
+    #[arg(long, default_value_t = Options::default().temperature)]
+    temperature: f32,
     /// Exit non-zero if single-shot recall@1 (in %) is below this.
     #[arg(long)]
     min_recall: Option<f64>,
@@ -27,6 +30,7 @@ fn main() -> Result<ExitCode> {
     let cli = Cli::parse();
     let opts = Options {
         max_queries: cli.queries,
+        temperature: cli.temperature,
         ..Options::default()
     };
     let report = run(&opts)?;
@@ -80,6 +84,23 @@ fn main() -> Result<ExitCode> {
         "  sequence filter: @1 {:.1} %",
         report.sequence_recall_at_1 * 100.0
     );
+    println!("  confidence threshold: answered, and correct among answered (single shot):");
+    for t in [0.0f32, 0.05, 0.1, 0.2, 0.3] {
+        let answered: Vec<_> = report
+            .queries
+            .iter()
+            .filter(|r| r.matched.confidence >= t)
+            .collect();
+        let correct = answered
+            .iter()
+            .filter(|r| r.error_m <= report.radius_m)
+            .count();
+        println!(
+            "    >= {t:.2}: {:5.1} % answered, {:5.1} % correct",
+            answered.len() as f64 * 100.0 / report.queries.len().max(1) as f64,
+            correct as f64 * 100.0 / answered.len().max(1) as f64
+        );
+    }
     let per_query = report.stages[3].as_secs_f64() * 1e3 / report.queries.len().max(1) as f64;
     println!(
         "time: world {:.1} s, conversion {:.1} s, database {:.1} s, localization {:.1} s ({per_query:.1} ms per query)",
