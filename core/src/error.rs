@@ -27,7 +27,8 @@ pub enum Error {
     BadGraph,
     /// A spherical sampling table is inconsistent with its layer.
     BadTable,
-    /// The blob bytes (or the arena) are not aligned to 16 bytes in memory.
+    /// The blob bytes (or a table in them) are not aligned to
+    /// [`crate::aligned::ALIGN`] (64) bytes in memory.
     Misaligned,
     /// This target cannot run the blob (for example a big-endian CPU).
     Unsupported,
@@ -58,7 +59,7 @@ impl Error {
             Error::BadSection => "invalid blob section table entry",
             Error::BadGraph => "invalid op record in blob",
             Error::BadTable => "invalid spherical sampling table",
-            Error::Misaligned => "buffer not aligned to 16 bytes",
+            Error::Misaligned => "buffer not aligned to 64 bytes",
             Error::Unsupported => "blob not supported on this target",
             Error::WrongInputSize => "input has the wrong size",
             Error::WrongOutputSize => "output has the wrong size",

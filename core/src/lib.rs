@@ -8,6 +8,7 @@
 #![deny(missing_docs)]
 #![deny(clippy::undocumented_unsafe_blocks)]
 
+pub mod aligned;
 pub mod arena;
 mod bytes;
 pub mod error;
@@ -17,6 +18,7 @@ pub mod kernels;
 pub mod model;
 pub mod sphere;
 
+pub use aligned::Aligned;
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
 pub use model::Model;

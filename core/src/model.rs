@@ -1,8 +1,12 @@
 //! The public face of `panoloc`: load a blob, size the arena, embed an input.
 
+use crate::aligned::{is_aligned, ALIGN};
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
-use crate::format::{Blob, Branch, Header, ARENA_ALIGN};
+use crate::format::{Blob, Branch, Header};
+
+// The format's section and arena alignments divide the one alignment.
+const _: () = assert!(ALIGN % crate::format::ALIGN == 0 && ALIGN == crate::format::ARENA_ALIGN);
 use crate::graph::Graph;
 
 /// A validated model, borrowing its blob (typically `&'static` flash).
@@ -14,9 +18,14 @@ pub struct Model<'a> {
 
 impl<'a> Model<'a> {
     /// Validates `bytes` (header, checksum, sections, every op and table).
-    /// `bytes` must start at a 16-byte aligned address.
+    /// `bytes` must start at an [`ALIGN`] (64) byte aligned address
+    /// ([`crate::include_blob!`] puts a blob there), or it is
+    /// [`Error::Misaligned`].
     pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
         let blob = Blob::parse(bytes)?;
+        if !is_aligned(bytes) {
+            return Err(Error::Misaligned);
+        }
         let graph = Graph::new(blob)?;
         Ok(Model { blob, graph })
     }
@@ -32,10 +41,10 @@ impl<'a> Model<'a> {
     }
 
     /// Bytes of arena that [`Model::embed_image`] and [`Model::embed_points`]
-    /// need: the planned size plus up to `ARENA_ALIGN - 1` bytes to reach a
-    /// cache line.
+    /// need: the planned size plus up to [`ALIGN`]` - 1` bytes to reach a
+    /// cache line (an arena in an [`crate::Aligned`] needs none of them).
     pub fn arena_bytes(&self) -> usize {
-        self.header().arena_bytes + ARENA_ALIGN - 1
+        self.header().arena_bytes + ALIGN - 1
     }
 
     /// Number of floats in a descriptor.
@@ -176,9 +185,9 @@ impl<'a> Model<'a> {
     }
 }
 
-/// The `ARENA_ALIGN`-aligned part of `arena` of length `bytes`.
+/// The [`ALIGN`]-aligned part of `arena` of length `bytes`.
 fn aligned(arena: &mut [u8], bytes: usize) -> Result<&mut [u8]> {
-    let skip = arena.as_ptr().align_offset(ARENA_ALIGN);
+    let skip = arena.as_ptr().align_offset(ALIGN);
     arena
         .get_mut(skip..)
         .and_then(|a| a.get_mut(..bytes))

@@ -925,11 +925,12 @@ fn bad_bilinear_tables_are_bad_table() {
 // 4. Alignment of the blob
 // ---------------------------------------------------------------------------
 
-/// A valid blob at an address that is not 16-byte aligned is `Misaligned`.
+/// A valid blob at an address that is not 64-byte aligned
+/// (`panoloc::aligned::ALIGN`) is `Misaligned`.
 #[test]
 fn misaligned_blob_is_misaligned() {
     for (name, blob) in all_blobs() {
-        for shift in [1, 4, 8, 15] {
+        for shift in [1, 4, 8, 15, 16, 32, 48, 63] {
             let mut padded = vec![0u8; shift];
             padded.extend_from_slice(blob);
             let aligned = AlignedBytes::new(&padded);

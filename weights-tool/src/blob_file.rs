@@ -1,6 +1,6 @@
-//! Blobs in host memory, aligned to a cache line (`panoloc` requires 16
-//! bytes; 64 keeps the writer's 64-byte aligned weight sections on cache-line
-//! boundaries, so that the kernels' 64-byte loads never split).
+//! Blobs in host memory, aligned to a cache line as `panoloc` requires
+//! (`panoloc::aligned::ALIGN`, 64 bytes: the writer's sections sit on
+//! cache-line boundaries, so the kernels' 64-byte loads never split).
 
 use std::path::Path;
 
@@ -17,6 +17,8 @@ pub struct AlignedBytes {
 #[derive(Clone, Copy, Debug)]
 #[repr(C, align(64))]
 struct Line([u8; 64]);
+
+const _: () = assert!(std::mem::align_of::<Line>() == panoloc::aligned::ALIGN);
 
 // SAFETY: `Line` is 64 plain bytes with no padding (size 64 = alignment 64),
 // so every bit pattern is valid and all-zero is a valid value.

@@ -40,6 +40,11 @@ pub struct Report {
     pub precision: String,
     /// Input shape.
     pub input_shape: Vec<usize>,
+    /// Whether the input is raw u8 RGB, HWC (`H * W * 3` bytes,
+    /// `Model::embed_image_u8`) rather than f32.
+    pub u8_input: bool,
+    /// Input length: bytes for a u8-input blob, floats otherwise.
+    pub input_len: usize,
     /// Descriptor length.
     pub descriptor_len: usize,
     /// Ops.
@@ -231,6 +236,8 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
             panoloc::Branch::Image => h.input_dims.to_vec(),
             panoloc::Branch::Points => h.input_dims[..2].to_vec(),
         },
+        u8_input: h.u8_input,
+        input_len: h.input_dims.iter().map(|&d| d.max(1)).product(),
         descriptor_len: h.descriptor_len,
         macs: ops.iter().map(|o| o.macs).sum(),
         ops,
@@ -270,8 +277,10 @@ fn int8_output(blob: &Blob<'_>, r: &[u32; 16]) -> (Option<f32>, Option<i32>) {
 /// The report as an aligned text table.
 pub fn render(r: &Report) -> String {
     let mut s = format!(
-        "{} branch, {}, {} weights\ninput {:?}, descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
-        r.branch, r.variant, r.precision, r.input_shape, r.descriptor_len, "#", "op", "input", "output", "params", "MACs", "int8 scale / zp"
+        "{} branch, {}, {} weights\ninput {:?} ({} {}), descriptor {}\n\n{:>3}  {:<26} {:<18} {:<18} {:>10} {:>14}  {}\n",
+        r.branch, r.variant, r.precision, r.input_shape, r.input_len,
+        if r.u8_input { "bytes of u8 RGB, HWC" } else { "f32" },
+        r.descriptor_len, "#", "op", "input", "output", "params", "MACs", "int8 scale / zp"
     );
     for o in &r.ops {
         s += &format!(

@@ -4,6 +4,7 @@
 pub mod blob_file;
 pub mod calibrate;
 pub mod checkpoint;
+pub mod emit_rs;
 pub mod features;
 pub mod fold;
 pub mod import;

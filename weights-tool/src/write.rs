@@ -5,9 +5,10 @@ use std::collections::HashMap;
 use anyhow::{Context, Result};
 use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTION_ENTRY_BYTES};
 
-/// Alignment of every section in a written blob: a cache line (a multiple of
-/// the format's `ALIGN`).
-const SECTION_ALIGN: usize = 64;
+/// Alignment of every section in a written blob: `panoloc`'s one alignment
+/// of blobs and arenas in memory, a cache line (a multiple of the format's
+/// `ALIGN`).
+const SECTION_ALIGN: usize = panoloc::aligned::ALIGN;
 const _: () = assert!(SECTION_ALIGN % ALIGN == 0);
 use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
@@ -575,7 +576,8 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
 
     // Layout: header, section table, sections on cache lines (the format
-    // needs 16 bytes; 64 keeps the kernels' 64-byte weight loads whole).
+    // needs 16 bytes; `SECTION_ALIGN` keeps the kernels' 64-byte weight
+    // loads whole).
     let table_end = HEADER_BYTES + sections.list.len() * SECTION_ENTRY_BYTES;
     let mut blob = vec![0u8; table_end];
     for (i, (dtype, bytes, elems)) in sections.list.iter().enumerate() {

@@ -207,7 +207,7 @@ fn parse_consts(src: &str) -> BTreeMap<String, (String, String)> {
     let mut consts = BTreeMap::new();
     for line in src.lines() {
         let line = line.trim();
-        if line.is_empty() || line.starts_with("//") {
+        if line.is_empty() || line.starts_with("//") || line == "#[allow(dead_code)]" {
             continue;
         }
         let rest = line
@@ -318,7 +318,7 @@ fn write_kitti(path: &Path, n: usize) {
 /// `convert` of an image and a point checkpoint writes a blob and prints a
 /// summary naming the variant, flash and arena bytes; `--emit-rs` writes Rust
 /// constants consistent with `inspect --json` (ARENA_BYTES is what
-/// `Model::arena_bytes` asks for: the plan's arena plus 15 alignment bytes).
+/// `Model::arena_bytes` asks for: the plan's arena plus 63 alignment bytes).
 #[test]
 fn convert_prints_summary_and_emits_rust_constants() {
     let dir = TempDir::new().unwrap();
@@ -358,7 +358,7 @@ fn convert_prints_summary_and_emits_rust_constants() {
         let src = std::fs::read_to_string(&rs).unwrap();
         assert!(src.contains(&format!(
             "pub const ARENA_BYTES: usize = {};",
-            arena + panoloc::format::ARENA_ALIGN - 1
+            arena + panoloc::aligned::ALIGN - 1
         )));
         let consts = parse_consts(&src);
         let get = |name: &str| {
@@ -369,7 +369,7 @@ fn convert_prints_summary_and_emits_rust_constants() {
         assert_eq!(get("ARENA_BYTES").0, "usize");
         assert_eq!(
             get("ARENA_BYTES").1,
-            (arena + panoloc::format::ARENA_ALIGN - 1).to_string()
+            (arena + panoloc::aligned::ALIGN - 1).to_string()
         );
         assert_eq!(
             get("INPUT_SHAPE").0,
@@ -380,6 +380,12 @@ fn convert_prints_summary_and_emits_rust_constants() {
         assert_eq!(
             get("INPUT_LEN").1,
             input_shape.iter().product::<usize>().to_string()
+        );
+        assert_eq!(get("U8_INPUT").1, "false");
+        assert_eq!(report["u8_input"], false);
+        assert_eq!(
+            report["input_len"].as_u64().unwrap().to_string(),
+            get("INPUT_LEN").1
         );
         assert_eq!(get("DESCRIPTOR_LEN").1, "64");
         assert_eq!(report["descriptor_len"], 64);

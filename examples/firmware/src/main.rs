@@ -1,0 +1,200 @@
+//! panoloc on a Cortex-M4F (QEMU `mps2-an386`): validates the int8 image
+//! blob in flash, embeds the bundled query images with a `static` arena and
+//! prints, per query, the descriptor's FNV-1a hash and the instructions it
+//! took (and, for the first query, per op). Exits QEMU through semihosting:
+//! success, or failure on any error, panic or HardFault.
+//!
+//! Output lines (parsed by `host-tests/tests/firmware.rs`):
+//!
+//! ```text
+//! model blob_bytes B arena_bytes A input_bytes I descriptor_len D ops N load_instructions L
+//! op K instructions X                 (first query, every op)
+//! query Q hash H instructions X
+//! stack_peak_bytes S
+//! done
+//! ```
+#![no_std]
+#![no_main]
+
+mod clock;
+mod out;
+mod stack;
+
+use cortex_m_rt::{entry, exception, ExceptionFrame};
+use cortex_m_semihosting::debug::{self, EXIT_FAILURE, EXIT_SUCCESS};
+use panoloc::{Aligned, Model};
+
+use out::{Out, OutError};
+
+/// The blob's constants, written by `weights-tool convert --emit-rs`.
+mod blob {
+    include!(concat!(env!("PANOLOC_FIRMWARE_BLOBS"), "/image_blob.rs"));
+}
+
+/// The query images: raw u8 RGB, HWC, `blob::INPUT_LEN` bytes each.
+static QUERIES: &[u8] = include_bytes!(concat!(env!("PANOLOC_FIRMWARE_BLOBS"), "/queries.rgb"));
+
+/// Most ops whose instruction counts are kept.
+const MAX_OPS: usize = 128;
+
+const _: () = assert!(blob::U8_INPUT, "the firmware feeds raw RGB bytes");
+
+/// Why the run failed.
+enum Failure {
+    Panoloc(panoloc::Error),
+    Out,
+    NoPeripherals,
+    Mismatch,
+}
+
+impl From<panoloc::Error> for Failure {
+    fn from(e: panoloc::Error) -> Self {
+        Failure::Panoloc(e)
+    }
+}
+
+impl From<OutError> for Failure {
+    fn from(_: OutError) -> Self {
+        Failure::Out
+    }
+}
+
+#[entry]
+fn main() -> ! {
+    static mut ARENA: Aligned<[u8; blob::ARENA_BYTES]> = Aligned([0; blob::ARENA_BYTES]);
+    stack::paint();
+    let status = match run(&mut ARENA.0) {
+        Ok(()) => EXIT_SUCCESS,
+        Err(failure) => {
+            let why = match failure {
+                Failure::Panoloc(e) => e.as_str(),
+                Failure::Out => "semihosting output failed",
+                Failure::NoPeripherals => "peripherals taken",
+                Failure::Mismatch => "traced and untraced descriptors differ",
+            };
+            if let Ok(mut out) = Out::open() {
+                let _ = out.str("error: ").and_then(|o| o.str(why)?.str("\n"));
+            }
+            EXIT_FAILURE
+        }
+    };
+    exit(status)
+}
+
+fn run(arena: &mut [u8]) -> Result<(), Failure> {
+    let mut out = Out::open()?;
+    let peripherals = cortex_m::Peripherals::take().ok_or(Failure::NoPeripherals)?;
+    clock::start(peripherals.SYST);
+
+    let t = clock::now();
+    let model = Model::from_blob(panoloc::include_blob!(concat!(
+        env!("PANOLOC_FIRMWARE_BLOBS"),
+        "/image.blob"
+    )))?;
+    let load = clock::instructions(t, clock::now());
+    out.str("model blob_bytes ")?
+        .dec(blob::BLOB_BYTES as u64)?
+        .str(" arena_bytes ")?
+        .dec(arena.len() as u64)?
+        .str(" input_bytes ")?
+        .dec(blob::INPUT_LEN as u64)?
+        .str(" descriptor_len ")?
+        .dec(blob::DESCRIPTOR_LEN as u64)?
+        .str(" ops ")?
+        .dec(model.graph().len() as u64)?
+        .str(" load_instructions ")?
+        .dec(load)?
+        .str("\n")?;
+
+    let mut desc = [0.0f32; blob::DESCRIPTOR_LEN];
+    for (q, rgb) in QUERIES.chunks_exact(blob::INPUT_LEN).enumerate() {
+        if q == 0 {
+            // Per op, once: the hook reads the clock after every op.
+            let mut per_op = [0u64; MAX_OPS];
+            let mut last = clock::now();
+            model.embed_image_u8_traced(rgb, arena, &mut desc, |op, _| {
+                let now = clock::now();
+                if let Some(slot) = per_op.get_mut(op) {
+                    *slot = clock::instructions(last, now);
+                }
+                last = clock::now();
+            })?;
+            for (op, n) in per_op.iter().take(model.graph().len()).enumerate() {
+                out.str("op ")?
+                    .dec(op as u64)?
+                    .str(" instructions ")?
+                    .dec(*n)?
+                    .str("\n")?;
+            }
+        }
+        let traced = hash(&desc);
+        let t = clock::now();
+        model.embed_image_u8(rgb, arena, &mut desc)?;
+        let n = clock::instructions(t, clock::now());
+        if q == 0 && hash(&desc) != traced {
+            return Err(Failure::Mismatch);
+        }
+        out.str("query ")?
+            .dec(q as u64)?
+            .str(" hash ")?
+            .hex(hash(&desc))?
+            .str(" instructions ")?
+            .dec(n)?
+            .str("\n")?;
+    }
+    out.str("stack_peak_bytes ")?
+        .dec(stack::peak_bytes() as u64)?
+        .str("\ndone\n")?;
+    Ok(())
+}
+
+/// FNV-1a (64-bit) of the descriptor's f32 bit patterns, little-endian (as
+/// `host_tests::firmware::descriptor_hash`).
+fn hash(desc: &[f32]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for v in desc {
+        for b in v.to_bits().to_le_bytes() {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// Ends the QEMU run with `status`.
+fn exit(status: debug::ExitStatus) -> ! {
+    debug::exit(status);
+    // Not reached under QEMU; on hardware without a debugger, stop here.
+    loop {
+        cortex_m::asm::wfi();
+    }
+}
+
+#[exception]
+unsafe fn HardFault(_frame: &ExceptionFrame) -> ! {
+    if let Ok(mut out) = Out::open() {
+        let _ = out.str("error: HardFault\n");
+    }
+    exit(EXIT_FAILURE)
+}
+
+#[cfg(not(feature = "no-panic-link"))]
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo) -> ! {
+    if let Ok(mut out) = Out::open() {
+        let _ = out.str("error: panic\n");
+    }
+    exit(EXIT_FAILURE)
+}
+
+/// With `no-panic-link` the panic handler calls a symbol that exists
+/// nowhere: the image links only if the optimiser removed every panic path.
+#[cfg(feature = "no-panic-link")]
+#[panic_handler]
+fn panic(_: &core::panic::PanicInfo) -> ! {
+    extern "C" {
+        fn panoloc_firmware_has_a_reachable_panic() -> !;
+    }
+    // SAFETY: never executed in a linked image: the symbol is undefined, so
+    // an image in which this call is reachable does not link.
+    unsafe { panoloc_firmware_has_a_reachable_panic() }
+}
