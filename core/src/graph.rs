@@ -67,6 +67,7 @@ use crate::format::{Blob, DType, Section, ALIGN, OP_RECORD_BYTES};
 use crate::kernels::gather::{gather_patches, plain_row_indices};
 use crate::kernels::gemm::{gemm, Act};
 use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row};
+use crate::kernels::rows::{nonzero, rows_mut};
 use crate::kernels::vector::{max_rows, mean_rows, scale_rows};
 use crate::kernels::vlad::{netvlad, VladWeights};
 use crate::sphere::{BilinearTable, BilinearTap, NearestTable, SphereGeom};
@@ -715,12 +716,24 @@ impl Op<'_> {
     }
 }
 
+/// Pixels per output row of an `[out_h][out_w][c]` output of `dst_len`
+/// elements, and the row's width `out_w * c` (non-zero), or `BadGraph`.
+fn output_rows(dst_len: usize, c: usize, out_h: usize) -> Result<(usize, core::num::NonZeroUsize)> {
+    let out_w = dst_len
+        .checked_div(c)
+        .and_then(|v| v.checked_div(out_h))
+        .ok_or(Error::BadGraph)?;
+    let width = out_w.checked_mul(c).ok_or(Error::BadGraph)?;
+    Ok((out_w, nonzero(width, Error::BadGraph)?))
+}
+
 /// Output size of a plain (zero-padded) k x k conv or pool.
 fn plain_out(g: SphereGeom, pad: usize) -> Result<(usize, usize)> {
     let out = |n: usize| {
         (n + 2 * pad)
             .checked_sub(g.k)
-            .map(|v| v / g.stride + 1)
+            .and_then(|v| v.checked_div(g.stride))
+            .map(|v| v + 1)
             .ok_or(Error::BadGraph)
     };
     Ok((out(g.h)?, out(g.w)?))
@@ -816,9 +829,9 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let patch: &mut [f32] = cast_mut(patch)?;
             let res: &[f32] = cast(res)?;
             let taps = geom.taps();
-            let out_w = dst.len() / cout / sampler.out_size(geom)?.0;
+            let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
             let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
-            for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
+            for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                 sampler.conv_row(geom, ho, out_w, idx)?;
                 gather_patches(src, cin, idx, taps, patch)?;
                 let residual = match residual {
@@ -843,8 +856,8 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
             let taps = geom.taps();
-            let out_w = dst.len() / c / sampler.out_size(geom)?.0;
-            for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
+            let (out_w, row_width) = output_rows(dst.len(), c, sampler.out_size(geom)?.0)?;
+            for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                 sampler.pool_row(
                     geom,
                     ho,

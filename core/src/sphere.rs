@@ -336,9 +336,12 @@ impl<'a> NearestTable<'a> {
         let m = w - 1;
         let period = g.period_q();
         // Quotient and remainder of (step * m) / period, to walk p * m / period.
-        let step_q = ((g.stride as u64) % w) << SPHERE_Q;
+        let step_q = (g.stride as u64).checked_rem(w).ok_or(Error::BadTable)? << SPHERE_Q;
         let prod = step_q * m;
-        let (dq, dr) = (prod / period, prod % period);
+        let (dq, dr) = (
+            prod.checked_div(period).ok_or(Error::BadTable)?,
+            prod.checked_rem(period).ok_or(Error::BadTable)?,
+        );
         let base = ho * taps;
         for (t, dst) in out.chunks_exact_mut(out_w.max(1)).enumerate().take(taps) {
             let rec = (base + t) * NEAREST_ROW_WORDS;

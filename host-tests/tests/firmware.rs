@@ -309,3 +309,54 @@ fn firmware_thumbv7em_is_bit_exact_under_qemu() {
 fn firmware_thumbv6m_is_bit_exact_under_qemu() {
     check_target("thumbv6m-none-eabi");
 }
+
+/// Symbols of `elf` (demangled, via `llvm-nm` from `llvm-tools`).
+fn symbols(elf: &Path) -> Option<String> {
+    let out = Command::new(llvm_tool("llvm-nm")?)
+        .arg("-C")
+        .arg(elf)
+        .output()
+        .ok()?;
+    Some(String::from_utf8_lossy(&out.stdout).into_owned())
+}
+
+/// Embedded-grade, mechanically: the image links with a panic handler that
+/// calls an undefined symbol (so no panic path is left) at opt-level 3 and
+/// s, and has no allocator and no `core::fmt` in it.
+#[test]
+fn firmware_links_without_panic_paths_allocator_or_fmt() {
+    let target = "thumbv7em-none-eabihf";
+    if !tools_present(target) {
+        return;
+    }
+    for opt_level in ["3", "s"] {
+        let elf = build(target, "no-panic-link", opt_level).unwrap_or_else(|e| {
+            panic!("opt-level {opt_level}: a panic path is left in the image:\n{e}")
+        });
+        let Some(syms) = symbols(&elf) else {
+            assert!(
+                std::env::var("PANOLOC_REQUIRE_QEMU").as_deref() != Ok("1"),
+                "llvm-nm missing (rustup component add llvm-tools)"
+            );
+            eprintln!("llvm-nm missing (rustup component add llvm-tools): symbols not checked");
+            continue;
+        };
+        for bad in [
+            "core::fmt",
+            "core::panicking",
+            "__rust_alloc",
+            "__rg_alloc",
+            "alloc::",
+        ] {
+            let hits: Vec<&str> = syms.lines().filter(|l| l.contains(bad)).collect();
+            assert!(
+                hits.is_empty(),
+                "opt-level {opt_level}: {bad} linked: {hits:?}"
+            );
+        }
+        println!(
+            "{target} opt-level {opt_level}: links without a panic path; .text {} B",
+            section_size(&elf, ".text").map_or("?".into(), |s| s.to_string())
+        );
+    }
+}

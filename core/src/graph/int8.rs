@@ -1,7 +1,7 @@
 //! The int8 ops of the op list: decoding, validation and execution (the
 //! records are documented in [`crate::graph`], section "Int8 ops").
 
-use super::{align_up, carve, flag, opcode, prod, Graph, Region, Sampler, NONE};
+use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sampler, NONE};
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
@@ -11,6 +11,7 @@ use crate::kernels::int8::{
     bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
     quantize, OutputStage, Requant, Residual,
 };
+use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
 use crate::kernels::vlad_i8::{
     netvlad_i8, netvlad_i8_scratch_bytes, squeeze_excite_gates_i8, squeeze_excite_i8_scratch_bytes,
@@ -535,7 +536,7 @@ impl QOp<'_> {
                 let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
                 let res: &[i8] = cast(res)?;
                 let taps = geom.taps();
-                let out_w = dst.len() / cout / sampler.out_size(geom)?.0;
+                let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
                 let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
                 let (min, max) = params.clamp()?;
                 let stage = OutputStage {
@@ -550,7 +551,7 @@ impl QOp<'_> {
                     multiplier: params.head[5],
                     shift: params.head[6],
                 };
-                for (ho, out_row) in dst.chunks_exact_mut(out_w * cout).enumerate() {
+                for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                     sampler.conv_row(geom, ho, out_w, idx)?;
                     match channel_fill {
                         Some(f) => gather_patches_filled(src, cin, idx, taps, f, patch)?,
@@ -591,8 +592,8 @@ impl QOp<'_> {
                 let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
                 let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
                 let taps = geom.taps();
-                let out_w = dst.len() / c / sampler.out_size(geom)?.0;
-                for (ho, out_row) in dst.chunks_exact_mut(out_w * c).enumerate() {
+                let (out_w, row_width) = output_rows(dst.len(), c, sampler.out_size(geom)?.0)?;
+                for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                     sampler.pool_row(
                         geom,
                         ho,
@@ -634,7 +635,7 @@ impl QOp<'_> {
                 }
                 gemm_i8_i32(rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
                 let dst: &mut [f32] = cast_mut(dst)?;
-                for row in dst.chunks_exact_mut(out) {
+                for row in rows_mut(dst, nonzero(out, Error::BadGraph)?) {
                     for (v, s) in row.iter_mut().zip(params.scales()) {
                         let x = v.to_bits() as i32 as f32 * s;
                         *v = match act {
@@ -650,7 +651,7 @@ impl QOp<'_> {
                 let [src, dst] = carve(arena, [src, dst])?;
                 let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
                 dst.fill(i8::MIN);
-                for row in src.chunks_exact(c) {
+                for row in rows(src, nonzero(c, Error::BadGraph)?) {
                     dst.iter_mut().zip(row).for_each(|(o, &x)| *o = (*o).max(x));
                 }
                 Ok(())

@@ -1,6 +1,9 @@
 //! im2col: gathering the k x k patches of one output row into a matrix.
 
+use core::num::NonZeroUsize;
+
 use crate::error::{Error, Result};
+use crate::kernels::rows::rows_mut;
 use crate::sphere::OUTSIDE;
 
 /// Fills the sample indices of output row `ho` of a plain (zero-padded)
@@ -17,11 +20,12 @@ pub fn plain_row_indices(
     out_w: usize,
     out: &mut [u32],
 ) -> Result<()> {
-    if out.len() != k * k * out_w {
+    let k_nz = NonZeroUsize::new(k).ok_or(Error::BadGraph)?;
+    if Some(out.len()) != k.checked_mul(k).and_then(|t| t.checked_mul(out_w)) {
         return Err(Error::BadGraph);
     }
     for (t, taps) in out.chunks_exact_mut(out_w.max(1)).enumerate() {
-        let (i, j) = (t / k, t % k);
+        let (i, j) = (t / k_nz, t % k_nz);
         let iy = (ho * stride + i).checked_sub(pad).filter(|&y| y < h);
         for (wo, slot) in taps.iter_mut().enumerate() {
             let ix = (wo * stride + j).checked_sub(pad).filter(|&x| x < w);
@@ -52,8 +56,9 @@ pub fn gather_patches(
     if patch.len() != out_w * taps * c {
         return Err(Error::BadGraph);
     }
-    for (wo, row) in patch.chunks_exact_mut(taps * c).enumerate() {
-        for (t, dst) in row.chunks_exact_mut(c).enumerate() {
+    let (row_len, c_nz) = patch_widths(taps, c)?;
+    for (wo, row) in rows_mut(patch, row_len).enumerate() {
+        for (t, dst) in rows_mut(row, c_nz).enumerate() {
             let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             if index == OUTSIDE {
                 dst.fill(0.0);
@@ -65,6 +70,16 @@ pub fn gather_patches(
         }
     }
     Ok(())
+}
+
+/// The widths of a patch row (`taps * c`) and of one tap (`c`), or
+/// [`Error::BadGraph`] if either is zero or the product overflows.
+pub fn patch_widths(taps: usize, c: usize) -> Result<(NonZeroUsize, NonZeroUsize)> {
+    let c = NonZeroUsize::new(c).ok_or(Error::BadGraph)?;
+    let row = NonZeroUsize::new(taps)
+        .and_then(|t| t.checked_mul(c))
+        .ok_or(Error::BadGraph)?;
+    Ok((row, c))
 }
 
 /// [`gather_patches`] for any element type, where a tap at [`OUTSIDE`] reads
@@ -85,8 +100,9 @@ pub fn gather_patches_filled<T: Copy>(
     if patch.len() != out_w * taps * c {
         return Err(Error::BadGraph);
     }
-    for (wo, row) in patch.chunks_exact_mut(taps * c).enumerate() {
-        for (t, dst) in row.chunks_exact_mut(c).enumerate() {
+    let (row_len, c_nz) = patch_widths(taps, c)?;
+    for (wo, row) in rows_mut(patch, row_len).enumerate() {
+        for (t, dst) in rows_mut(row, c_nz).enumerate() {
             let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             if index == OUTSIDE {
                 dst.copy_from_slice(fill);

@@ -14,7 +14,12 @@
 //! up front and a mismatch (or an `m * k` that overflows) is
 //! [`Error::BadGraph`].
 
+use core::num::NonZeroUsize;
+
 use crate::error::{Error, Result};
+use crate::kernels::rows::rows as rows_of;
+
+const FOUR: NonZeroUsize = NonZeroUsize::MIN.saturating_add(3);
 
 /// A weight element type the kernels read (f32 or f16 in flash).
 pub trait Weight: Copy + 'static {
@@ -273,7 +278,10 @@ pub fn gemm<W: Weight>(
     c: &mut [f32],
 ) -> Result<()> {
     check(m, k, n, a, b, bias, residual, c)?;
-    if m == 0 || n == 0 {
+    let Some(n_nz) = NonZeroUsize::new(n) else {
+        return Ok(());
+    };
+    if m == 0 {
         return Ok(());
     }
     if k == 0 {
@@ -282,7 +290,7 @@ pub fn gemm<W: Weight>(
         return Ok(());
     }
     if m == 1 {
-        gemv(n, a, b, c);
+        gemv(n_nz, a, b, c);
         epilogue_in_place(n, c, bias, residual, act);
         return Ok(());
     }
@@ -296,7 +304,7 @@ pub fn gemm<W: Weight>(
     }
     let ctx = Ctx {
         k,
-        n,
+        n: n_nz,
         a,
         b,
         bias,
@@ -330,16 +338,26 @@ pub fn gemm<W: Weight>(
 
 /// `c[0..n] = sum_k a[k] * b[k][..]` for `m == 1`: streams `b` once, four
 /// rows at a time, with `c` (one row) as the accumulator. `k, n > 0`.
-fn gemv<W: Weight>(n: usize, a: &[f32], b: &[W], c: &mut [f32]) {
+fn gemv<W: Weight>(n_nz: NonZeroUsize, a: &[f32], b: &[W], c: &mut [f32]) {
     c.fill(0.0);
+    let n = n_nz.get();
+    let Some(n4) = n_nz.checked_mul(FOUR) else {
+        return;
+    };
     let a4 = a.chunks_exact(4);
     let a_tail = a4.remainder();
-    let b4 = b.chunks_exact(4 * n);
-    let b_tail = b4.remainder();
-    for (x, rows) in a4.zip(b4) {
-        let (r0, rest) = rows.split_at(n);
-        let (r1, rest) = rest.split_at(n);
-        let (r2, r3) = rest.split_at(n);
+    let quads = a4.len().min(b.len() / n4);
+    let (b4, b_tail) = b.split_at_checked(quads * n4.get()).unwrap_or((&[], b));
+    for (x, rows) in a4.zip(rows_of(b4, n4)) {
+        let Some((r0, rest)) = rows.split_at_checked(n) else {
+            return;
+        };
+        let Some((r1, rest)) = rest.split_at_checked(n) else {
+            return;
+        };
+        let Some((r2, r3)) = rest.split_at_checked(n) else {
+            return;
+        };
         let (x0, x1, x2, x3) = match *x {
             [x0, x1, x2, x3] => (x0, x1, x2, x3),
             _ => return,
@@ -351,7 +369,7 @@ fn gemv<W: Weight>(n: usize, a: &[f32], b: &[W], c: &mut [f32]) {
             *cv = fma(x3, w3.to_f32(), s);
         }
     }
-    for (x, row) in a_tail.iter().zip(b_tail.chunks_exact(n)) {
+    for (x, row) in a_tail.iter().zip(rows_of(b_tail, n_nz)) {
         for (cv, w) in c.iter_mut().zip(row) {
             *cv = fma(*x, w.to_f32(), *cv);
         }
@@ -361,7 +379,7 @@ fn gemv<W: Weight>(n: usize, a: &[f32], b: &[W], c: &mut [f32]) {
 /// The checked arguments of one [`gemm`] call.
 struct Ctx<'a, W> {
     k: usize,
-    n: usize,
+    n: NonZeroUsize,
     a: &'a [f32],
     b: &'a [W],
     bias: Option<&'a [f32]>,
@@ -381,7 +399,8 @@ impl<W: Weight> Ctx<'_, W> {
         width: usize,
         c: &mut [f32],
     ) {
-        let (k, n) = (self.k, self.n);
+        let (k, n_nz) = (self.k, self.n);
+        let n = n_nz.get();
         let mut bp = [[0.0f32; P]; KC];
         let mut k0 = 0;
         while k0 < k {
@@ -390,7 +409,7 @@ impl<W: Weight> Ctx<'_, W> {
             let last = k0 + kc == k;
             // Pack rows k0..k0+kc, columns n0..n0+width of b, zero-padded.
             let rows = self.b.get(k0 * n..(k0 + kc) * n).unwrap_or(&[]);
-            for (dst, src) in bp.iter_mut().zip(rows.chunks_exact(n)) {
+            for (dst, src) in bp.iter_mut().zip(rows_of(rows, n_nz)) {
                 *dst = [0.0; P];
                 let src = src.get(n0..n0 + width).unwrap_or(&[]);
                 for (d, s) in dst.iter_mut().zip(src) {
@@ -444,7 +463,7 @@ impl<W: Weight> Ctx<'_, W> {
     fn store_final(&self, i: usize, n0: usize, acc: &[f32], dst: &mut [f32]) {
         let w = dst.len();
         let bias = self.bias.and_then(|b| b.get(n0..n0 + w));
-        let at = i * self.n + n0;
+        let at = i * self.n.get() + n0;
         let res = self.residual.and_then(|r| r.get(at..at + w));
         finish(dst, acc, bias, res, self.act);
     }

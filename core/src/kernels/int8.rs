@@ -43,6 +43,7 @@
 //! mismatch is [`Error::BadGraph`].
 
 use crate::error::{Error, Result};
+use crate::kernels::rows::rows_mut;
 use crate::sphere::{BilinearTap, OUTSIDE};
 
 /// A per-channel requantization: the real multiplier is
@@ -1154,12 +1155,12 @@ pub fn gather_patches_i8(
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
-    let width = taps.checked_mul(c).ok_or(Error::BadGraph)?;
-    if Some(patch.len()) != out_w.checked_mul(width) {
+    let (width, c_nz) = super::gather::patch_widths(taps, c)?;
+    if Some(patch.len()) != out_w.checked_mul(width.get()) {
         return Err(Error::BadGraph);
     }
-    for (wo, dst_row) in patch.chunks_exact_mut(width).enumerate() {
-        for (t, dst) in dst_row.chunks_exact_mut(c).enumerate() {
+    for (wo, dst_row) in rows_mut(patch, width).enumerate() {
+        for (t, dst) in rows_mut(dst_row, c_nz).enumerate() {
             let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             if index == OUTSIDE {
                 dst.fill(fill);

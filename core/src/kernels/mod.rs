@@ -6,6 +6,7 @@ pub mod gather;
 pub mod gemm;
 pub mod int8;
 pub mod pool;
+pub mod rows;
 #[cfg(test)]
 mod test_rng;
 pub mod vector;

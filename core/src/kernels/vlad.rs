@@ -4,6 +4,7 @@
 use super::gemm::{gemm, Act};
 use super::vector::{l2_normalize, softmax};
 use crate::error::{Error, Result};
+use crate::kernels::rows::{nonzero, rows, rows_mut};
 
 /// The weights of one NetVLAD layer (always f32: the soft assignment is
 /// sensitive to them, and they are small).
@@ -38,6 +39,7 @@ pub fn netvlad(
     out: &mut [f32],
 ) -> Result<()> {
     let nk = n.checked_mul(k).ok_or(Error::BadGraph)?;
+    let (c_nz, k_nz) = (nonzero(c, Error::BadGraph)?, nonzero(k, Error::BadGraph)?);
     if n == 0
         || c == 0
         || k == 0
@@ -51,7 +53,7 @@ pub fn netvlad(
     let (soft_t, rest) = rest.split_at_mut_checked(nk).ok_or(Error::BadGraph)?;
     let mass = rest.get_mut(..k).ok_or(Error::BadGraph)?;
     if normalize_input {
-        x.chunks_exact_mut(c).for_each(l2_normalize);
+        rows_mut(x, c_nz).for_each(l2_normalize);
     }
     gemm(
         n,
@@ -64,9 +66,9 @@ pub fn netvlad(
         Act::None,
         soft,
     )?;
-    soft.chunks_exact_mut(k).for_each(softmax);
+    rows_mut(soft, k_nz).for_each(softmax);
     mass.fill(0.0);
-    for (row, a) in soft.chunks_exact(k).enumerate() {
+    for (row, a) in rows(soft, k_nz).enumerate() {
         for (kk, &v) in a.iter().enumerate() {
             if let Some(slot) = soft_t.get_mut(kk * n + row) {
                 *slot = v;
@@ -78,9 +80,8 @@ pub fn netvlad(
     }
     let x: &[f32] = x;
     gemm(k, n, c, soft_t, x, None, None, Act::None, out)?;
-    for ((row, centroid), &m) in out
-        .chunks_exact_mut(c)
-        .zip(weights.centroids.chunks_exact(c))
+    for ((row, centroid), &m) in rows_mut(out, c_nz)
+        .zip(rows(weights.centroids, c_nz))
         .zip(mass.iter())
     {
         row.iter_mut()

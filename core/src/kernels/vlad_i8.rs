@@ -60,7 +60,10 @@ use super::vector::{l2_normalize, sigmoid};
 use crate::bytes::cast_mut;
 use crate::error::{Error, Result};
 use crate::format::ALIGN;
+use crate::kernels::rows::{nonzero, rows, rows_mut};
 use sums::{aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit, A_MAX};
+
+const TWO: core::num::NonZeroUsize = core::num::NonZeroUsize::MIN.saturating_add(1);
 
 /// The real value of one int8 feature channel: `x = scale * q + offset`.
 /// Stored as the `(scale bits, offset bits)` pairs of an int8 parameter
@@ -363,6 +366,8 @@ pub fn netvlad_i8(
     let layout = Layout::new(n, c, k).ok_or(Error::BadGraph)?;
     let need = layout.total().ok_or(Error::BadGraph)?;
     let kc = k.checked_mul(c).ok_or(Error::BadGraph)?;
+    let (c_nz, k_nz) = (nonzero(c, Error::BadGraph)?, nonzero(k, Error::BadGraph)?);
+    let k2 = k_nz.checked_mul(TWO).ok_or(Error::BadGraph)?;
     if n == 0
         || n > VLAD_MAX_POINTS
         || c == 0
@@ -378,22 +383,36 @@ pub fn netvlad_i8(
     {
         return Err(Error::BadGraph);
     }
-    let (wq, rest) = scratch.split_at_mut(layout.weights);
-    let (clusters, rest) = rest.split_at_mut(layout.clusters);
-    let (channels, rest) = rest.split_at_mut(layout.channels);
-    let (soft, rest) = rest.split_at_mut(layout.soft);
-    let (aq, rest) = rest.split_at_mut(layout.assign);
-    let (sums, rest) = rest.split_at_mut(layout.sums);
+    let (wq, rest) = scratch
+        .split_at_mut_checked(layout.weights)
+        .ok_or(Error::BadGraph)?;
+    let (clusters, rest) = rest
+        .split_at_mut_checked(layout.clusters)
+        .ok_or(Error::BadGraph)?;
+    let (channels, rest) = rest
+        .split_at_mut_checked(layout.channels)
+        .ok_or(Error::BadGraph)?;
+    let (soft, rest) = rest
+        .split_at_mut_checked(layout.soft)
+        .ok_or(Error::BadGraph)?;
+    let (aq, rest) = rest
+        .split_at_mut_checked(layout.assign)
+        .ok_or(Error::BadGraph)?;
+    let (sums, rest) = rest
+        .split_at_mut_checked(layout.sums)
+        .ok_or(Error::BadGraph)?;
     let kernels = rest.get_mut(..layout.kernels).ok_or(Error::BadGraph)?;
     let wq: &mut [i16] = cast_mut::<i16>(wq)?.get_mut(..kc).ok_or(Error::BadGraph)?;
-    let (mass, per_cluster) = clusters.split_at_mut(8 * k);
+    let (mass, per_cluster) = clusters
+        .split_at_mut_checked(8 * k)
+        .ok_or(Error::BadGraph)?;
     let mass: &mut [i64] = cast_mut::<i64>(mass)?.get_mut(..k).ok_or(Error::BadGraph)?;
     let per_cluster: &mut [f32] = cast_mut(per_cluster)?;
-    let (step, rest) = per_cluster.split_at_mut(k);
-    let (bias, rest) = rest.split_at_mut(k);
+    let (step, rest) = per_cluster.split_at_mut_checked(k).ok_or(Error::BadGraph)?;
+    let (bias, rest) = rest.split_at_mut_checked(k).ok_or(Error::BadGraph)?;
     let t = rest.get_mut(..k).ok_or(Error::BadGraph)?;
     let channels: &mut [f32] = cast_mut(channels)?;
-    let (u, rest) = channels.split_at_mut(c);
+    let (u, rest) = channels.split_at_mut_checked(c).ok_or(Error::BadGraph)?;
     let o = rest.get_mut(..c).ok_or(Error::BadGraph)?;
     let aq: &mut [u16] = cast_mut::<u16>(aq)?
         .get_mut(..n * k)
@@ -415,10 +434,8 @@ pub fn netvlad_i8(
 
     // 1. Per-cluster 15-bit assignment weights, and the folded bias.
     let limit = weight_limit(c);
-    for (j, ((row, dst), (st, b))) in weights
-        .assign
-        .chunks_exact(c)
-        .zip(wq.chunks_exact_mut(c))
+    for (j, ((row, dst), (st, b))) in rows(weights.assign, c_nz)
+        .zip(rows_mut(wq, c_nz))
         .zip(step.iter_mut().zip(bias.iter_mut()))
         .enumerate()
     {
@@ -442,7 +459,7 @@ pub fn netvlad_i8(
     logits(n, c, k, q, wq, kernels, cast_mut(soft)?)?;
     let soft: &mut [f32] = cast_mut(soft)?;
     t.fill(0.0);
-    for row in soft.chunks_exact_mut(2 * k) {
+    for row in rows_mut(soft, k2) {
         let row = row.get_mut(..k).unwrap_or(&mut []);
         for ((v, &s), &b) in row.iter_mut().zip(step.iter()).zip(bias.iter()) {
             *v = (v.to_bits() as i32) as f32 * s + b;
@@ -462,7 +479,7 @@ pub fn netvlad_i8(
         *tv = if ok { *tv / a_max } else { 0.0 };
     }
     mass.fill(0);
-    for (row, dst) in soft.chunks_exact(2 * k).zip(aq.chunks_exact_mut(k)) {
+    for (row, dst) in rows(soft, k2).zip(rows_mut(aq, k_nz)) {
         for (((d, &a), &r), m) in dst
             .iter_mut()
             .zip(row)
@@ -478,10 +495,9 @@ pub fn netvlad_i8(
     // 5. Exact integer aggregation, then 6. the f32 result.
     aggregate(n, c, k, aq, q, kernels, sums)?;
     let v: &mut [f32] = cast_mut(out)?;
-    for ((((row, centroid), srow), &tv), &m) in v
-        .chunks_exact_mut(c)
-        .zip(weights.centroids.chunks_exact(c))
-        .zip(sums.chunks_exact(c))
+    for ((((row, centroid), srow), &tv), &m) in rows_mut(v, c_nz)
+        .zip(rows(weights.centroids, c_nz))
+        .zip(rows(sums, c_nz))
         .zip(t.iter())
         .zip(mass.iter())
     {
