@@ -12,6 +12,7 @@
 // format.rs, which is being split).
 #![allow(clippy::manual_is_multiple_of)]
 
+pub mod aligned;
 pub mod arena;
 mod bytes;
 pub mod error;
@@ -23,6 +24,7 @@ pub mod model;
 pub mod sequence;
 pub mod sphere;
 
+pub use aligned::Aligned;
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
 pub use matcher::{Database, Match};

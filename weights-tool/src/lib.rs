@@ -8,6 +8,7 @@ pub mod database;
 pub mod dataset;
 pub mod db;
 pub mod eval;
+pub mod emit_rs;
 pub mod features;
 pub mod fold;
 pub mod fuzzing;

@@ -7,6 +7,7 @@ pub mod gather;
 pub mod gemm;
 pub mod int8;
 pub mod pool;
+pub mod rows;
 #[cfg(test)]
 pub(crate) mod test_rng;
 pub mod vector;
