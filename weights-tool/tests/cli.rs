@@ -410,7 +410,7 @@ fn inspect_table_has_one_row_per_op() {
         "{table}"
     );
     assert!(
-        lines[1].contains("input [3, 64, 128], descriptor 64"),
+        lines[1].contains("input [3, 64, 128] (24576 f32), descriptor 64"),
         "{table}"
     );
     let header = lines
