@@ -72,6 +72,7 @@ pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
         input_size: model.input_size,
         points: 4096,
         no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
     };
     let mut calib = image_inputs(&golden(model.calibration))?;
     ensure!(
