@@ -62,7 +62,11 @@ fn check(checkpoint: &str, expected: &str, image: bool, precision: Precision) ->
     };
     let got = embed_all(&AlignedBytes::new(&blob), &inputs).unwrap();
     let (shape, want) = read_f32(&demo(expected)).unwrap();
-    assert_eq!(got.len(), want.len(), "{checkpoint}: descriptor count x size");
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{checkpoint}: descriptor count x size"
+    );
     let a = agreement(&got, &want, shape[1]);
     let min_cos = got
         .chunks_exact(shape[1])

@@ -29,8 +29,9 @@
 //! Section 0 holds the op list ([`DType::Ops`]: records of [`OP_RECORD_BYTES`]
 //! bytes, see [`crate::graph`]); the others hold weights and spherical tables
 //! that ops refer to by section index. Every section is aligned to 16 bytes
-//! relative to the blob start, and the blob itself must sit at a 16-byte aligned
-//! address, so weights are read in place (zero copy) from flash.
+//! relative to the blob start (the writer aligns them to 64), and
+//! [`crate::Model::from_blob`] takes the blob at a [`crate::aligned::ALIGN`]
+//! (64) byte aligned address, so weights are read in place (zero copy) from flash.
 //!
 //! # Versions
 //!

@@ -161,8 +161,9 @@ pub fn run(opts: &Options) -> Result<Report> {
     };
     let (image_blob, _, _) = convert_int8(&opts.image_checkpoint, &import, &calib_images, true)
         .with_context(|| format!("converting {}", opts.image_checkpoint.display()))?;
-    let (point_blob, _, _) = convert_int8(&opts.point_checkpoint, &import, &calib_submaps, false)
-        .with_context(|| format!("converting {}", opts.point_checkpoint.display()))?;
+    let (point_blob, _, _) =
+        convert_int8(&opts.point_checkpoint, &import, &calib_submaps, false)
+            .with_context(|| format!("converting {}", opts.point_checkpoint.display()))?;
     let image_blob = AlignedBytes::new(&image_blob);
     let point_blob = AlignedBytes::new(&point_blob);
     let t_convert = t1.elapsed();

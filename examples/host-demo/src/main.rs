@@ -113,7 +113,7 @@ fn main() -> Result<ExitCode> {
     println!("map of the result: {}", cli.map.display());
     if let Some(min) = cli.min_recall {
         let got = pct(rc.at(1));
-        if !(got >= min) {
+        if got.is_nan() || got < min {
             eprintln!("recall@1 {got:.1} % is below --min-recall {min} %");
             return Ok(ExitCode::FAILURE);
         }

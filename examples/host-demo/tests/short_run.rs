@@ -33,7 +33,10 @@ fn short_main_job_localizes() {
         report.recall.chance
     );
     let flash: usize = report.flash_bytes.iter().sum();
-    assert!(flash <= 2 << 20, "blobs and database take {flash} B of flash");
+    assert!(
+        flash <= 2 << 20,
+        "blobs and database take {flash} B of flash"
+    );
     assert!(
         report.image_arena_bytes <= 512 << 10,
         "image arena {} B",
