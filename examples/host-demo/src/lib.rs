@@ -102,7 +102,10 @@ fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
         .collect()
 }
 
-/// `n` training-split mapping poses, evenly spread along the drive.
+/// `n` training-split mapping poses, evenly spread along the drive: the
+/// ones `train_demo.py` writes as `host-tests/golden/demo/calib_*.npy`
+/// (`linspace(0, len - 1, n)` rounded), so the main job's blobs are the ones
+/// `convert --calib` makes from those files.
 fn calibration_poses(world: &World, n: usize) -> Vec<Pose> {
     let train: Vec<Pose> = world
         .poses_of(Traversal::Map)
@@ -110,8 +113,14 @@ fn calibration_poses(world: &World, n: usize) -> Vec<Pose> {
         .filter(|p| p.split == Split::Train)
         .copied()
         .collect();
-    let n = n.min(train.len()).max(1);
-    (0..n).map(|i| train[i * train.len() / n]).collect()
+    if train.len() < 2 {
+        return train;
+    }
+    let n = n.min(train.len()).max(2);
+    let last = (train.len() - 1) as f64;
+    (0..n)
+        .map(|i| train[(i as f64 * last / (n - 1) as f64).round() as usize])
+        .collect()
 }
 
 fn xyz(submap: &[[f32; 4]]) -> Vec<f32> {
