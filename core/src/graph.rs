@@ -423,7 +423,7 @@ impl<'a> Graph<'a> {
     fn region(&self, offset: u32, bytes: usize) -> Result<Region> {
         let offset = offset as usize;
         let end = offset.checked_add(bytes).ok_or(Error::BadGraph)?;
-        if offset % ALIGN != 0 || end > self.blob.header().arena_bytes || bytes == 0 {
+        if !offset.is_multiple_of(ALIGN) || end > self.blob.header().arena_bytes || bytes == 0 {
             return Err(Error::BadGraph);
         }
         Ok((offset, bytes))
@@ -477,7 +477,7 @@ impl<'a> Graph<'a> {
             k: (g & 0xFF) as usize,
             stride: ((g >> 8) & 0xFF) as usize,
         };
-        if geom.k == 0 || geom.stride == 0 || geom.k % 2 == 0 || g >> 24 != 0 {
+        if geom.k == 0 || geom.stride == 0 || geom.k.is_multiple_of(2) || g >> 24 != 0 {
             return Err(Error::BadGraph);
         }
         Ok(geom)

@@ -7,10 +7,6 @@
 #![no_std]
 #![deny(missing_docs)]
 #![deny(clippy::undocumented_unsafe_blocks)]
-// With rust-version 1.89 clippy suggests `is_multiple_of` for every `x % n == 0`;
-// the alignment and shape checks read as they are (switching them touches
-// format.rs, which is being split).
-#![allow(clippy::manual_is_multiple_of)]
 
 pub mod aligned;
 pub mod arena;

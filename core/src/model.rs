@@ -6,7 +6,8 @@ use crate::error::{Error, Result};
 use crate::format::{Blob, Branch, Header};
 
 // The format's section and arena alignments divide the one alignment.
-const _: () = assert!(ALIGN % crate::format::ALIGN == 0 && ALIGN == crate::format::ARENA_ALIGN);
+const _: () =
+    assert!(ALIGN.is_multiple_of(crate::format::ALIGN) && ALIGN == crate::format::ARENA_ALIGN);
 use crate::graph::Graph;
 
 /// A validated model, borrowing its blob (typically `&'static` flash).

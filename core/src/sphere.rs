@@ -275,7 +275,7 @@ impl<'a> NearestTable<'a> {
             != records
                 .checked_mul(NEAREST_ROW_WORDS)
                 .ok_or(Error::BadTable)?
-            || exceptions.len() % EXCEPTION_WORDS != 0
+            || !exceptions.len().is_multiple_of(EXCEPTION_WORDS)
         {
             return Err(Error::BadTable);
         }

@@ -200,7 +200,7 @@ pub fn check_prefix(bytes: &[u8], kind: &Kind) -> Result<u32> {
     if crc32_skipping(bytes, field::CRC) != read_u32(bytes, field::CRC)? {
         return Err(Error::BadChecksum);
     }
-    if (bytes.as_ptr() as usize) % ALIGN != 0 {
+    if !(bytes.as_ptr() as usize).is_multiple_of(ALIGN) {
         return Err(Error::Misaligned);
     }
     if cfg!(target_endian = "big") {

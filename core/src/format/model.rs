@@ -296,7 +296,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         elems
             .and_then(|e| e.checked_mul(size))
             .and_then(|b| b.checked_add(offset))
-            .is_some_and(|end| end <= header.arena_bytes && offset % ALIGN == 0)
+            .is_some_and(|end| end <= header.arena_bytes && offset.is_multiple_of(ALIGN))
     };
     if !dims_ok
         || header.descriptor_len == 0

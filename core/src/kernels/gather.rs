@@ -49,7 +49,7 @@ pub fn gather_patches(
     taps: usize,
     patch: &mut [f32],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || idx.len() % taps != 0 {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
@@ -93,7 +93,7 @@ pub fn gather_patches_filled<T: Copy>(
     fill: &[T],
     patch: &mut [T],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || fill.len() != c || idx.len() % taps != 0 {
+    if taps == 0 || c == 0 || fill.len() != c || !idx.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;

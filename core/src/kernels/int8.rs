@@ -1151,7 +1151,7 @@ pub fn gather_patches_i8(
     fill: i8,
     patch: &mut [i8],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || idx.len() % taps != 0 {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
@@ -1192,7 +1192,7 @@ pub fn max_pool_row_i8(
     taps: usize,
     out: &mut [i8],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || idx.len() % taps != 0 {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
@@ -1241,7 +1241,11 @@ pub fn bilinear_max_pool_row_i8(
     taps: usize,
     out: &mut [i8],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || taps_row.len() % taps != 0 || !(-128..=127).contains(&zero_point) {
+    if taps == 0
+        || c == 0
+        || !taps_row.len().is_multiple_of(taps)
+        || !(-128..=127).contains(&zero_point)
+    {
         return Err(Error::BadGraph);
     }
     let out_w = taps_row.len() / taps;
@@ -1447,7 +1451,7 @@ mod tests {
         ];
         for i in 0..200_000u32 {
             let pick = |rng: &mut Rng| {
-                if rng.next() % 4 == 0 {
+                if rng.next().is_multiple_of(4) {
                     specials[(rng.next() % specials.len() as u32) as usize]
                 } else {
                     rng.next() as i32 >> (rng.next() % 32)
@@ -1478,7 +1482,7 @@ mod tests {
     fn check_case(m: usize, k: usize, n: usize, rng: &mut Rng) {
         let a = rng.i8s(m * k);
         let mut b = rng.i8s(n * k);
-        if rng.next() % 2 == 0 {
+        if rng.next().is_multiple_of(2) {
             // Symmetric weights as the scheme produces.
             b.iter_mut().for_each(|w| *w = (*w).max(-127));
         }
@@ -1497,7 +1501,7 @@ mod tests {
                     1 => 0,
                     _ => rng.range(-14, -4),
                 };
-                let mult = if rng.next() % 16 == 0 {
+                let mult = if rng.next().is_multiple_of(16) {
                     0
                 } else {
                     rng.range(1 << 30, i32::MAX)
@@ -1857,7 +1861,7 @@ mod tests {
                 let wy = (rng.next() % 1000) as f32 / 1000.0;
                 let mut idx = [0u32; 4];
                 for i in &mut idx {
-                    *i = if rng.next() % 5 == 0 {
+                    *i = if rng.next().is_multiple_of(5) {
                         OUTSIDE
                     } else {
                         rng.next() % 6

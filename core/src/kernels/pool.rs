@@ -14,7 +14,7 @@ pub fn max_pool_row(
     taps: usize,
     out: &mut [f32],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || idx.len() % taps != 0 || out.len() != idx.len() / taps * c {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) || out.len() != idx.len() / taps * c {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
@@ -43,7 +43,11 @@ pub fn bilinear_max_pool_row(
     taps: usize,
     out: &mut [f32],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || taps_row.len() % taps != 0 || out.len() != taps_row.len() / taps * c {
+    if taps == 0
+        || c == 0
+        || !taps_row.len().is_multiple_of(taps)
+        || out.len() != taps_row.len() / taps * c
+    {
         return Err(Error::BadGraph);
     }
     let out_w = taps_row.len() / taps;

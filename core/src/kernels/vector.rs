@@ -27,7 +27,7 @@ pub fn sigmoid(x: f32) -> f32 {
 
 /// `out[c]` = maximum over rows of `src[row][c]`; `src` is `[rows][c]`.
 pub fn max_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
-    if c == 0 || out.len() != c || src.len() % c != 0 || src.is_empty() {
+    if c == 0 || out.len() != c || !src.len().is_multiple_of(c) || src.is_empty() {
         return Err(Error::BadGraph);
     }
     out.fill(f32::NEG_INFINITY);
@@ -39,7 +39,7 @@ pub fn max_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
 
 /// `out[c]` = mean over rows of `src[row][c]`; `src` is `[rows][c]`.
 pub fn mean_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
-    if c == 0 || out.len() != c || src.len() % c != 0 || src.is_empty() {
+    if c == 0 || out.len() != c || !src.len().is_multiple_of(c) || src.is_empty() {
         return Err(Error::BadGraph);
     }
     out.fill(0.0);
@@ -53,7 +53,7 @@ pub fn mean_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
 
 /// Scales every row of `x` (`[rows][c]`) channel-wise by `s` (`[c]`).
 pub fn scale_rows(x: &mut [f32], s: &[f32]) -> Result<()> {
-    if s.is_empty() || x.len() % s.len() != 0 {
+    if s.is_empty() || !x.len().is_multiple_of(s.len()) {
         return Err(Error::BadGraph);
     }
     for row in x.chunks_exact_mut(s.len()) {

@@ -651,7 +651,7 @@ mod tests {
 
     fn case(n: usize, c: usize, k: usize, rng: &mut Rng) -> Case {
         let zp = rng.below(200) as i32 - 100;
-        let per_channel = rng.next() % 2 == 0;
+        let per_channel = rng.next().is_multiple_of(2);
         Case {
             q: rng.i8s(n * c),
             features: (0..c)
