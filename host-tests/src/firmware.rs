@@ -20,7 +20,7 @@ use crate::{golden, image_inputs, read_u8};
 /// images (`.npy` u8 `[m, H, W, 3]`, the first [`CALIBRATION`] used) and
 /// query images (same form, the first [`QUERIES`] bundled).
 pub struct FirmwareModel {
-    /// Checkpoint in `host-tests/golden/`.
+    /// Checkpoint, relative to `host-tests/golden/`.
     pub checkpoint: &'static str,
     /// Input height and width.
     pub input_size: (usize, usize),
@@ -30,16 +30,18 @@ pub struct FirmwareModel {
     pub queries: &'static str,
 }
 
-/// The model of the firmware example (swap this line for another model).
+/// The model of the firmware example (swap this line for another model): the
+/// demo AE-Spherical image model, calibrated on the training places the main
+/// job calibrates on, so the firmware's descriptors are the main job's.
 pub const MODEL: FirmwareModel = FirmwareModel {
-    checkpoint: "image_ae_spherical.pth.tar",
+    checkpoint: "../../examples/demo-world/models/image_ae_spherical.pth.tar",
     input_size: (64, 128),
-    calibration: "extra_images.npy",
-    queries: "images.npy",
+    calibration: "demo/calib_images.npy",
+    queries: "demo/images.npy",
 };
 
 /// Calibration images used.
-pub const CALIBRATION: usize = 24;
+pub const CALIBRATION: usize = 16;
 /// Query images bundled into the firmware (few, to keep the QEMU run short).
 pub const QUERIES: usize = 3;
 
