@@ -287,6 +287,9 @@ pub fn write_map(report: &Report, path: &Path) -> Result<()> {
         let colour = if ok { [40, 200, 70] } else { [230, 60, 40] };
         picture.dot(truth[0], truth[1], 2.5, colour);
     }
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     picture
         .image
         .save(path)
