@@ -3,10 +3,13 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use serde_json::Value;
 use tempfile::TempDir;
+
+mod common;
+use common::{golden, run};
 
 /// Image input size of the golden image models.
 const SIZE: &str = "64x128";
@@ -15,21 +18,6 @@ const POINTS: &str = "512";
 
 // ---------------------------------------------------------------------------
 // helpers
-
-/// A file of `host-tests/golden`.
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../host-tests/golden")
-        .join(name)
-}
-
-/// Runs the tool with `args` (in the current directory; all paths are absolute).
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_weights-tool"))
-        .args(args)
-        .output()
-        .expect("running weights-tool")
-}
 
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()

@@ -4,29 +4,18 @@
 //! `host-tests/golden/extra_*.npy`) and the small golden models.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use serde_json::Value;
 use tempfile::TempDir;
 
+mod common;
+use common::{golden, run};
+
 /// Map places (each with one query).
 const PLACES: usize = 12;
 /// First golden scene used (the retrieval part of `extra_*.npy`).
 const FIRST_SCENE: usize = 24;
-
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../host-tests/golden")
-        .join(name)
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_weights-tool"))
-        .args(args)
-        .output()
-        .expect("running weights-tool")
-}
 
 fn run_ok(args: &[&str]) -> String {
     let o = run(args);
