@@ -36,8 +36,9 @@ pub struct Options {
     pub point_checkpoint: PathBuf,
     /// Localize only the first this many queries of the held-out drive.
     pub max_queries: Option<usize>,
-    /// Training-split places used to calibrate the int8 blobs.
-    pub calibration: usize,
+    /// The int8 blobs are calibrated on the training places of the mapping
+    /// drive whose id is a multiple of this (2: 164 places, every other one).
+    pub calibration_stride: u32,
     /// The sequence filter's likelihood temperature (descriptor distance).
     pub temperature: f32,
 }
@@ -48,7 +49,7 @@ impl Default for Options {
             image_checkpoint: model_path("image_ae_spherical.pth.tar"),
             point_checkpoint: model_path("point_ae_spherical.ckpt"),
             max_queries: None,
-            calibration: 16,
+            calibration_stride: 2,
             temperature: 0.02,
         }
     }
@@ -102,24 +103,17 @@ fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
         .collect()
 }
 
-/// `n` training-split mapping poses, evenly spread along the drive: the
-/// ones `train_demo.py` writes as `host-tests/golden/demo/calib_*.npy`
-/// (`linspace(0, len - 1, n)` rounded), so the main job's blobs are the ones
-/// `convert --calib` makes from those files.
-fn calibration_poses(world: &World, n: usize) -> Vec<Pose> {
-    let train: Vec<Pose> = world
+/// The training places of the mapping drive whose id is a multiple of
+/// `stride`: the inputs `convert --calib` takes in the README's recall-table
+/// commands, so the main job's blobs are the ones those commands make. With
+/// 16 places instead of 164, int8 recall@1 of the ResNet run was 1.5 points
+/// below f32's.
+fn calibration_poses(world: &World, stride: u32) -> Vec<Pose> {
+    world
         .poses_of(Traversal::Map)
         .iter()
-        .filter(|p| p.split == Split::Train)
+        .filter(|p| p.split == Split::Train && p.id % stride.max(1) == 0)
         .copied()
-        .collect();
-    if train.len() < 2 {
-        return train;
-    }
-    let n = n.min(train.len()).max(2);
-    let last = (train.len() - 1) as f64;
-    (0..n)
-        .map(|i| train[(i as f64 * last / (n - 1) as f64).round() as usize])
         .collect()
 }
 
@@ -142,7 +136,7 @@ pub fn run(opts: &Options) -> Result<Report> {
     if let Some(n) = opts.max_queries {
         queries.truncate(n);
     }
-    let calib = calibration_poses(&world, opts.calibration);
+    let calib = calibration_poses(&world, opts.calibration_stride);
     let render = |poses: &[Pose]| -> Vec<Vec<u8>> {
         poses
             .par_iter()
