@@ -569,11 +569,17 @@ use vnni as kernel;
 ))]
 use sse2 as kernel;
 
-#[cfg(not(all(
-    target_arch = "x86_64",
-    any(
-        target_feature = "sse2",
-        all(target_feature = "avx512vnni", target_feature = "avx512bw")
+#[cfg(panoloc_arm_dsp)]
+use super::qgemm_dsp as kernel;
+
+#[cfg(not(any(
+    panoloc_arm_dsp,
+    all(
+        target_arch = "x86_64",
+        any(
+            target_feature = "sse2",
+            all(target_feature = "avx512vnni", target_feature = "avx512bw")
+        )
     )
 )))]
 use portable as kernel;
@@ -610,6 +616,11 @@ fn drive(
     ))]
     if k <= vnni::SMALL_K_MAX {
         vnni::drive_small_k(m, k, n, a, b, bias, emit);
+        return;
+    }
+    #[cfg(panoloc_arm_dsp)]
+    if m >= 2 {
+        kernel::drive_row_pairs(m, k, n, a, b, bias, emit);
         return;
     }
     let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;

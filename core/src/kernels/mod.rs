@@ -7,6 +7,8 @@ pub mod gather;
 pub mod gemm;
 pub mod int8;
 pub mod pool;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod qgemm_dsp;
 pub mod rows;
 #[cfg(test)]
 pub(crate) mod test_rng;

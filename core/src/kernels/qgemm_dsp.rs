@@ -1,0 +1,509 @@
+//! Int8 GEMM micro-kernels for Cortex-M cores with the DSP extension
+//! (ARMv7E-M: Cortex-M4, M7), the `kernel` of [`super::int8`]'s blocked
+//! driver on those targets. Same interface as its portable kernel
+//! (`MR`, `NR`, `NR1`, `NAME`, `column_offset`, `tile`).
+//!
+//! # Arithmetic
+//!
+//! A step takes 4 bytes (one word) of each row. `SXTB16` sign-extends bytes
+//! 0 and 2 of a word into its two halfwords and `SXTB16 .., ROR #8` bytes 1
+//! and 3; `SMLAD` adds both halfword products of two such words to an
+//! accumulator. Applying the same split to a row of `a` and a row of `b`,
+//!
+//! ```text
+//! acc += a0*b0 + a2*b2   (SMLAD of the two SXTB16)
+//! acc += a1*b1 + a3*b3   (SMLAD of the two SXTB16 ROR #8)
+//! ```
+//!
+//! Every product is exact (`|a * b| <= 2^14`) and `SMLAD`'s sum is taken
+//! modulo 2^32 (it only sets the sticky Q flag on overflow), so the result is
+//! the wrapping dot product, bit-identical to the scalar reference whatever
+//! the order. The last `k % 4` bytes are a scalar loop.
+//!
+//! The `2 x 2` tile keeps 4 accumulators, 4 row pointers and 6 halfword-pair
+//! temporaries in registers: per 4 bytes, 4 loads, 8 `SXTB16` and 8 `SMLAD`
+//! for 16 MACs. The instructions are one-line `asm!` wrappers
+//! (`core::arch::arm`'s DSP intrinsics are unstable); the loops are Rust, so
+//! LLVM allocates the registers.
+//!
+//! # Selection
+//!
+//! `target_feature = "dsp"` is unstable on ARM, so stable Rust never sets
+//! that cfg; `core/build.rs` sets `panoloc_arm_dsp` for the ARMv7E-M
+//! targets (`thumbv7em-*`), which always have the extension. Host test
+//! builds compile this module with a Rust model of the three instructions
+//! (bit for bit as the Architecture Reference Manual defines them), so the
+//! loops are unit-tested against the scalar reference on the host too; the
+//! firmware test (`host-tests/tests/firmware.rs`) runs the real instructions
+//! under QEMU, bit-exact against the host.
+
+/// Rows of `a` per tile.
+pub const MR: usize = 2;
+/// Columns of `c` per tile.
+pub const NR: usize = 2;
+/// Columns per single-row tile.
+pub const NR1: usize = 4;
+
+/// Kernel name.
+pub const NAME: &str = "arm-dsp";
+
+/// The kernel needs no offset correction.
+#[inline(always)]
+pub fn column_offset(_b_row: &[i8]) -> i32 {
+    0
+}
+
+/// Bytes of `k` per chunk of the expanded row pair (its buffer, `xq` in
+/// [`drive_row_pairs`], is `4 * KC` bytes of stack).
+const KC: usize = 512;
+/// Columns per block of [`drive_row_pairs`] (its accumulators are
+/// `2 * NB` `i32`s of stack).
+const NB: usize = 128;
+
+/// The driver of this kernel for `m >= 2` (same contract as the generic
+/// `super::int8` driver: calls `emit(i, j0, acc)` with `acc[jj]` =
+/// `bias[j0 + jj] + sum_p a[i][p] * b[j0 + jj][p]`, wrapping, for every row
+/// `i` and column block `j0`; shapes already checked).
+///
+/// Rows go in pairs (the odd last row paired with itself). The whole words
+/// of a pair, `KC` bytes at a time, are sign-extended once into `xq` as
+/// halfword pairs (per 4 bytes: `[a0 even, a1 even, a0 odd, a1 odd]`, see
+/// the module doc); then [`pair_dots`] runs over every pair of columns,
+/// whose weight rows are contiguous in `b`. Per 4 bytes and `2 x 2` outputs
+/// that is 2 `LDRD`, 3 `LDR`, 4 `SXTB16` and 8 `SMLAD` (1.19 instructions
+/// per MAC with the loop), plus the expansion, shared by all columns. The
+/// `k % 4` tail bytes are a scalar loop.
+pub fn drive_row_pairs(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    mut emit: impl FnMut(usize, usize, &[i32]),
+) {
+    let full = k / 4 * 4;
+    let mut xq = [0u32; KC];
+    let mut acc = [[0i32; NB]; 2];
+    let mut i0 = 0;
+    while i0 < m {
+        let i1 = if i0 + 1 < m { i0 + 1 } else { i0 };
+        let (a0, a1) = (row(a, i0, k), row(a, i1, k));
+        let mut j0 = 0;
+        while j0 < n {
+            let nb = NB.min(n - j0);
+            let [acc0, acc1] = &mut acc;
+            let (Some(acc0), Some(acc1)) = (acc0.get_mut(..nb), acc1.get_mut(..nb)) else {
+                return;
+            };
+            let col_bias = bias.get(j0..).unwrap_or(&[]);
+            for ((s0, s1), &bj) in acc0.iter_mut().zip(acc1.iter_mut()).zip(col_bias) {
+                *s0 = bj;
+                *s1 = bj;
+            }
+            let mut p0 = 0;
+            while p0 < full {
+                let len = KC.min(full - p0);
+                let xq = xq.get_mut(..len).unwrap_or(&mut []);
+                expand_pair(sub(a0, p0, len), sub(a1, p0, len), xq);
+                let mut jj = 0;
+                while jj < nb {
+                    let start = (j0 + jj) * k + p0;
+                    let pair = jj + 1 < nb;
+                    // Column jj's bytes at 0, column jj + 1's at `stride`
+                    // (the last odd column is paired with itself).
+                    let stride = if pair { k } else { 0 };
+                    let y = b.get(start..start + stride + len).unwrap_or(&[]);
+                    let t = pair_dots(xq, y, stride);
+                    if let (Some(s0), Some(s1)) = (acc0.get_mut(jj), acc1.get_mut(jj)) {
+                        *s0 = s0.wrapping_add(t[0]);
+                        *s1 = s1.wrapping_add(t[2]);
+                    }
+                    if let (true, Some(s0), Some(s1)) = (pair, acc0.get_mut(jj + 1), acc1.get_mut(jj + 1)) {
+                        *s0 = s0.wrapping_add(t[1]);
+                        *s1 = s1.wrapping_add(t[3]);
+                    }
+                    jj += 2;
+                }
+                p0 += len;
+            }
+            if full < k {
+                let (t0, t1) = (a0.get(full..).unwrap_or(&[]), a1.get(full..).unwrap_or(&[]));
+                for (jj, (s0, s1)) in acc0.iter_mut().zip(acc1.iter_mut()).enumerate() {
+                    let y = row(b, j0 + jj, k).get(full..).unwrap_or(&[]);
+                    *s0 = s0.wrapping_add(dot_bytes(t0, y));
+                    *s1 = s1.wrapping_add(dot_bytes(t1, y));
+                }
+            }
+            emit(i0, j0, acc0);
+            if i1 != i0 {
+                emit(i1, j0, acc1);
+            }
+            j0 += nb;
+        }
+        i0 += 2;
+    }
+}
+
+/// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
+#[inline(always)]
+fn row(x: &[i8], i: usize, len: usize) -> &[i8] {
+    sub(x, i * len, len)
+}
+
+/// `x[at .. at + len]`, or empty if out of range.
+#[inline(always)]
+fn sub(x: &[i8], at: usize, len: usize) -> &[i8] {
+    x.get(at..at + len).unwrap_or(&[])
+}
+
+/// Sign-extends the whole words of the row pair `a0`, `a1` (equally long)
+/// into `xq` (`a0.len()` words): per word `[SXTB16(a0), SXTB16(a1),
+/// SXTB16(a0, ROR 8), SXTB16(a1, ROR 8)]`.
+#[inline(always)]
+fn expand_pair(a0: &[i8], a1: &[i8], xq: &mut [u32]) {
+    let (w0, _) = a0.as_chunks::<4>();
+    let (w1, _) = a1.as_chunks::<4>();
+    let (dst, _) = xq.as_chunks_mut::<4>();
+    for ((d, x0), x1) in dst.iter_mut().zip(w0).zip(w1) {
+        let (x0, x1) = (word(x0), word(x1));
+        *d = [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)];
+    }
+}
+
+/// The `2 x 2` dot products `[a0.y0, a0.y1, a1.y0, a1.y1]` (wrapping) over
+/// `xq.len() / 4` words: `xq` is an expanded row pair ([`expand_pair`]),
+/// `y` holds column 0's bytes from 0 and column 1's from `stride` (each
+/// `xq.len()` bytes). Zeros if `y` is too short.
+#[inline(always)]
+fn pair_dots(xq: &[u32], y: &[i8], stride: usize) -> [i32; 4] {
+    let steps = xq.len() / 4;
+    let mut c = [0i32; 4];
+    let need = stride.checked_add(4 * steps);
+    if steps == 0 || need.is_none_or(|need| y.len() < need) {
+        return c;
+    }
+    pair_dots_unchecked(xq, y, stride, steps, &mut c);
+    c
+}
+
+/// [`pair_dots`] after its checks (`steps >= 1` words, `xq.len() >= 4 *
+/// steps`, `y.len() >= stride + 4 * steps`): one loop of inline assembly,
+/// 19 instructions per 4 bytes.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mut [i32; 4]) {
+    let [mut c00, mut c01, mut c10, mut c11] = *c;
+    // SAFETY: per step the loop reads 16 bytes of `xq` (two `LDRD`, word
+    // aligned as `xq` is `[u32]`), `steps` steps: `4 * steps <= xq.len()`
+    // words; and the words at `4 s` and `stride + 4 s` of `y` (`LDR`,
+    // unaligned allowed on ARMv7-M), the last ending at `stride + 4 *
+    // steps <= y.len()`. `off = stride - 4` (wrapping) addresses column 1
+    // after the post-increment of `pb`. `steps >= 1`, so the count-down
+    // ends. Only registers and the flags are written.
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldr {y}, [{pb}], #4",
+            "sxtb16 {t}, {y}",
+            "smlad {c00}, {xa}, {t}, {c00}",
+            "smlad {c10}, {xb}, {t}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {y}, {y}, ror #8",
+            "sxtb16 {t}, {t}",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "smlad {c00}, {xa}, {y}, {c00}",
+            "smlad {c10}, {xb}, {y}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {t}, {t}, ror #8",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            pa = inout(reg) xq.as_ptr() => _,
+            pb = inout(reg) y.as_ptr() => _,
+            off = in(reg) stride.wrapping_sub(4),
+            n = inout(reg) steps => _,
+            c00 = inout(reg) c00,
+            c01 = inout(reg) c01,
+            c10 = inout(reg) c10,
+            c11 = inout(reg) c11,
+            xa = out(reg) _,
+            xb = out(reg) _,
+            y = out(reg) _,
+            t = out(reg) _,
+            options(nostack, readonly),
+        );
+    }
+    *c = [c00, c01, c10, c11];
+}
+
+/// Host model of the assembly loop of [`pair_dots_unchecked`] (same reads,
+/// same instruction semantics).
+#[cfg(not(panoloc_arm_dsp))]
+fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mut [i32; 4]) {
+    let at = |p: usize| y.get(p..p + 4).map_or(0, |w| u32::from_le_bytes([w[0] as u8, w[1] as u8, w[2] as u8, w[3] as u8]));
+    for (s, x) in xq.chunks_exact(4).take(steps).enumerate() {
+        let (y0, y1) = (at(4 * s), at(stride + 4 * s));
+        c[0] = smlad(x[2], sxtb16_ror8(y0), smlad(x[0], sxtb16(y0), c[0]));
+        c[2] = smlad(x[3], sxtb16_ror8(y0), smlad(x[1], sxtb16(y0), c[2]));
+        c[1] = smlad(x[2], sxtb16_ror8(y1), smlad(x[0], sxtb16(y1), c[1]));
+        c[3] = smlad(x[3], sxtb16_ror8(y1), smlad(x[1], sxtb16(y1), c[3]));
+    }
+}
+
+/// `out[r][c] = sum_p a[r][p] * b[c][p]` (wrapping) over `p < k`; rows
+/// shorter than `k` give zeros.
+#[inline(never)]
+pub fn tile<const R: usize, const C: usize>(
+    a: &[&[i8]; R],
+    b: &[&[i8]; C],
+    k: usize,
+) -> [[i32; C]; R] {
+    let mut out = [[0i32; C]; R];
+    let a: [&[i8]; R] = core::array::from_fn(|r| a[r].get(..k).unwrap_or(&[]));
+    let b: [&[i8]; C] = core::array::from_fn(|c| b[c].get(..k).unwrap_or(&[]));
+    if a.iter().chain(b.iter()).any(|x| x.len() != k) {
+        return out;
+    }
+    match (a.as_slice(), b.as_slice()) {
+        ([a0, a1], [b0, b1]) => {
+            let t = tile_2x2(a0, a1, b0, b1);
+            for (o, t) in out.iter_mut().flatten().zip(t) {
+                *o = t;
+            }
+        }
+        ([a0], [b0, b1, b2, b3]) => {
+            let t = tile_1x4(a0, [b0, b1, b2, b3]);
+            for (o, t) in out.iter_mut().flatten().zip(t) {
+                *o = t;
+            }
+        }
+        _ => {
+            for (out_r, ar) in out.iter_mut().zip(&a) {
+                for (o, bc) in out_r.iter_mut().zip(&b) {
+                    *o = dot(ar, bc);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The `2 x 2` tile of rows of length `k` (all four equally long):
+/// `[a0.b0, a0.b1, a1.b0, a1.b1]`.
+#[inline(always)]
+fn tile_2x2(a0: &[i8], a1: &[i8], b0: &[i8], b1: &[i8]) -> [i32; 4] {
+    let (w_a0, t_a0) = a0.as_chunks::<4>();
+    let (w_a1, t_a1) = a1.as_chunks::<4>();
+    let (w_b0, t_b0) = b0.as_chunks::<4>();
+    let (w_b1, t_b1) = b1.as_chunks::<4>();
+    let mut acc = [0i32; 4];
+    for (((x0, x1), y0), y1) in w_a0.iter().zip(w_a1).zip(w_b0).zip(w_b1) {
+        let (x0, x1, y0, y1) = (word(x0), word(x1), word(y0), word(y1));
+        let (x0e, x0o) = (sxtb16(x0), sxtb16_ror8(x0));
+        let (x1e, x1o) = (sxtb16(x1), sxtb16_ror8(x1));
+        let (y0e, y0o) = (sxtb16(y0), sxtb16_ror8(y0));
+        acc[0] = smlad(x0o, y0o, smlad(x0e, y0e, acc[0]));
+        acc[2] = smlad(x1o, y0o, smlad(x1e, y0e, acc[2]));
+        let (y1e, y1o) = (sxtb16(y1), sxtb16_ror8(y1));
+        acc[1] = smlad(x0o, y1o, smlad(x0e, y1e, acc[1]));
+        acc[3] = smlad(x1o, y1o, smlad(x1e, y1e, acc[3]));
+    }
+    let pairs = [(t_a0, t_b0), (t_a0, t_b1), (t_a1, t_b0), (t_a1, t_b1)];
+    for (s, (x, y)) in acc.iter_mut().zip(pairs) {
+        *s = s.wrapping_add(dot_bytes(x, y));
+    }
+    acc
+}
+
+/// The `1 x 4` tile of rows of length `k`: `[a.b0, a.b1, a.b2, a.b3]`.
+#[inline(always)]
+fn tile_1x4(a: &[i8], b: [&[i8]; 4]) -> [i32; 4] {
+    let (w_a, t_a) = a.as_chunks::<4>();
+    let [(w0, t0), (w1, t1), (w2, t2), (w3, t3)] = b.map(<[i8]>::as_chunks::<4>);
+    let mut acc = [0i32; 4];
+    for ((((x, y0), y1), y2), y3) in w_a.iter().zip(w0).zip(w1).zip(w2).zip(w3) {
+        let x = word(x);
+        let (xe, xo) = (sxtb16(x), sxtb16_ror8(x));
+        for (s, y) in acc.iter_mut().zip([y0, y1, y2, y3]) {
+            let y = word(y);
+            *s = smlad(xo, sxtb16_ror8(y), smlad(xe, sxtb16(y), *s));
+        }
+    }
+    for (s, y) in acc.iter_mut().zip([t0, t1, t2, t3]) {
+        *s = s.wrapping_add(dot_bytes(t_a, y));
+    }
+    acc
+}
+
+/// `sum_p x[p] * y[p]` (wrapping) over equally long rows, a word at a time.
+#[inline(always)]
+fn dot(x: &[i8], y: &[i8]) -> i32 {
+    let (wx, tx) = x.as_chunks::<4>();
+    let (wy, ty) = y.as_chunks::<4>();
+    let mut s = 0i32;
+    for (x, y) in wx.iter().zip(wy) {
+        let (x, y) = (word(x), word(y));
+        s = smlad(sxtb16_ror8(x), sxtb16_ror8(y), smlad(sxtb16(x), sxtb16(y), s));
+    }
+    s.wrapping_add(dot_bytes(tx, ty))
+}
+
+/// `sum_p x[p] * y[p]` (wrapping), a byte at a time (the `k % 4` tails).
+#[inline(always)]
+fn dot_bytes(x: &[i8], y: &[i8]) -> i32 {
+    x.iter()
+        .zip(y)
+        .fold(0i32, |s, (&x, &w)| s.wrapping_add(i32::from(x) * i32::from(w)))
+}
+
+/// Four bytes as a little-endian word (one unaligned `LDR`; ARMv7-M allows
+/// unaligned word loads).
+#[inline(always)]
+fn word(x: &[i8; 4]) -> u32 {
+    u32::from_le_bytes(x.map(|b| b as u8))
+}
+
+/// `SXTB16 rd, rm`: bytes 0 and 2 of `x`, sign-extended to the low and high
+/// halfwords.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn sxtb16(x: u32) -> u32 {
+    let r: u32;
+    // SAFETY: a register-only DSP instruction of ARMv7E-M (the targets
+    // `panoloc_arm_dsp` is set for); it reads `x`, writes `r` and nothing
+    // else, flags included.
+    unsafe {
+        core::arch::asm!(
+            "sxtb16 {r}, {x}",
+            r = lateout(reg) r,
+            x = in(reg) x,
+            options(pure, nomem, nostack, preserves_flags),
+        );
+    }
+    r
+}
+
+/// `SXTB16 rd, rm, ROR #8`: bytes 1 and 3 of `x`, sign-extended to the low
+/// and high halfwords.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn sxtb16_ror8(x: u32) -> u32 {
+    let r: u32;
+    // SAFETY: as in `sxtb16`.
+    unsafe {
+        core::arch::asm!(
+            "sxtb16 {r}, {x}, ror #8",
+            r = lateout(reg) r,
+            x = in(reg) x,
+            options(pure, nomem, nostack, preserves_flags),
+        );
+    }
+    r
+}
+
+/// `SMLAD rd, rn, rm, ra`: `acc + lo(x) * lo(y) + hi(x) * hi(y)` with the
+/// halfwords signed, modulo 2^32.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn smlad(x: u32, y: u32, acc: i32) -> i32 {
+    let r: i32;
+    // SAFETY: a register-only DSP instruction of ARMv7E-M; it reads `x`,
+    // `y`, `acc`, writes `r` and may set the sticky Q flag (so no
+    // `preserves_flags`), nothing else.
+    unsafe {
+        core::arch::asm!(
+            "smlad {r}, {x}, {y}, {acc}",
+            r = lateout(reg) r,
+            x = in(reg) x,
+            y = in(reg) y,
+            acc = in(reg) acc,
+            options(pure, nomem, nostack),
+        );
+    }
+    r
+}
+
+/// Host model of `SXTB16` (for the unit tests).
+#[cfg(not(panoloc_arm_dsp))]
+fn sxtb16(x: u32) -> u32 {
+    let lo = x as u8 as i8 as i16 as u16;
+    let hi = (x >> 16) as u8 as i8 as i16 as u16;
+    u32::from(lo) | (u32::from(hi) << 16)
+}
+
+/// Host model of `SXTB16 .., ROR #8`.
+#[cfg(not(panoloc_arm_dsp))]
+fn sxtb16_ror8(x: u32) -> u32 {
+    sxtb16(x.rotate_right(8))
+}
+
+/// Host model of `SMLAD`.
+#[cfg(not(panoloc_arm_dsp))]
+fn smlad(x: u32, y: u32, acc: i32) -> i32 {
+    let (xl, xh) = (i32::from(x as i16), i32::from((x >> 16) as i16));
+    let (yl, yh) = (i32::from(y as i16), i32::from((y >> 16) as i16));
+    acc.wrapping_add(xl * yl).wrapping_add(xh * yh)
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::test_rng::Rng;
+    use std::vec::Vec;
+
+    fn reference(x: &[i8], y: &[i8]) -> i32 {
+        x.iter()
+            .zip(y)
+            .fold(0, |s, (&a, &b)| s.wrapping_add(i32::from(a) * i32::from(b)))
+    }
+
+    #[test]
+    fn dsp_instruction_models() {
+        assert_eq!(sxtb16(0x80_7f_ff_01), 0xff80_0001);
+        assert_eq!(sxtb16_ror8(0x80_7f_ff_01), 0x007f_ffff);
+        // (-1 * 3) + (2 * -4) + 10
+        assert_eq!(smlad(0x0002_ffff, 0xfffc_0003, 10), -1);
+        // Two products of 2^30 on top of i32::MAX: 2^32 - 1, modulo 2^32.
+        assert_eq!(smlad(0x8000_8000, 0x8000_8000, i32::MAX), -1);
+    }
+
+    /// Every tile shape the driver uses, and a generic one, against the
+    /// scalar dot product, with every `k % 4` and extreme bytes.
+    #[test]
+    fn dsp_tiles_match_reference() {
+        let mut rng = Rng(0x5eed_d5b0);
+        for k in (0..40).chain([147, 255, 576, 1153]) {
+            let rows: Vec<Vec<i8>> = (0..6)
+                .map(|i| match i {
+                    0 => std::vec![i8::MIN; k],
+                    _ => rng.i8s(k),
+                })
+                .collect();
+            let r = |i: usize| rows[i].as_slice();
+            let t = tile::<2, 2>(&[r(0), r(1)], &[r(0), r(2)], k);
+            assert_eq!(t[0][0], reference(r(0), r(0)), "k {k}");
+            assert_eq!(t[0][1], reference(r(0), r(2)), "k {k}");
+            assert_eq!(t[1][0], reference(r(1), r(0)), "k {k}");
+            assert_eq!(t[1][1], reference(r(1), r(2)), "k {k}");
+            let [t] = tile::<1, 4>(&[r(3)], &[r(0), r(1), r(4), r(5)], k);
+            for (c, j) in [0, 1, 4, 5].into_iter().enumerate() {
+                assert_eq!(t[c], reference(r(3), r(j)), "k {k}");
+            }
+            let t = tile::<3, 1>(&[r(1), r(2), r(3)], &[r(5)], k);
+            for (i, row) in t.iter().enumerate() {
+                assert_eq!(row[0], reference(r(i + 1), r(5)), "k {k}");
+            }
+            // A row shorter than `k` gives zeros.
+            if k > 0 {
+                let short = &rows[1][..k - 1];
+                assert_eq!(tile::<2, 2>(&[r(0), short], &[r(0), r(2)], k), [[0; 2]; 2]);
+            }
+        }
+    }
+}
