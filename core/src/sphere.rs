@@ -352,25 +352,45 @@ impl<'a> NearestTable<'a> {
                 continue;
             }
             let row_base = iy.wrapping_mul(g.w as u32);
-            let mut walk = ColumnWalk::new(g, off_q);
+            let walk = ColumnWalk::new(g, off_q);
             let start = walk.p * m;
-            let (mut q, mut r) = (start / period, start % period);
+            let (q, r) = (start / period, start % period);
+            // The walk in 32 bits (the setup stays in 64; 64-bit adds and
+            // compares double the cost on 32-bit cores): a valid geometry
+            // has `w < 32768` and `off_q < period`, so `period < 2^31` and
+            // `p`, `r` stay below `2 * period < 2^32`; `q` only feeds `ix` (taken modulo 2^32)
+            // and its lowest bit, so wrapping it is exact.
+            let (Ok(period), Ok(p), Ok(step), Ok(r), Ok(dr)) = (
+                u32::try_from(period),
+                u32::try_from(walk.p),
+                u32::try_from(walk.step),
+                u32::try_from(r),
+                u32::try_from(dr),
+            ) else {
+                return Err(Error::BadTable);
+            };
+            if period > 1 << 31 || p >= period {
+                return Err(Error::BadTable);
+            }
+            let (mut p, mut q, mut r) = (p, q as u32, r);
+            let (dq, m) = (dq as u32, m as u32);
             for (wo, o) in dst.iter_mut().enumerate() {
                 if wo > 0 {
-                    walk.p += walk.step;
-                    q += dq;
+                    p += step;
+                    q = q.wrapping_add(dq);
                     r += dr;
                     if r >= period {
                         r -= period;
-                        q += 1;
+                        q = q.wrapping_add(1);
                     }
-                    if walk.p >= period {
-                        walk.p -= period;
+                    if p >= period {
+                        p -= period;
                         q = q.wrapping_sub(m);
                     }
                 }
-                let ix = q.wrapping_add(round_up(q, r, period));
-                *o = row_base.wrapping_add(ix as u32);
+                let twice = r << 1;
+                let up = u32::from(twice > period || (twice == period && q & 1 == 1));
+                *o = row_base.wrapping_add(q.wrapping_add(up));
             }
         }
         // Exceptions of this row.

@@ -5,11 +5,10 @@ use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sam
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
-use crate::kernels::gather::gather_patches_filled;
 use crate::kernels::gemm::Act;
 use crate::kernels::int8::{
-    bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
-    quantize, OutputStage, Requant, Residual,
+    bilinear_max_pool_row_i8, dequantize, gemm_i8, gemm_i8_i32, max_pool_row_i8, quantize,
+    OutputStage, Requant, Residual,
 };
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
@@ -553,9 +552,24 @@ impl QOp<'_> {
                 };
                 for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                     sampler.conv_row(geom, ho, out_w, idx)?;
+                    #[cfg(target_arch = "arm")]
+                    crate::kernels::gather_fixed_c::gather_patches_i8_fixed(
+                        src,
+                        cin,
+                        idx,
+                        taps,
+                        channel_fill,
+                        fill,
+                        patch,
+                    )?;
+                    #[cfg(not(target_arch = "arm"))]
                     match channel_fill {
-                        Some(f) => gather_patches_filled(src, cin, idx, taps, f, patch)?,
-                        None => gather_patches_i8(src, cin, idx, taps, fill, patch)?,
+                        Some(f) => crate::kernels::gather::gather_patches_filled(
+                            src, cin, idx, taps, f, patch,
+                        )?,
+                        None => crate::kernels::int8::gather_patches_i8(
+                            src, cin, idx, taps, fill, patch,
+                        )?,
                     }
                     let residual = match residual {
                         Some(_) => Some(Residual {

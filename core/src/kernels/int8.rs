@@ -213,6 +213,11 @@ fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min
             rq.get(done..).unwrap_or(&[]),
         )
     };
+    #[cfg(panoloc_arm_dsp)]
+    let (out, acc, rq) = {
+        kernel::requant_row(out, acc, rq, zero_point, min, max);
+        (&mut [] as &mut [i8], &[] as &[i32], &[] as &[Requant])
+    };
     for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
         *o = requant_fast(x, r, zero_point, min, max);
     }

@@ -4,6 +4,8 @@
 
 pub mod distance;
 pub mod gather;
+#[cfg(any(target_arch = "arm", test))]
+pub mod gather_fixed_c;
 pub mod gemm;
 pub mod int8;
 pub mod pool;

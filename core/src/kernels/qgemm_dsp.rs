@@ -37,6 +37,8 @@
 //! firmware test (`host-tests/tests/firmware.rs`) runs the real instructions
 //! under QEMU, bit-exact against the host.
 
+use super::int8::Requant;
+
 /// Rows of `a` per tile.
 pub const MR: usize = 2;
 /// Columns of `c` per tile.
@@ -51,6 +53,36 @@ pub const NAME: &str = "arm-dsp";
 #[inline(always)]
 pub fn column_offset(_b_row: &[i8]) -> i32 {
     0
+}
+
+/// The output stage without residual over a row, `out[j] =
+/// clamp(zero_point + MultiplyByQuantizedMultiplier(acc[j], rq[j]), min,
+/// max)`, bit-identical to `super::int8`'s (TFLite's) for valid
+/// requantizations (`multiplier >= 0`, `shift` in `-31 ..= 30`, as the GEMMs
+/// check) in 32-bit arithmetic: `SaturatingRoundingDoublingHighMul` is one
+/// `SMULL` with a constant 64-bit shift (it cannot saturate for
+/// `multiplier >= 0`, and `|result| < 2^31`), `RoundingDivideByPOT` is
+/// gemmlowp's mask-and-threshold form, the zero point a saturating add
+/// (`QADD`). No 64-bit variable shifts, which cost a dozen instructions
+/// each on Cortex-M.
+pub fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min: i8, max: i8) {
+    for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
+        *o = requant32(x, r, zero_point, min, max);
+    }
+}
+
+/// One output of [`requant_row`].
+#[inline(always)]
+fn requant32(acc: i32, r: Requant, zero_point: i32, min: i8, max: i8) -> i8 {
+    let left = r.shift.max(0) as u32 & 31;
+    let right = (-r.shift).max(0) as u32 & 31;
+    let y = acc.wrapping_shl(left);
+    let h = ((i64::from(y) * i64::from(r.multiplier) + (1 << 30)) >> 31) as i32;
+    let mask = (1u32 << right).wrapping_sub(1) as i32;
+    let threshold = (mask >> 1) + i32::from(h < 0);
+    let v = (h >> right) + i32::from(h & mask > threshold);
+    let v = v.saturating_add(zero_point);
+    v.max(i32::from(min)).min(i32::from(max)) as i8
 }
 
 /// Bytes of `k` per chunk of the expanded row pair (its buffer, `xq` in
@@ -119,7 +151,9 @@ pub fn drive_row_pairs(
                         *s0 = s0.wrapping_add(t[0]);
                         *s1 = s1.wrapping_add(t[2]);
                     }
-                    if let (true, Some(s0), Some(s1)) = (pair, acc0.get_mut(jj + 1), acc1.get_mut(jj + 1)) {
+                    if let (true, Some(s0), Some(s1)) =
+                        (pair, acc0.get_mut(jj + 1), acc1.get_mut(jj + 1))
+                    {
                         *s0 = s0.wrapping_add(t[1]);
                         *s1 = s1.wrapping_add(t[3]);
                     }
@@ -245,7 +279,11 @@ fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mu
 /// same instruction semantics).
 #[cfg(not(panoloc_arm_dsp))]
 fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mut [i32; 4]) {
-    let at = |p: usize| y.get(p..p + 4).map_or(0, |w| u32::from_le_bytes([w[0] as u8, w[1] as u8, w[2] as u8, w[3] as u8]));
+    let at = |p: usize| {
+        y.get(p..p + 4).map_or(0, |w| {
+            u32::from_le_bytes([w[0] as u8, w[1] as u8, w[2] as u8, w[3] as u8])
+        })
+    };
     for (s, x) in xq.chunks_exact(4).take(steps).enumerate() {
         let (y0, y1) = (at(4 * s), at(stride + 4 * s));
         c[0] = smlad(x[2], sxtb16_ror8(y0), smlad(x[0], sxtb16(y0), c[0]));
@@ -348,7 +386,11 @@ fn dot(x: &[i8], y: &[i8]) -> i32 {
     let mut s = 0i32;
     for (x, y) in wx.iter().zip(wy) {
         let (x, y) = (word(x), word(y));
-        s = smlad(sxtb16_ror8(x), sxtb16_ror8(y), smlad(sxtb16(x), sxtb16(y), s));
+        s = smlad(
+            sxtb16_ror8(x),
+            sxtb16_ror8(y),
+            smlad(sxtb16(x), sxtb16(y), s),
+        );
     }
     s.wrapping_add(dot_bytes(tx, ty))
 }
@@ -356,9 +398,9 @@ fn dot(x: &[i8], y: &[i8]) -> i32 {
 /// `sum_p x[p] * y[p]` (wrapping), a byte at a time (the `k % 4` tails).
 #[inline(always)]
 fn dot_bytes(x: &[i8], y: &[i8]) -> i32 {
-    x.iter()
-        .zip(y)
-        .fold(0i32, |s, (&x, &w)| s.wrapping_add(i32::from(x) * i32::from(w)))
+    x.iter().zip(y).fold(0i32, |s, (&x, &w)| {
+        s.wrapping_add(i32::from(x) * i32::from(w))
+    })
 }
 
 /// Four bytes as a little-endian word (one unaligned `LDR`; ARMv7-M allows
@@ -461,6 +503,39 @@ mod tests {
         x.iter()
             .zip(y)
             .fold(0, |s, (&a, &b)| s.wrapping_add(i32::from(a) * i32::from(b)))
+    }
+
+    /// The 32-bit output stage against TFLite's form
+    /// (`multiply_by_quantized_multiplier`, saturating zero point, clamp).
+    #[test]
+    fn requant32_equals_tflite_form() {
+        use crate::kernels::int8::multiply_by_quantized_multiplier;
+        let mut rng = Rng(0x2468_ace1);
+        for i in 0..300_000u32 {
+            let x = match i % 5 {
+                0 => rng.next() as i32,
+                1 => [i32::MIN, i32::MAX, 0, -1, 1][(i / 5 % 5) as usize],
+                _ => rng.next() as i32 >> (rng.next() % 32),
+            };
+            let r = Requant {
+                multiplier: match i % 7 {
+                    0 => 0,
+                    1 => i32::MAX,
+                    _ => rng.range(1 << 30, i32::MAX),
+                },
+                shift: rng.range(-31, 30),
+            };
+            let z = rng.range(-128, 127);
+            let (lo, hi) = if i % 3 == 0 {
+                (z as i8, 127)
+            } else {
+                (-128, 127)
+            };
+            let want = multiply_by_quantized_multiplier(x, r)
+                .saturating_add(z)
+                .clamp(i32::from(lo), i32::from(hi)) as i8;
+            assert_eq!(requant32(x, r, z, lo, hi), want, "{x} {r:?} {z}");
+        }
     }
 
     #[test]
