@@ -40,6 +40,29 @@ pub const MODEL: FirmwareModel = FirmwareModel {
     queries: "demo/images.npy",
 };
 
+/// The committed small models (`host-tests/golden/`, 64x128, random
+/// weights), by name, for measurements: `firmware_blobs --model NAME`.
+/// `ae_spherical` and `ae_resnet` (or `scnn` and `resnet`) differ only in
+/// the spherical sampling, so their convolutions compare the gather table
+/// against plain padding.
+pub const SMALL_MODELS: [(&str, FirmwareModel); 4] = [
+    ("ae_spherical", small("image_ae_spherical.pth.tar")),
+    ("ae_resnet", small("image_ae_resnet.pth.tar")),
+    ("scnn", small("image_scnn.pth.tar")),
+    ("resnet", small("image_resnet.pth.tar")),
+];
+
+/// A committed small model, calibrated on `extra_images.npy` (whose first 24
+/// images are the calibration set), queried with `images.npy`.
+const fn small(checkpoint: &'static str) -> FirmwareModel {
+    FirmwareModel {
+        checkpoint,
+        input_size: (64, 128),
+        calibration: "extra_images.npy",
+        queries: "images.npy",
+    }
+}
+
 /// Calibration images used.
 pub const CALIBRATION: usize = 16;
 /// Query images bundled into the firmware (few, to keep the QEMU run short).
@@ -51,6 +74,9 @@ pub const BLOB_FILE: &str = "image.blob";
 pub const CONSTANTS_FILE: &str = "image_blob.rs";
 /// The query images, raw u8 RGB HWC, concatenated.
 pub const QUERIES_FILE: &str = "queries.rgb";
+/// With an f32 blob: the query images normalised (the CHW floats
+/// `Model::embed_image` takes), little-endian f32, concatenated.
+pub const QUERIES_F32_FILE: &str = "queries.f32";
 
 /// The firmware's default blob folder, `examples/firmware/blobs/`.
 pub fn default_dir() -> PathBuf {
@@ -69,7 +95,17 @@ pub struct FirmwareFiles {
 /// [`CALIBRATION`] images) and writes [`BLOB_FILE`], [`CONSTANTS_FILE`] and
 /// [`QUERIES_FILE`] into `dir`.
 pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
-    let model = &MODEL;
+    write_firmware_files_for(&MODEL, false, dir)
+}
+
+/// [`write_firmware_files`] for `model`; with `f32`, an f32 blob (f32 CHW
+/// input) instead, and also [`QUERIES_F32_FILE`] (for the firmware's
+/// `f32-input` feature: the int8 / f32 comparison on the same model).
+pub fn write_firmware_files_for(
+    model: &FirmwareModel,
+    f32: bool,
+    dir: &Path,
+) -> Result<FirmwareFiles> {
     let opts = ImportOptions {
         input_size: model.input_size,
         points: 4096,
@@ -84,7 +120,11 @@ pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
     );
     calib.truncate(CALIBRATION);
     let sd = weights_tool::checkpoint::load(&golden(model.checkpoint))?;
-    let (blob, _, _) = weights_tool::convert_int8_state_dict(&sd, &opts, &calib, true)?;
+    let (blob, _, _) = if f32 {
+        weights_tool::convert_state_dict(&sd, &opts, panoloc::format::Precision::F32)?
+    } else {
+        weights_tool::convert_int8_state_dict(&sd, &opts, &calib, true)?
+    };
     let report = weights_tool::inspect::inspect(AlignedBytes::new(&blob).bytes())?;
 
     let (shape, rgb) = read_u8(&golden(model.queries))?;
@@ -111,6 +151,14 @@ pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
         weights_tool::emit_rs::constants_rs(&report).as_bytes(),
     )?;
     write(QUERIES_FILE, &queries.concat())?;
+    if f32 {
+        let floats: Vec<u8> = queries
+            .iter()
+            .flat_map(|q| weights_tool::inputs::normalize_rgb(q, h, w))
+            .flat_map(f32::to_le_bytes)
+            .collect();
+        write(QUERIES_F32_FILE, &floats)?;
+    }
     Ok(FirmwareFiles {
         blob: AlignedBytes::new(&blob),
         queries,

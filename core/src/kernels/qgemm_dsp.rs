@@ -538,10 +538,46 @@ mod tests {
         }
     }
 
+    /// The row-pair driver (expansion, assembly loop model, column pairs,
+    /// chunks of `k`, tails) against the scalar reference, on odd and even
+    /// `m` and `n`, `n` over a block and `k` over a chunk.
+    #[test]
+    fn dsp_row_pair_driver_matches_reference() {
+        let mut rng = Rng(0x7e57_0d5b);
+        for (m, k, n) in [
+            (2, 4, 2),
+            (3, 147, 16),
+            (5, 9, 3),
+            (4, 1152, 7),
+            (2, 1, 1),
+            (6, 36, NB + 5),
+            (2, 2 * KC + 12, 2),
+        ] {
+            let a = rng.i8s(m * k);
+            let b = rng.i8s(n * k);
+            let bias: Vec<i32> = (0..n).map(|_| rng.next() as i32).collect();
+            let mut got = std::vec![0i32; m * n];
+            let mut seen = std::vec![0u32; m * n];
+            drive_row_pairs(m, k, n, &a, &b, &bias, |i, j0, acc| {
+                for (jj, &v) in acc.iter().enumerate() {
+                    got[i * n + j0 + jj] = v;
+                    seen[i * n + j0 + jj] += 1;
+                }
+            });
+            assert!(seen.iter().all(|&s| s == 1), "{m} {k} {n}");
+            for i in 0..m {
+                for j in 0..n {
+                    let want = bias[j].wrapping_add(reference(&a[i * k..][..k], &b[j * k..][..k]));
+                    assert_eq!(got[i * n + j], want, "{m} {k} {n}: ({i}, {j})");
+                }
+            }
+        }
+    }
+
     #[test]
     fn dsp_instruction_models() {
-        assert_eq!(sxtb16(0x80_7f_ff_01), 0xff80_0001);
-        assert_eq!(sxtb16_ror8(0x80_7f_ff_01), 0x007f_ffff);
+        assert_eq!(sxtb16(0x80_7f_ff_01), 0x007f_0001);
+        assert_eq!(sxtb16_ror8(0x80_7f_ff_01), 0xff80_ffff);
         // (-1 * 3) + (2 * -4) + 10
         assert_eq!(smlad(0x0002_ffff, 0xfffc_0003, 10), -1);
         // Two products of 2^30 on top of i32::MAX: 2^32 - 1, modulo 2^32.

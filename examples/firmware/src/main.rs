@@ -32,12 +32,28 @@ mod blob {
 }
 
 /// The query images: raw u8 RGB, HWC, `blob::INPUT_LEN` bytes each.
+#[cfg(not(feature = "f32-input"))]
 static QUERIES: &[u8] = include_bytes!(concat!(env!("PANOLOC_FIRMWARE_BLOBS"), "/queries.rgb"));
+
+/// With `f32-input`: the normalised query images, CHW, `blob::INPUT_LEN`
+/// little-endian f32 each.
+#[cfg(feature = "f32-input")]
+static QUERIES: &[u8] = include_bytes!(concat!(env!("PANOLOC_FIRMWARE_BLOBS"), "/queries.f32"));
+
+/// Bytes of one query.
+const QUERY_BYTES: usize = if blob::U8_INPUT {
+    blob::INPUT_LEN
+} else {
+    4 * blob::INPUT_LEN
+};
 
 /// Most ops whose instruction counts are kept.
 const MAX_OPS: usize = 128;
 
-const _: () = assert!(blob::U8_INPUT, "the firmware feeds raw RGB bytes");
+const _: () = assert!(
+    blob::U8_INPUT != cfg!(feature = "f32-input"),
+    "raw RGB bytes for a u8-input blob, floats (feature f32-input) for an f32 blob"
+);
 
 /// Why the run failed.
 enum Failure {
@@ -107,12 +123,12 @@ fn run(arena: &mut [u8]) -> Result<(), Failure> {
         .str("\n")?;
 
     let mut desc = [0.0f32; blob::DESCRIPTOR_LEN];
-    for (q, rgb) in QUERIES.chunks_exact(blob::INPUT_LEN).enumerate() {
+    for (q, query) in QUERIES.chunks_exact(QUERY_BYTES).enumerate() {
         if q == 0 {
             // Per op, once: the hook reads the clock after every op.
             let mut per_op = [0u64; MAX_OPS];
             let mut last = clock::now();
-            model.embed_image_u8_traced(rgb, arena, &mut desc, |op, _| {
+            embed(&model, query, arena, &mut desc, |op, _| {
                 let now = clock::now();
                 if let Some(slot) = per_op.get_mut(op) {
                     *slot = clock::instructions(last, now);
@@ -129,7 +145,7 @@ fn run(arena: &mut [u8]) -> Result<(), Failure> {
         }
         let traced = hash(&desc);
         let t = clock::now();
-        model.embed_image_u8(rgb, arena, &mut desc)?;
+        embed(&model, query, arena, &mut desc, |_, _| {})?;
         let n = clock::instructions(t, clock::now());
         if q == 0 && hash(&desc) != traced {
             return Err(Failure::Mismatch);
@@ -146,6 +162,38 @@ fn run(arena: &mut [u8]) -> Result<(), Failure> {
         .dec(stack::peak_bytes() as u64)?
         .str("\ndone\n")?;
     Ok(())
+}
+
+/// Embeds one query (raw RGB bytes), calling `after_op` after every op.
+#[cfg(not(feature = "f32-input"))]
+fn embed(
+    model: &Model,
+    query: &[u8],
+    arena: &mut [u8],
+    desc: &mut [f32],
+    after_op: impl FnMut(usize, &[u8]),
+) -> Result<(), panoloc::Error> {
+    model.embed_image_u8_traced(query, arena, desc, after_op)
+}
+
+/// Embeds one query (little-endian f32 bytes, decoded into a static
+/// buffer), calling `after_op` after every op.
+#[cfg(feature = "f32-input")]
+fn embed(
+    model: &Model,
+    query: &[u8],
+    arena: &mut [u8],
+    desc: &mut [f32],
+    after_op: impl FnMut(usize, &[u8]),
+) -> Result<(), panoloc::Error> {
+    static mut CHW: [f32; blob::INPUT_LEN] = [0.0; blob::INPUT_LEN];
+    // SAFETY: single core, no interrupts, and `embed` is not re-entered:
+    // this is the only reference to `CHW` while it lives.
+    let chw = unsafe { &mut *core::ptr::addr_of_mut!(CHW) };
+    for (v, b) in chw.iter_mut().zip(query.chunks_exact(4)) {
+        *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    }
+    model.embed_traced(chw, arena, desc, after_op)
 }
 
 /// FNV-1a (64-bit) of the descriptor's f32 bit patterns, little-endian (as
