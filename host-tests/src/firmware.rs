@@ -74,8 +74,8 @@ pub const BLOB_FILE: &str = "image.blob";
 pub const CONSTANTS_FILE: &str = "image_blob.rs";
 /// The query images, raw u8 RGB HWC, concatenated.
 pub const QUERIES_FILE: &str = "queries.rgb";
-/// With an f32 blob: the query images normalised (the CHW floats
-/// `Model::embed_image` takes), little-endian f32, concatenated.
+/// With an f32 blob: the first query image normalised (the CHW floats
+/// `Model::embed_image` takes), little-endian f32.
 pub const QUERIES_F32_FILE: &str = "queries.f32";
 
 /// The firmware's default blob folder, `examples/firmware/blobs/`.
@@ -152,8 +152,11 @@ pub fn write_firmware_files_for(
     )?;
     write(QUERIES_FILE, &queries.concat())?;
     if f32 {
+        // One query: the demo model's f32 blob nearly fills the board's
+        // 4 MiB of flash.
         let floats: Vec<u8> = queries
             .iter()
+            .take(1)
             .flat_map(|q| weights_tool::inputs::normalize_rgb(q, h, w))
             .flat_map(f32::to_le_bytes)
             .collect();

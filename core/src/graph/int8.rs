@@ -7,8 +7,7 @@ use crate::error::{Error, Result};
 use crate::format::DType;
 use crate::kernels::gemm::Act;
 use crate::kernels::int8::{
-    bilinear_max_pool_row_i8, dequantize, gemm_i8, gemm_i8_i32, max_pool_row_i8, quantize,
-    OutputStage, Requant, Residual,
+    dequantize, gemm_i8, gemm_i8_i32, max_pool_row_i8, quantize, OutputStage, Requant, Residual,
 };
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
@@ -616,7 +615,12 @@ impl QOp<'_> {
                         out_row,
                         |idx, out| max_pool_row_i8(src, c, idx, taps, out),
                         |samples, out| {
-                            bilinear_max_pool_row_i8(src, c, zero_point, samples, taps, out)
+                            #[cfg(target_arch = "arm")]
+                            let pool =
+                                crate::kernels::bilinear_pool_i8::bilinear_max_pool_row_i8_flat;
+                            #[cfg(not(target_arch = "arm"))]
+                            let pool = crate::kernels::int8::bilinear_max_pool_row_i8;
+                            pool(src, c, zero_point, samples, taps, out)
                         },
                     )?;
                 }

@@ -2,6 +2,8 @@
 //! models. Activations are row-major `[rows][channels]` matrices (an image is
 //! `[H * W][C]`, HWC).
 
+#[cfg(any(target_arch = "arm", test))]
+pub mod bilinear_pool_i8;
 pub mod distance;
 pub mod gather;
 #[cfg(any(target_arch = "arm", test))]

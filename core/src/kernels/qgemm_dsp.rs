@@ -37,6 +37,9 @@
 //! firmware test (`host-tests/tests/firmware.rs`) runs the real instructions
 //! under QEMU, bit-exact against the host.
 
+// Host test builds compile the module only for its unit tests.
+#![cfg_attr(not(panoloc_arm_dsp), allow(dead_code))]
+
 use super::int8::Requant;
 
 /// Rows of `a` per tile.
@@ -138,26 +141,28 @@ pub fn drive_row_pairs(
                 let len = KC.min(full - p0);
                 let xq = xq.get_mut(..len).unwrap_or(&mut []);
                 expand_pair(sub(a0, p0, len), sub(a1, p0, len), xq);
-                let mut jj = 0;
-                while jj < nb {
-                    let start = (j0 + jj) * k + p0;
-                    let pair = jj + 1 < nb;
-                    // Column jj's bytes at 0, column jj + 1's at `stride`
-                    // (the last odd column is paired with itself).
-                    let stride = if pair { k } else { 0 };
-                    let y = b.get(start..start + stride + len).unwrap_or(&[]);
-                    let t = pair_dots(xq, y, stride);
-                    if let (Some(s0), Some(s1)) = (acc0.get_mut(jj), acc1.get_mut(jj)) {
-                        *s0 = s0.wrapping_add(t[0]);
-                        *s1 = s1.wrapping_add(t[2]);
+                // Columns in pairs (their weight rows are contiguous: column
+                // 1's bytes `k` after column 0's); an odd last column is
+                // paired with itself (`stride` 0).
+                let block = b.get(j0 * k..(j0 + nb) * k).unwrap_or(&[]);
+                let pairs = block.chunks_exact(2 * k);
+                let last = pairs.remainder();
+                let sums = acc0.chunks_exact_mut(2).zip(acc1.chunks_exact_mut(2));
+                for (y, (s0, s1)) in pairs.zip(sums) {
+                    let t = pair_dots(xq, y.get(p0..).unwrap_or(&[]), k);
+                    if let ([s00, s01], [s10, s11]) = (s0, s1) {
+                        *s00 = s00.wrapping_add(t[0]);
+                        *s01 = s01.wrapping_add(t[1]);
+                        *s10 = s10.wrapping_add(t[2]);
+                        *s11 = s11.wrapping_add(t[3]);
                     }
-                    if let (true, Some(s0), Some(s1)) =
-                        (pair, acc0.get_mut(jj + 1), acc1.get_mut(jj + 1))
-                    {
-                        *s0 = s0.wrapping_add(t[1]);
-                        *s1 = s1.wrapping_add(t[3]);
-                    }
-                    jj += 2;
+                }
+                if let (false, Some(s0), Some(s1)) =
+                    (last.is_empty(), acc0.last_mut(), acc1.last_mut())
+                {
+                    let t = pair_dots(xq, last.get(p0..).unwrap_or(&[]), 0);
+                    *s0 = s0.wrapping_add(t[0]);
+                    *s1 = s1.wrapping_add(t[2]);
                 }
                 p0 += len;
             }

@@ -1,0 +1,135 @@
+//! The spherical bilinear max-pool on int8 in a form with a straight channel
+//! loop (no per-channel bounds checks or branches), for cores where those
+//! dominate (Cortex-M). Bit-identical to
+//! [`super::int8::bilinear_max_pool_row_i8`]; the graph uses it on
+//! `target_arch = "arm"`.
+
+use crate::error::{Error, Result};
+use crate::kernels::int8::q15_weight;
+use crate::sphere::{BilinearTap, OUTSIDE};
+
+/// One output row of the spherical bilinear max-pool on int8, same contract
+/// and results as [`super::int8::bilinear_max_pool_row_i8`]: tap value
+/// `clamp(z + floor((sum_n w_n * (q_n - z) + 2^14) / 2^15), -128, 127)` with
+/// the Q15 weights of [`q15_weight`] and [`OUTSIDE`] neighbours contributing
+/// 0; the output is the max over the taps.
+///
+/// Computed as `sum_n w_n * q_n - z * sum_n w_n` (exact in `i32`: `|w_n| <=
+/// 2^15`), with an outside neighbour read from an inside one at weight 0 (or,
+/// when all four are outside, the tap value is the constant `clamp(z)`).
+pub fn bilinear_max_pool_row_i8_flat(
+    src: &[i8],
+    c: usize,
+    zero_point: i32,
+    taps_row: &[BilinearTap],
+    taps: usize,
+    out: &mut [i8],
+) -> Result<()> {
+    if taps == 0
+        || c == 0
+        || !taps_row.len().is_multiple_of(taps)
+        || !(-128..=127).contains(&zero_point)
+    {
+        return Err(Error::BadGraph);
+    }
+    let out_w = taps_row.len() / taps;
+    if Some(out.len()) != out_w.checked_mul(c) {
+        return Err(Error::BadGraph);
+    }
+    let pixel = |index: u32| -> Result<&[i8]> {
+        let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
+        src.get(start..start + c).ok_or(Error::BadGraph)
+    };
+    let z = zero_point;
+    for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
+        dst.fill(i8::MIN);
+        for t in 0..taps {
+            let tap = taps_row.get(t * out_w + wo).ok_or(Error::BadGraph)?;
+            let Some(&any) = tap.idx.iter().find(|&&i| i != OUTSIDE) else {
+                // All four outside: every channel's tap value is clamp(z).
+                let v = z.clamp(-128, 127) as i8;
+                dst.iter_mut().for_each(|o| *o = (*o).max(v));
+                continue;
+            };
+            let mut corner: [&[i8]; 4] = [&[]; 4];
+            let mut weight = [0i32; 4];
+            for ((cn, wq), (&i, &w)) in corner
+                .iter_mut()
+                .zip(weight.iter_mut())
+                .zip(tap.idx.iter().zip(&tap.weight))
+            {
+                if i == OUTSIDE {
+                    *cn = pixel(any)?;
+                } else {
+                    *cn = pixel(i)?;
+                    *wq = q15_weight(w);
+                }
+            }
+            let [w0, w1, w2, w3] = weight;
+            // |w_n| <= 2^15, |z| <= 128: no overflow.
+            let offset = (1 << 14) - z * (w0 + w1 + w2 + w3);
+            let [c0, c1, c2, c3] = corner;
+            let cells = dst.iter_mut().zip(c0).zip(c1).zip(c2).zip(c3);
+            for ((((o, &q0), &q1), &q2), &q3) in cells {
+                let s = w0 * i32::from(q0)
+                    + w1 * i32::from(q1)
+                    + w2 * i32::from(q2)
+                    + w3 * i32::from(q3)
+                    + offset;
+                let v = (z + (s >> 15)).clamp(-128, 127) as i8;
+                *o = (*o).max(v);
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::int8::bilinear_max_pool_row_i8;
+    use crate::kernels::test_rng::Rng;
+    use std::vec;
+    use std::vec::Vec;
+
+    #[test]
+    fn flat_bilinear_pool_equals_reference() {
+        let mut rng = Rng(0x600d_f00d);
+        for c in [1, 3, 8, 16, 17] {
+            let (pixels, taps, out_w) = (30, 9, 6);
+            let src = rng.i8s(pixels * c);
+            let taps_row: Vec<BilinearTap> = (0..taps * out_w)
+                .map(|_| {
+                    let mut tap = BilinearTap::default();
+                    for n in 0..4 {
+                        tap.idx[n] = match rng.below(4) {
+                            0 => OUTSIDE,
+                            _ => rng.below(pixels) as u32,
+                        };
+                        tap.weight[n] = match rng.below(8) {
+                            0 => 1.0,
+                            1 => -0.25,
+                            _ => rng.f32().abs(),
+                        };
+                    }
+                    if rng.below(6) == 0 {
+                        tap.idx = [OUTSIDE; 4];
+                    }
+                    tap
+                })
+                .collect();
+            for z in [-128, -3, 0, 127] {
+                let mut want = vec![0i8; out_w * c];
+                let mut got = vec![0i8; out_w * c];
+                bilinear_max_pool_row_i8(&src, c, z, &taps_row, taps, &mut want).unwrap();
+                bilinear_max_pool_row_i8_flat(&src, c, z, &taps_row, taps, &mut got).unwrap();
+                assert_eq!(got, want, "c {c} z {z}");
+            }
+            let mut bad = taps_row.clone();
+            bad[0].idx[0] = pixels as u32;
+            let mut out = vec![0i8; out_w * c];
+            assert!(bilinear_max_pool_row_i8_flat(&src, c, 0, &bad, taps, &mut out).is_err());
+        }
+    }
+}
