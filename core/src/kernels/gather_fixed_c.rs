@@ -62,8 +62,8 @@ fn gather<const C: usize>(
         return Err(Error::BadGraph);
     }
     for (t, tap_idx) in idx.chunks_exact(out_w.max(1)).enumerate() {
-        let column = cells.iter_mut().skip(t).step_by(taps);
-        for (cell, &i) in column.zip(tap_idx) {
+        for (wo, &i) in tap_idx.iter().enumerate() {
+            let cell = cells.get_mut(wo * taps + t).ok_or(Error::BadGraph)?;
             *cell = if i == OUTSIDE {
                 fill
             } else {

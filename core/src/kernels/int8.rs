@@ -34,8 +34,10 @@
 //! intrinsics on every other x86-64 (`pmaddwd` on sign-extended bytes,
 //! about 20-24 GMAC/s at large `k`, with the clamp of the output stage
 //! done by saturating packs), otherwise portable Rust (lanes of exact
-//! 16-bit products that LLVM vectorises). On Cortex-M the portable kernel is a plain
-//! 2 x 2 loop over pairs of bytes (an `SMLAD` kernel is future work). With
+//! 16-bit products that LLVM vectorises). On ARMv7E-M (Cortex-M4/M7) the kernel
+//! and its row-pair driver are the `SXTB16` / `SMLAD` ones of
+//! `kernels/qgemm_dsp.rs` (with a 32-bit output stage); on other Cortex-M
+//! cores the portable kernel is a plain 2 x 2 loop over pairs of bytes. With
 //! VNNI and `k <= 256` a packed-panel broadcast kernel is used instead (no
 //! horizontal reductions, which dominate at small `k`).
 //!
@@ -591,8 +593,8 @@ use portable as kernel;
 
 use kernel::{MR, NR, NR1};
 
-/// Name of the GEMM micro-kernel this build uses (`"avx512vnni"` or
-/// `"portable"`), for benchmarks and logs.
+/// Name of the GEMM micro-kernel this build uses (`"avx512vnni"`, `"sse2"`,
+/// `"arm-dsp"` or `"portable"`), for benchmarks and logs.
 pub const GEMM_KERNEL: &str = kernel::NAME;
 
 /// Row `i` (`len` long) of a row-major matrix, or empty if out of range.

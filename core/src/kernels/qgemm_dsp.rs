@@ -118,6 +118,7 @@ pub fn drive_row_pairs(
     mut emit: impl FnMut(usize, usize, &[i32]),
 ) {
     let full = k / 4 * 4;
+    let padded = k.div_ceil(4) * 4;
     let mut xq = [0u32; KC];
     let mut acc = [[0i32; NB]; 2];
     let mut i0 = 0;
@@ -136,20 +137,25 @@ pub fn drive_row_pairs(
                 *s0 = bj;
                 *s1 = bj;
             }
+            // Chunks of the rows padded with zeros to whole words: a zero
+            // byte of `a` adds nothing whatever the weight byte it meets, so
+            // the last partial word needs no scalar tail, except for the
+            // columns whose padded read would pass the end of `b`.
             let mut p0 = 0;
-            while p0 < full {
-                let len = KC.min(full - p0);
+            while p0 < padded {
+                let len = KC.min(padded - p0);
                 let xq = xq.get_mut(..len).unwrap_or(&mut []);
-                expand_pair(sub(a0, p0, len), sub(a1, p0, len), xq);
-                // Columns in pairs (their weight rows are contiguous: column
-                // 1's bytes `k` after column 0's); an odd last column is
-                // paired with itself (`stride` 0).
-                let block = b.get(j0 * k..(j0 + nb) * k).unwrap_or(&[]);
-                let pairs = block.chunks_exact(2 * k);
-                let last = pairs.remainder();
+                let end = k.min(p0 + len);
+                expand_pair(
+                    a0.get(p0..end).unwrap_or(&[]),
+                    a1.get(p0..end).unwrap_or(&[]),
+                    xq,
+                );
+                // Bytes of whole words in this chunk.
+                let whole = full.saturating_sub(p0).min(len);
                 let sums = acc0.chunks_exact_mut(2).zip(acc1.chunks_exact_mut(2));
-                for (y, (s0, s1)) in pairs.zip(sums) {
-                    let t = pair_dots(xq, y.get(p0..).unwrap_or(&[]), k);
+                for (q, (s0, s1)) in sums.enumerate() {
+                    let t = column_pair_dots(xq, b, (j0 + 2 * q) * k, p0, k, whole, [a0, a1]);
                     if let ([s00, s01], [s10, s11]) = (s0, s1) {
                         *s00 = s00.wrapping_add(t[0]);
                         *s01 = s01.wrapping_add(t[1]);
@@ -157,22 +163,14 @@ pub fn drive_row_pairs(
                         *s11 = s11.wrapping_add(t[3]);
                     }
                 }
-                if let (false, Some(s0), Some(s1)) =
-                    (last.is_empty(), acc0.last_mut(), acc1.last_mut())
+                if let (true, Some(s0), Some(s1)) = (nb % 2 == 1, acc0.last_mut(), acc1.last_mut())
                 {
-                    let t = pair_dots(xq, last.get(p0..).unwrap_or(&[]), 0);
+                    // The odd last column, paired with itself.
+                    let t = column_pair_dots(xq, b, (j0 + nb - 1) * k, p0, 0, whole, [a0, a1]);
                     *s0 = s0.wrapping_add(t[0]);
                     *s1 = s1.wrapping_add(t[2]);
                 }
                 p0 += len;
-            }
-            if full < k {
-                let (t0, t1) = (a0.get(full..).unwrap_or(&[]), a1.get(full..).unwrap_or(&[]));
-                for (jj, (s0, s1)) in acc0.iter_mut().zip(acc1.iter_mut()).enumerate() {
-                    let y = row(b, j0 + jj, k).get(full..).unwrap_or(&[]);
-                    *s0 = s0.wrapping_add(dot_bytes(t0, y));
-                    *s1 = s1.wrapping_add(dot_bytes(t1, y));
-                }
             }
             emit(i0, j0, acc0);
             if i1 != i0 {
@@ -182,6 +180,60 @@ pub fn drive_row_pairs(
         }
         i0 += 2;
     }
+}
+
+/// [`pair_dots`] of the expanded chunk `xq` (bytes `p0 .. p0 + xq.len()` of
+/// the padded rows, of which the first `whole` are whole words) against the
+/// column whose row starts at `col` in `b` (`k` bytes) and the one `stride`
+/// bytes after it. Over the padded chunk when `b` holds the bytes that reads
+/// (the padding meets zero bytes of `a`), else over its whole words plus a
+/// scalar tail of `rows`.
+#[inline(always)]
+fn column_pair_dots(
+    xq: &[u32],
+    b: &[i8],
+    col: usize,
+    p0: usize,
+    stride: usize,
+    whole: usize,
+    rows: [&[i8]; 2],
+) -> [i32; 4] {
+    let y = b.get(col + p0..).unwrap_or(&[]);
+    let steps = xq.len() / 4;
+    if steps > 0 && y.len().saturating_sub(stride) >= 4 * steps {
+        let mut c = [0i32; 4];
+        pair_dots_unchecked(xq, y, stride, steps, &mut c);
+        return c;
+    }
+    column_pair_dots_near_end(xq, b, col, p0, stride, whole, rows)
+}
+
+/// [`column_pair_dots`] where the padded read would pass the end of `b`:
+/// the whole words, then the scalar tail.
+#[cold]
+#[inline(never)]
+fn column_pair_dots_near_end(
+    xq: &[u32],
+    b: &[i8],
+    col: usize,
+    p0: usize,
+    stride: usize,
+    whole: usize,
+    rows: [&[i8]; 2],
+) -> [i32; 4] {
+    let y = b.get(col + p0..).unwrap_or(&[]);
+    let mut t = pair_dots(xq.get(..whole).unwrap_or(&[]), y, stride);
+    let full = p0 + whole;
+    let tail = rows[0].len().saturating_sub(full);
+    for (c, at) in [col, col + stride].into_iter().enumerate() {
+        let w = b.get(at + full..at + full + tail).unwrap_or(&[]);
+        for (r, a) in rows.iter().enumerate() {
+            if let Some(s) = t.get_mut(2 * r + c) {
+                *s = s.wrapping_add(dot_bytes(a.get(full..).unwrap_or(&[]), w));
+            }
+        }
+    }
+    t
 }
 
 /// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
@@ -201,13 +253,29 @@ fn sub(x: &[i8], at: usize, len: usize) -> &[i8] {
 /// SXTB16(a0, ROR 8), SXTB16(a1, ROR 8)]`.
 #[inline(always)]
 fn expand_pair(a0: &[i8], a1: &[i8], xq: &mut [u32]) {
-    let (w0, _) = a0.as_chunks::<4>();
-    let (w1, _) = a1.as_chunks::<4>();
+    let (w0, t0) = a0.as_chunks::<4>();
+    let (w1, t1) = a1.as_chunks::<4>();
     let (dst, _) = xq.as_chunks_mut::<4>();
-    for ((d, x0), x1) in dst.iter_mut().zip(w0).zip(w1) {
+    let mut dst = dst.iter_mut();
+    // `dst` last in the zip: it is not advanced past the whole words.
+    for ((x0, x1), d) in w0.iter().zip(w1).zip(&mut dst) {
         let (x0, x1) = (word(x0), word(x1));
         *d = [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)];
     }
+    if let (false, Some(d)) = (t0.is_empty(), dst.next()) {
+        let (x0, x1) = (padded_word(t0), padded_word(t1));
+        *d = [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)];
+    }
+}
+
+/// Up to 4 bytes as a little-endian word, zero padded.
+#[inline(always)]
+fn padded_word(x: &[i8]) -> u32 {
+    let mut w = [0i8; 4];
+    for (d, s) in w.iter_mut().zip(x) {
+        *d = *s;
+    }
+    word(&w)
 }
 
 /// The `2 x 2` dot products `[a0.y0, a0.y1, a1.y0, a1.y1]` (wrapping) over
@@ -557,6 +625,9 @@ mod tests {
             (2, 1, 1),
             (6, 36, NB + 5),
             (2, 2 * KC + 12, 2),
+            (3, KC + 3, 5),
+            (2, KC - 2, 3),
+            (1, 7, 1),
         ] {
             let a = rng.i8s(m * k);
             let b = rng.i8s(n * k);
