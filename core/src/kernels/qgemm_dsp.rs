@@ -153,15 +153,16 @@ pub fn drive_row_pairs(
                 );
                 // Bytes of whole words in this chunk.
                 let whole = full.saturating_sub(p0).min(len);
-                let sums = acc0.chunks_exact_mut(2).zip(acc1.chunks_exact_mut(2));
-                for (q, (s0, s1)) in sums.enumerate() {
+                // `as_chunks_mut`, not `chunks_exact_mut`: no run-time chunk
+                // size, so no division (and no panic path) at opt-level s.
+                let sums = acc0.as_chunks_mut::<2>().0.iter_mut();
+                let sums = sums.zip(acc1.as_chunks_mut::<2>().0.iter_mut());
+                for (q, ([s00, s01], [s10, s11])) in sums.enumerate() {
                     let t = column_pair_dots(xq, b, (j0 + 2 * q) * k, p0, k, whole, [a0, a1]);
-                    if let ([s00, s01], [s10, s11]) = (s0, s1) {
-                        *s00 = s00.wrapping_add(t[0]);
-                        *s01 = s01.wrapping_add(t[1]);
-                        *s10 = s10.wrapping_add(t[2]);
-                        *s11 = s11.wrapping_add(t[3]);
-                    }
+                    *s00 = s00.wrapping_add(t[0]);
+                    *s01 = s01.wrapping_add(t[1]);
+                    *s10 = s10.wrapping_add(t[2]);
+                    *s11 = s11.wrapping_add(t[3]);
                 }
                 if let (true, Some(s0), Some(s1)) = (nb % 2 == 1, acc0.last_mut(), acc1.last_mut())
                 {
