@@ -34,8 +34,10 @@
 //! intrinsics on every other x86-64 (`pmaddwd` on sign-extended bytes,
 //! about 20-24 GMAC/s at large `k`, with the clamp of the output stage
 //! done by saturating packs), otherwise portable Rust (lanes of exact
-//! 16-bit products that LLVM vectorises). On Cortex-M the portable kernel is a plain
-//! 2 x 2 loop over pairs of bytes (an `SMLAD` kernel is future work). With
+//! 16-bit products that LLVM vectorises). On ARMv7E-M (Cortex-M4/M7) the kernel
+//! and its row-pair driver are the `SXTB16` / `SMLAD` ones of
+//! `kernels/qgemm_dsp.rs` (with a 32-bit output stage); on other Cortex-M
+//! cores the portable kernel is a plain 2 x 2 loop over pairs of bytes. With
 //! VNNI and `k <= 256` a packed-panel broadcast kernel is used instead (no
 //! horizontal reductions, which dominate at small `k`).
 //!
@@ -212,6 +214,11 @@ fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min
             acc.get(done..).unwrap_or(&[]),
             rq.get(done..).unwrap_or(&[]),
         )
+    };
+    #[cfg(panoloc_arm_dsp)]
+    let (out, acc, rq) = {
+        kernel::requant_row(out, acc, rq, zero_point, min, max);
+        (&mut [] as &mut [i8], &[] as &[i32], &[] as &[Requant])
     };
     for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
         *o = requant_fast(x, r, zero_point, min, max);
@@ -569,19 +576,25 @@ use vnni as kernel;
 ))]
 use sse2 as kernel;
 
-#[cfg(not(all(
-    target_arch = "x86_64",
-    any(
-        target_feature = "sse2",
-        all(target_feature = "avx512vnni", target_feature = "avx512bw")
+#[cfg(panoloc_arm_dsp)]
+use super::qgemm_dsp as kernel;
+
+#[cfg(not(any(
+    panoloc_arm_dsp,
+    all(
+        target_arch = "x86_64",
+        any(
+            target_feature = "sse2",
+            all(target_feature = "avx512vnni", target_feature = "avx512bw")
+        )
     )
 )))]
 use portable as kernel;
 
 use kernel::{MR, NR, NR1};
 
-/// Name of the GEMM micro-kernel this build uses (`"avx512vnni"` or
-/// `"portable"`), for benchmarks and logs.
+/// Name of the GEMM micro-kernel this build uses (`"avx512vnni"`, `"sse2"`,
+/// `"arm-dsp"` or `"portable"`), for benchmarks and logs.
 pub const GEMM_KERNEL: &str = kernel::NAME;
 
 /// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
@@ -610,6 +623,11 @@ fn drive(
     ))]
     if k <= vnni::SMALL_K_MAX {
         vnni::drive_small_k(m, k, n, a, b, bias, emit);
+        return;
+    }
+    #[cfg(panoloc_arm_dsp)]
+    if m >= 2 {
+        kernel::drive_row_pairs(m, k, n, a, b, bias, emit);
         return;
     }
     let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;
