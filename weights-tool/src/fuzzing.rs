@@ -6,10 +6,20 @@
 use crate::{checkpoint, import, inputs, inspect, AlignedBytes, RunLimits};
 
 /// The checkpoint reader (zip, pickle, safetensors, told apart by content),
-/// loading everything and loading the model tensors only.
+/// loading everything and loading the model tensors only; a state dict that
+/// loads is then converted (variant detection, import with its weight checks,
+/// BatchNorm folding, blob writing) at a small input size.
 pub fn checkpoint(bytes: &[u8]) {
     let _ = checkpoint::load_bytes(bytes);
-    let _ = checkpoint::load_bytes_filtered(bytes, &import::is_model_tensor);
+    if let Ok(sd) = checkpoint::load_bytes_filtered(bytes, &import::is_model_tensor) {
+        let opts = import::ImportOptions {
+            input_size: (16, 32),
+            points: 64,
+            no_attention: false,
+            max_memory: 256 << 20,
+        };
+        let _ = crate::convert_state_dict(&sd, &opts, panoloc::format::Precision::F32);
+    }
 }
 
 /// The restricted pickle reader on its own, then inside a valid zip archive
@@ -68,9 +78,49 @@ fn run_blob(bytes: &[u8]) {
     let _ = crate::embed_all_within(&blob, &[vec![0.0; len]], &limits);
 }
 
-/// The input readers: `.npy` (f32 and u8, either order) and PNG/JPEG.
+/// The database loader, `db inspect`, a top-k search and a sequence filter
+/// step with a query of ones: once as given and once with the checksum made
+/// to match.
+pub fn database(bytes: &[u8]) {
+    run_database(bytes);
+    let crc = panoloc::format::database::field::CRC;
+    if bytes.len() >= crc + 4 {
+        let mut fixed = bytes.to_vec();
+        let sum = panoloc::format::crc32_skipping(&fixed, crc);
+        fixed[crc..crc + 4].copy_from_slice(&sum.to_le_bytes());
+        run_database(&fixed);
+    }
+}
+
+fn run_database(bytes: &[u8]) {
+    let blob = AlignedBytes::new(bytes);
+    let Ok(db) = panoloc::Database::from_blob(blob.bytes()) else {
+        return;
+    };
+    let _ = crate::database::inspect(blob.bytes());
+    let query = vec![1.0f32; db.dim()];
+    let mut scratch = vec![0i8; db.scratch_bytes()];
+    let _ = db.top_k::<8>(&query, &mut scratch);
+    let mut buffer = vec![0.0f32; panoloc::sequence::Localizer::buffer_len(db.len())];
+    let config = panoloc::sequence::FilterConfig {
+        temperature: 0.5,
+        floor: 0.01,
+    };
+    if let Ok(mut filter) = panoloc::sequence::Localizer::new(db, &mut buffer, config) {
+        let _ = filter.step(&query, &mut scratch, None);
+        let _ = filter.step(
+            &query,
+            &mut scratch,
+            Some(panoloc::sequence::Motion::MaxTravel(5.0)),
+        );
+    }
+}
+
+/// The input readers: `.npy` (f32 and u8, either order), PNG/JPEG, and
+/// KITTI `.bin` scans (16 points drawn).
 pub fn input(bytes: &[u8]) {
     let _ = inputs::npy_from_bytes::<f32>(bytes);
     let _ = inputs::npy_from_bytes::<u8>(bytes);
     let _ = inputs::decode_strict(bytes);
+    let _ = inputs::kitti_from_bytes(std::path::Path::new("fuzz.bin"), bytes, 16, 7);
 }

@@ -353,6 +353,26 @@ pub fn load_clouds(path: &Path, n: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
         path.display()
     );
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (cloud, total) = kitti_from_bytes(path, &bytes, n, seed)?;
+    if total > n {
+        eprintln!(
+            "{}: random subset of {n} of {total} points, seed {seed}",
+            path.display()
+        );
+    }
+    Ok(vec![cloud])
+}
+
+/// A KITTI scan in memory (see [`load_clouds`]): float32 (x, y, z, intensity)
+/// records, a random subset of `n` of them drawn with `seed`; `path` names
+/// the file in messages. Returns the cloud `[n][3]` and the scan's number
+/// of points.
+pub fn kitti_from_bytes(
+    path: &Path,
+    bytes: &[u8],
+    n: usize,
+    seed: u64,
+) -> Result<(Vec<f32>, usize)> {
     ensure!(
         bytes.len() % 16 == 0,
         "{}: not a KITTI scan (length {} is not a multiple of 16 bytes)",
@@ -377,17 +397,12 @@ pub fn load_clouds(path: &Path, n: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
     let chosen: Vec<usize> = if records.len() == n {
         (0..n).collect()
     } else {
-        eprintln!(
-            "{}: random subset of {n} of {} points, seed {seed}",
-            path.display(),
-            records.len()
-        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         sample(&mut rng, records.len(), n).into_vec()
     };
     let cloud: Vec<f32> = chosen.iter().flat_map(|&i| records[i]).collect();
     ensure_finite(path, &cloud)?;
-    Ok(vec![cloud])
+    Ok((cloud, records.len()))
 }
 
 /// One point cloud of exactly `n` points (see [`load_clouds`]; the file must

@@ -8,7 +8,9 @@
 //!
 //! By default each target runs for `PANOLOC_FUZZ_SECS` = 4 seconds (CI);
 //! set it to e.g. 3600 to fuzz for an hour, and `PANOLOC_FUZZ_SEED` to vary
-//! the sequence. The number of executions is printed.
+//! the sequence. The number of executions is printed. With
+//! `PANOLOC_FUZZ_CORPUS=DIR` the seeds of each target are also written to
+//! `DIR/<target>/` (the seed corpus of the libFuzzer targets in `fuzz/`).
 
 use std::io::Write;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -124,6 +126,14 @@ fn fuzz(name: &str, seeds: &[Vec<u8>], target: fn(&[u8])) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed() ^ name.len() as u64);
     let (start, budget) = (Instant::now(), budget());
     let (mut execs, mut slowest) = (0u64, Duration::ZERO);
+    if let Some(dir) = std::env::var_os("PANOLOC_FUZZ_CORPUS") {
+        let dir = Path::new(&dir).join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        for s in seeds {
+            let file = dir.join(format!("seed-{:08x}", panoloc::format::crc32(s)));
+            std::fs::write(file, s).unwrap();
+        }
+    }
     for s in seeds {
         check(name, s, target, &mut slowest);
         execs += 1;
@@ -190,6 +200,18 @@ fn pickle_of(zip_bytes: &[u8]) -> Vec<u8> {
     buf
 }
 
+/// `bytes` (a safetensors file of f32 tensors) with element 3 of tensor
+/// `name` set to `value`.
+fn patch_safetensors(bytes: &[u8], name: &str, value: f32) -> Vec<u8> {
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    let start = header[name]["data_offsets"][0].as_u64().unwrap() as usize;
+    let at = 8 + header_len + start + 12;
+    let mut out = bytes.to_vec();
+    out[at..at + 4].copy_from_slice(&value.to_le_bytes());
+    out
+}
+
 fn crash_seeds() -> Vec<Vec<u8>> {
     let mut bomb = vec![0x80, 2];
     bomb.extend(std::iter::repeat_n(b'}', 2_000_000));
@@ -210,6 +232,18 @@ fn fuzz_checkpoint_reader() {
         fixture("tiny.safetensors"),
     ];
     seeds.extend(crash_seeds());
+    // Whole checkpoints that convert, so that mutations reach the import's
+    // checks (shapes, non-finite weights, BatchNorm variances), and the
+    // corrupt-weight cases of tests/hostile.rs.
+    let scnn = std::fs::read(golden("image_scnn.safetensors")).unwrap();
+    seeds.push(scnn.clone());
+    seeds.push(std::fs::read(golden("point_plain.ckpt")).unwrap());
+    for (name, value) in [
+        ("encoder.layer2.0.conv1.weight", f32::NAN),
+        ("encoder.layer3.0.bn1.running_var", -0.5),
+    ] {
+        seeds.push(patch_safetensors(&scnn, name, value));
+    }
     fuzz("checkpoint", &seeds, fuzzing::checkpoint);
 }
 
@@ -285,12 +319,52 @@ fn fuzz_input_readers() {
         img.write_to(&mut c, f).unwrap();
         c.into_inner()
     };
+    let jpeg = encode(image::ImageFormat::Jpeg);
+    // KITTI scans: exactly the 16 points drawn, more, and one with a NaN.
+    let scan = |points: usize, nan_at: Option<usize>| -> Vec<u8> {
+        (0..points * 4)
+            .flat_map(|i| {
+                let v = if Some(i) == nan_at { f32::NAN } else { i as f32 * 0.25 };
+                v.to_le_bytes()
+            })
+            .collect()
+    };
     let seeds = vec![
         npy(false, &[3, 4, 8]),
         npy(true, &[2, 3, 4, 8]),
         npy(false, &[16, 3]),
         encode(image::ImageFormat::Png),
-        encode(image::ImageFormat::Jpeg),
+        // The truncated JPEG of tests/hostile.rs.
+        jpeg[..jpeg.len() * 2 / 3].to_vec(),
+        jpeg,
+        scan(16, None),
+        scan(40, None),
+        scan(16, Some(5)),
     ];
     fuzz("input", &seeds, fuzzing::input);
+}
+
+#[test]
+fn fuzz_database_loader() {
+    use panoloc::format::database::Storage;
+    use weights_tool::database::{build_blob, DatabaseEntries};
+    let (n, dim) = (6, 8);
+    let entries = DatabaseEntries {
+        dim,
+        descriptors: (0..n * dim).map(|i| ((i * 7) % 11) as f32 - 5.0).collect(),
+        place_ids: (0..n as u32).collect(),
+        positions: (0..n).map(|i| [i as f32 * 10.0, 3.0]).collect(),
+        headings: None,
+    };
+    let with_headings = DatabaseEntries {
+        headings: Some((0..n).map(|i| i as f32 * 0.5).collect()),
+        ..entries.clone()
+    };
+    let seeds: Vec<Vec<u8>> = [Storage::F32, Storage::F16, Storage::I8]
+        .iter()
+        .flat_map(|&s| {
+            [&entries, &with_headings].map(|e| build_blob(e, s, 20.0).unwrap().bytes().to_vec())
+        })
+        .collect();
+    fuzz("database", &seeds, fuzzing::database);
 }
