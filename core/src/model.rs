@@ -3,7 +3,7 @@
 use crate::aligned::{is_aligned, ALIGN};
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
-use crate::format::{Blob, Branch, Header};
+use crate::format::{Blob, Branch, Header, Normalisation};
 
 // The format's section and arena alignments divide the one alignment.
 const _: () =
@@ -34,6 +34,12 @@ impl<'a> Model<'a> {
     /// The blob's header.
     pub fn header(&self) -> &Header {
         self.blob.header()
+    }
+
+    /// The image normalisation the network was trained with (image blobs
+    /// from format version 3; `None` for point blobs and older image blobs).
+    pub fn normalisation(&self) -> Option<Normalisation> {
+        self.blob.normalisation()
     }
 
     /// The op list.
@@ -69,8 +75,11 @@ impl<'a> Model<'a> {
     }
 
     /// Embeds one image given as raw u8 RGB pixels, HWC (`H * W * 3` bytes,
-    /// as a camera delivers them), for blobs converted with u8 input: the
-    /// reference's normalisation is folded into the first layer.
+    /// as a camera delivers them). A blob converted with u8 input has the
+    /// normalisation folded into its first layer; a float image blob
+    /// normalises the pixels with the mean and std it stores
+    /// ([`Model::normalisation`]) into the arena, with no input buffer (an
+    /// older blob that stores none is `WrongInputType`).
     pub fn embed_image_u8(&self, rgb: &[u8], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
         self.embed_image_u8_traced(rgb, arena, out, |_, _| {})
     }
@@ -88,11 +97,21 @@ impl<'a> Model<'a> {
         if header.branch != Branch::Image {
             return Err(Error::WrongBranch);
         }
-        if !header.u8_input {
-            return Err(Error::WrongInputType);
-        }
         if rgb.len() != self.input_len() {
             return Err(Error::WrongInputSize);
+        }
+        if !header.u8_input {
+            let norm = self.normalisation().ok_or(Error::WrongInputType)?;
+            let write = |dst: &mut [u8]| {
+                let dst = dst.get_mut(..rgb.len() * 4).ok_or(Error::BadHeader)?;
+                let dst: &mut [f32] = cast_mut(dst)?;
+                // HWC in, HWC in the arena (the kernels' layout).
+                for (i, (d, &v)) in dst.iter_mut().zip(rgb).enumerate() {
+                    *d = norm.apply(v, i % 3);
+                }
+                Ok(())
+            };
+            return self.run(arena, out, write, after_op);
         }
         let write = |dst: &mut [u8]| {
             let dst = dst.get_mut(..rgb.len()).ok_or(Error::BadHeader)?;

@@ -20,6 +20,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 4096,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 
 fn best_of(reps: usize, mut f: impl FnMut()) -> Duration {
@@ -152,7 +153,10 @@ fn main() {
             let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
             let mut arena = vec![0u8; model.arena_bytes()];
             let mut out = vec![0.0; model.descriptor_len()];
-            let rgb = weights_tool::inputs::denormalize_rgb(&image);
+            let rgb = weights_tool::inputs::denormalize_rgb(
+                &image,
+                &weights_tool::inputs::REFERENCE_NORMALISATION,
+            );
             let time = best_of(reps, || {
                 let r = if model.header().u8_input {
                     model.embed_image_u8(&rgb, &mut arena, &mut out)

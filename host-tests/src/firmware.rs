@@ -75,6 +75,7 @@ pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
         points: 4096,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
     };
     let mut calib = image_inputs(&golden(model.calibration))?;
     ensure!(

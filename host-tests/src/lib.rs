@@ -86,7 +86,12 @@ pub fn image_inputs(path: &Path) -> Result<Vec<Vec<f32>>> {
     };
     Ok((0..m)
         .map(|i| {
-            weights_tool::inputs::normalize_rgb(&rgb[i * h * w * 3..(i + 1) * h * w * 3], h, w)
+            weights_tool::inputs::normalize_rgb(
+                &rgb[i * h * w * 3..(i + 1) * h * w * 3],
+                h,
+                w,
+                &weights_tool::inputs::REFERENCE_NORMALISATION,
+            )
         })
         .collect())
 }

@@ -30,6 +30,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 512,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 
 // ---------------------------------------------------------------------------
@@ -341,7 +342,7 @@ fn header_field_flip_is_bad_checksum() {
         ("input_dims", field::INPUT_DIMS, 12),
         ("output_offset", field::OUTPUT_OFFSET, 4),
         ("descriptor_len", field::DESCRIPTOR_LEN, 4),
-        ("reserved", field::RESERVED, 4),
+        ("norm_section", field::NORM_SECTION, 4),
     ];
     for (name, blob) in all_blobs() {
         for (field_name, start, len) in fields {
@@ -466,8 +467,8 @@ fn bad_offsets_dims_descriptor_reserved_are_bad_header() {
             ("descriptor huge".into(), field::DESCRIPTOR_LEN, u32::MAX),
             ("arena 0".into(), field::ARENA_BYTES, 0),
             ("arena 64".into(), field::ARENA_BYTES, 64),
-            ("reserved 1".into(), field::RESERVED, 1),
-            ("reserved max".into(), field::RESERVED, u32::MAX),
+            ("norm_section 1".into(), field::NORM_SECTION, 1),
+            ("norm_section max".into(), field::NORM_SECTION, u32::MAX),
         ];
         for (i, &d) in dims.iter().enumerate() {
             let at = field::INPUT_DIMS + 4 * i;
@@ -1333,11 +1334,13 @@ fn fuzz_point_blob() {
 // ---------------------------------------------------------------------------
 
 /// The int8 point blobs load, say format version 2 (they use its ops) and
-/// run; the float blobs still say version 1.
+/// run; the float point blob still says version 1, the image blobs 3 (they
+/// record their normalisation).
 #[test]
 fn int8_point_blobs_are_version_2() {
     for (name, blob) in all_blobs() {
-        assert_eq!(get(blob, field::VERSION), 1, "{name}");
+        let want = if name.starts_with("image") { 3 } else { 1 };
+        assert_eq!(get(blob, field::VERSION), want, "{name}");
     }
     for (name, blob) in int8_point_blobs() {
         assert_eq!(load(blob), Ok(()), "{name}");
@@ -1365,7 +1368,7 @@ fn ops_newer_than_the_blob_version_are_bad_graph() {
     for (name, blob) in int8_point_blobs() {
         let b = edit(blob, |b| put(b, field::VERSION, 1));
         expect(&b, Error::BadGraph, &format!("{name} as version 1"));
-        for v in [0, 3, u32::MAX] {
+        for v in [0, panoloc::format::VERSION + 1, u32::MAX] {
             let b = edit(blob, |b| put(b, field::VERSION, v));
             expect(
                 &b,
@@ -1374,10 +1377,23 @@ fn ops_newer_than_the_blob_version_are_bad_graph() {
             );
         }
     }
-    // A version-1 blob may be stamped 2.
+    // A version-1 blob may be stamped 2 or 3; an image blob without its
+    // normalisation, 2 or 1.
     for (name, blob) in all_blobs() {
-        let b = edit(blob, |b| put(b, field::VERSION, 2));
-        assert_eq!(load(&b), Ok(()), "{name} as version 2");
+        let versions: &[u32] = if name.starts_with("image") {
+            &[1, 2]
+        } else {
+            &[2, 3]
+        };
+        for &v in versions {
+            let b = edit(blob, |b| {
+                put(b, field::VERSION, v);
+                if v < 3 {
+                    put(b, field::NORM_SECTION, 0);
+                }
+            });
+            assert_eq!(load(&b), Ok(()), "{name} as version {v}");
+        }
     }
 }
 

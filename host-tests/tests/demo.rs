@@ -32,6 +32,7 @@ fn options() -> ImportOptions {
         points: pshape[1],
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
     }
 }
 

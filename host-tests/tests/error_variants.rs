@@ -13,6 +13,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 512,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 
 fn golden(name: &str) -> std::path::PathBuf {
@@ -133,8 +134,80 @@ fn inference_errors() {
         m.embed_points(&vec![0.0; 512 * 3], &mut arena, &mut out),
         Err(Error::WrongBranch)
     );
+    // A float blob normalises u8 pixels with the mean and std it stores,
+    // exactly as the host does.
+    let rgb: Vec<u8> = (0..3 * 64 * 128).map(|i| (i * 37 % 256) as u8).collect();
+    let norm = m.normalisation().unwrap();
+    assert_eq!(norm, weights_tool::inputs::REFERENCE_NORMALISATION);
+    let mut from_u8 = vec![0.0; m.descriptor_len()];
+    m.embed_image_u8(&rgb, &mut arena, &mut from_u8).unwrap();
+    let chw = weights_tool::inputs::normalize_rgb(&rgb, 64, 128, &norm);
+    m.embed_image(&chw, &mut arena, &mut out).unwrap();
+    assert_eq!(from_u8, out);
+    // A version-2 float blob records no normalisation: it takes f32 only.
+    let v2 = patch(
+        patch(blob("image_resnet.pth.tar"), field::NORM_SECTION, 0),
+        field::VERSION,
+        2,
+    );
+    let v2 = AlignedBytes::new(&v2);
+    let old = Model::from_blob(v2.bytes()).unwrap();
+    assert_eq!(old.normalisation(), None);
     assert_eq!(
-        m.embed_image_u8(&vec![0u8; 3 * 64 * 128], &mut arena, &mut out),
+        old.embed_image_u8(&rgb, &mut arena, &mut out),
         Err(Error::WrongInputType)
+    );
+}
+
+/// The image normalisation section (format version 3): a std of 0, a NaN
+/// or infinite value is `BadValue`; a missing or misplaced section, or one
+/// in a point blob or an older version, is `BadHeader`.
+#[test]
+fn normalisation_section_errors() {
+    let b = blob("image_resnet.pth.tar");
+    assert_eq!(u32_at(&b, field::VERSION), format::VERSION);
+    let index = u32_at(&b, field::NORM_SECTION) as usize;
+    assert!(index > 0);
+    let entry = HEADER_BYTES + index * format::SECTION_ENTRY_BYTES;
+    assert_eq!(u32_at(&b, entry), format::DType::F32.code());
+    assert_eq!(u32_at(&b, entry + 12), 6);
+    let data = u32_at(&b, entry + 4) as usize;
+    for (what, at, v) in [
+        ("std 0", 3, 0.0f32),
+        ("std negative", 5, -0.3),
+        ("mean NaN", 1, f32::NAN),
+        ("std infinite", 4, f32::INFINITY),
+    ] {
+        let m = patch(b.clone(), data + 4 * at, v.to_bits());
+        assert_eq!(load(&m), Err(Error::BadValue), "{what}");
+    }
+    assert_eq!(
+        load(&patch(b.clone(), field::NORM_SECTION, 0)),
+        Err(Error::BadHeader),
+        "a version-3 image blob without normalisation"
+    );
+    let count = u32_at(&b, field::SECTION_COUNT);
+    for bad in [count, u32::MAX] {
+        assert_eq!(
+            load(&patch(b.clone(), field::NORM_SECTION, bad)),
+            Err(Error::BadHeader),
+            "section {bad}"
+        );
+    }
+    // Section 1 holds a layer's weights, not 6 floats.
+    assert_eq!(
+        load(&patch(b.clone(), field::NORM_SECTION, 1)),
+        Err(Error::BadHeader)
+    );
+    assert_eq!(
+        load(&patch(b.clone(), field::VERSION, 2)),
+        Err(Error::BadHeader),
+        "a normalisation in a version-2 blob"
+    );
+    let points = blob("point_plain.ckpt");
+    assert_eq!(u32_at(&points, field::NORM_SECTION), 0);
+    assert_eq!(
+        load(&patch(points, field::NORM_SECTION, 1)),
+        Err(Error::BadHeader)
     );
 }

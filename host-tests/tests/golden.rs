@@ -10,6 +10,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 512,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 
 fn image_inputs() -> Vec<Vec<f32>> {

@@ -13,6 +13,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 512,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 const IMAGES: [&str; 4] = [
     "image_resnet.pth.tar",
@@ -79,7 +80,12 @@ fn recaptures(checkpoint: &str) -> Vec<Vec<f32>> {
                     .iter()
                     .map(|&v| (v as f32 + 3.0 * noise()).round().clamp(0.0, 255.0) as u8)
                     .collect();
-                weights_tool::inputs::normalize_rgb(&px, h, w)
+                weights_tool::inputs::normalize_rgb(
+                    &px,
+                    h,
+                    w,
+                    &weights_tool::inputs::REFERENCE_NORMALISATION,
+                )
             })
             .collect()
     } else {
@@ -223,7 +229,10 @@ fn int8_u8_input_blob_takes_raw_rgb() {
             model.embed_image(input, &mut arena, &mut out),
             Err(panoloc::Error::WrongInputType)
         );
-        let rgb = weights_tool::inputs::denormalize_rgb(input);
+        let rgb = weights_tool::inputs::denormalize_rgb(
+            input,
+            &weights_tool::inputs::REFERENCE_NORMALISATION,
+        );
         model.embed_image_u8(&rgb, &mut arena, &mut out).unwrap();
         assert!(out.iter().all(|v| v.is_finite()));
         assert_eq!(

@@ -12,6 +12,7 @@ const OPTS: ImportOptions = ImportOptions {
     points: 4096,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
 };
 
 #[test]

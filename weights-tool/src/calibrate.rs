@@ -1,7 +1,8 @@
-//! Calibration: running the float network on sample inputs and recording the
-//! range of every activation, from which int8 scales are chosen, and the
-//! channel means of the inputs of weighted layers, from which their biases
-//! are corrected.
+//! Calibration: running the float network once on each sample input and
+//! recording, in that one pass, the range of every activation, from which
+//! int8 scales are chosen, the channel means of the inputs of weighted
+//! layers, from which their biases are corrected, and the per-channel ranges
+//! of the NetVLAD features ([`crate::features`]).
 
 use std::collections::HashMap;
 
@@ -10,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use panoloc::format::Precision;
 
 use crate::blob_file::AlignedBytes;
+use crate::features::{self, FeatureRanges};
 use crate::network::{Layer, Network, Value};
 use crate::quantize::Range;
 use crate::write::write_blob;
@@ -23,6 +25,15 @@ pub struct Calibration {
     /// mean of each of its channels (channels innermost) over all inputs and
     /// positions.
     pub means: HashMap<Value, Vec<f64>>,
+    /// The per-channel ranges of the features of every NetVLAD without input
+    /// normalisation (see [`features::observe`]).
+    pub features: FeatureRanges,
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Float inferences run by calibration on this thread (tests count them).
+    pub static FLOAT_RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 /// The value a weighted layer reads and its channel count.
@@ -35,7 +46,7 @@ fn weighted_input(layer: &Layer) -> Option<(Value, usize)> {
     }
 }
 
-/// Calibrates `net` on `inputs`, run in f32 by `panoloc`.
+/// Calibrates `net` on `inputs`, each run once in f32 by `panoloc`.
 /// Shows a progress bar on a terminal.
 pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
     ensure!(!inputs.is_empty(), "calibration needs at least one input");
@@ -52,6 +63,7 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
         .collect();
     let mut sums: HashMap<Value, Vec<f64>> =
         channels.iter().map(|(&v, &c)| (v, vec![0.0; c])).collect();
+    let mut feature_ranges = features::unseen(net);
     let read = |arena: &[u8], v: usize| -> Vec<f32> {
         let start = stats.value_offsets[v];
         arena[start..start + 4 * net.values[v]]
@@ -88,10 +100,15 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
                 if i == 0 {
                     widen(net.input, read(arena, net.input));
                 }
-                let v = net.layers[i].layer.writes();
-                widen(v, read(arena, v));
+                let layer = &net.layers[i].layer;
+                let v = layer.writes();
+                let values = read(arena, v);
+                features::observe(&mut feature_ranges, layer, &values);
+                widen(v, values);
             })
             .map_err(|e| anyhow!("calibration run failed: {e}"))?;
+        #[cfg(test)]
+        FLOAT_RUNS.with(|n| n.set(n.get() + 1));
         for (range, extremes) in ranges.iter_mut().zip(seen) {
             if let Some((lo, hi)) = extremes {
                 range.observe(lo, hi);
@@ -112,5 +129,9 @@ pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
             (v, sum.into_iter().map(|s| s / count).collect())
         })
         .collect();
-    Ok(Calibration { ranges, means })
+    Ok(Calibration {
+        ranges,
+        means,
+        features: feature_ranges,
+    })
 }

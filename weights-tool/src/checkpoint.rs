@@ -227,14 +227,18 @@ fn load_torch_zip(bytes: &[u8], keep: &dyn Fn(&str) -> bool) -> Result<StateDict
         zip::ZipArchive::new(Cursor::new(bytes)).context("not a readable zip archive")?;
     let mut inflate = InflateBudget::for_file(bytes.len());
 
-    let pkl_names: Vec<String> = archive
+    let names: Vec<String> = archive
         .file_names()
+        .map(|n| n.map(std::borrow::Cow::into_owned))
+        .collect::<Result<_, _>>()
+        .context("unreadable zip entry name")?;
+    let pkl_names: Vec<String> = names
+        .into_iter()
         .filter(|n| {
-            *n == "data.pkl"
+            n == "data.pkl"
                 || n.strip_suffix("/data.pkl")
                     .is_some_and(|p| !p.is_empty() && !p.contains('/'))
         })
-        .map(str::to_string)
         .collect();
     let pkl_name = match pkl_names.as_slice() {
         [one] => one.clone(),
@@ -1194,7 +1198,7 @@ mod tests {
                 let mut f = a.by_index(i).unwrap();
                 let mut buf = Vec::new();
                 f.read_to_end(&mut buf).unwrap();
-                (f.name().to_string(), buf)
+                (f.name().unwrap().to_string(), buf)
             })
             .collect()
     }
@@ -1242,8 +1246,11 @@ mod tests {
         let cd = bytes.windows(4).position(|w| w == b"PK\x01\x02").unwrap();
         bytes[cd + 24..cd + 28].copy_from_slice(&100u32.to_le_bytes());
         let err = format!("{:#}", load_bytes(&bytes).unwrap_err());
+        // Our check, or (zip >= 4) the zip crate's own, which stops at the
+        // declared size too.
         assert!(
-            err.contains("inflates to more than 100 bytes, but declares 100"),
+            err.contains("inflates to more than 100 bytes, but declares 100")
+                || err.contains("larger than its declared uncompressed size"),
             "{err}"
         );
     }

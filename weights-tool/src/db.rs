@@ -30,6 +30,8 @@ pub struct Embedder {
     pub size: [usize; 2],
     /// Descriptor length.
     pub dim: usize,
+    /// The normalisation images are prepared with (the blob's).
+    pub normalisation: panoloc::format::Normalisation,
 }
 
 impl Embedder {
@@ -44,17 +46,21 @@ impl Embedder {
             Branch::Points => [h.input_dims[0], 0],
         };
         let dim = model.descriptor_len();
+        let normalisation = inputs::blob_normalisation(&model);
         Ok(Embedder {
             branch: h.branch,
             size,
             dim,
+            normalisation,
             blob,
         })
     }
 
     fn load(&self, path: &Path) -> Result<Vec<f32>> {
         match self.branch {
-            Branch::Image => inputs::load_image(path, self.size[0], self.size[1]),
+            Branch::Image => {
+                inputs::load_image(path, self.size[0], self.size[1], &self.normalisation)
+            }
             Branch::Points => inputs::load_points(path, self.size[0], 0),
         }
     }

@@ -5,12 +5,7 @@
 
 use std::collections::HashMap;
 
-use anyhow::{anyhow, Result};
-use panoloc::format::Precision;
-
-use crate::blob_file::AlignedBytes;
 use crate::network::{Layer, Network, Value};
-use crate::write::write_blob;
 
 /// Per NetVLAD feature value, the `(min, max)` of each channel seen in
 /// calibration.
@@ -21,14 +16,11 @@ pub type FeatureRanges = HashMap<Value, Vec<(f32, f32)>>;
 /// little beyond the calibration set are not clipped.
 pub const MARGIN: f32 = 1.5;
 
-/// The per-channel ranges of the features of every NetVLAD without input
-/// normalisation in `net` (`[rows][c]` values, as the layer producing them
-/// writes them, before any squeeze-and-excitation in place), over `inputs`
-/// run in f32 by `panoloc`. Empty, without running anything, if `net` has
-/// no such NetVLAD.
-pub fn feature_ranges(net: &Network, inputs: &[Vec<f32>]) -> Result<FeatureRanges> {
-    let mut ranges: FeatureRanges = net
-        .layers
+/// The features of every NetVLAD without input normalisation in `net`
+/// (`[rows][c]` values), each channel not yet seen (`(inf, -inf)`): what
+/// [`observe`] widens during calibration ([`crate::calibrate::calibrate`]).
+pub fn unseen(net: &Network) -> FeatureRanges {
+    net.layers
         .iter()
         .filter_map(|node| match node.layer {
             Layer::NetVlad {
@@ -39,38 +31,24 @@ pub fn feature_ranges(net: &Network, inputs: &[Vec<f32>]) -> Result<FeatureRange
             } => Some((src, vec![(f32::INFINITY, f32::NEG_INFINITY); c])),
             _ => None,
         })
-        .collect();
-    if ranges.is_empty() {
-        return Ok(ranges);
+        .collect()
+}
+
+/// Widens `ranges` by the `values` that `layer` wrote, if they are NetVLAD
+/// features, as the layer producing them writes them (a
+/// squeeze-and-excitation in place rewrites them afterwards and is skipped).
+pub fn observe(ranges: &mut FeatureRanges, layer: &Layer, values: &[f32]) {
+    if matches!(layer, Layer::SqueezeExcite { .. }) {
+        return;
     }
-    let (blob, stats) = write_blob(net, Precision::F32)?;
-    let blob = AlignedBytes::new(&blob);
-    let model = panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("{e}"))?;
-    let mut arena = vec![0u8; model.arena_bytes()];
-    let mut out = vec![0.0; model.descriptor_len()];
-    for input in inputs {
-        model
-            .embed_traced(input, &mut arena, &mut out, |i, arena| {
-                let layer = &net.layers[i].layer;
-                let v = layer.writes();
-                let Some(per) = ranges.get_mut(&v) else {
-                    return;
-                };
-                if matches!(layer, Layer::SqueezeExcite { .. }) {
-                    return;
-                }
-                let start = stats.value_offsets[v];
-                let bytes = &arena[start..start + 4 * net.values[v]];
-                for row in bytes.chunks_exact(4 * per.len()) {
-                    for (r, b) in per.iter_mut().zip(row.chunks_exact(4)) {
-                        let x = f32::from_le_bytes(b.try_into().expect("4 bytes"));
-                        *r = (r.0.min(x), r.1.max(x));
-                    }
-                }
-            })
-            .map_err(|e| anyhow!("feature calibration run failed: {e}"))?;
+    let Some(per) = ranges.get_mut(&layer.writes()) else {
+        return;
+    };
+    for row in values.chunks_exact(per.len()) {
+        for (r, &x) in per.iter_mut().zip(row) {
+            *r = (r.0.min(x), r.1.max(x));
+        }
     }
-    Ok(ranges)
 }
 
 /// The symmetric int8 quantization of a channel seen in `(min, max)`,

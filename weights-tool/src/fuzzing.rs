@@ -17,6 +17,7 @@ pub fn checkpoint(bytes: &[u8]) {
             points: 64,
             no_attention: false,
             max_memory: 256 << 20,
+            normalisation: crate::inputs::REFERENCE_NORMALISATION,
         };
         let _ = crate::convert_state_dict(&sd, &opts, panoloc::format::Precision::F32);
     }

@@ -22,6 +22,10 @@ pub struct ImportOptions {
     /// Refuse a conversion whose estimated memory ([`conversion_bytes`]) is
     /// larger than this many bytes.
     pub max_memory: u64,
+    /// The image normalisation the checkpoint was trained with (image
+    /// checkpoints; [`crate::inputs::REFERENCE_NORMALISATION`] for the
+    /// reference's), stored in the blob.
+    pub normalisation: panoloc::format::Normalisation,
 }
 
 /// The default of [`ImportOptions::max_memory`]: 4 GiB.
@@ -279,12 +283,22 @@ fn build(sd: &StateDict, opts: &ImportOptions) -> Result<Network> {
         Variant::Image {
             spherical,
             attention,
-        } => image(
-            &Tensors(sd),
-            spherical,
-            attention && !opts.no_attention,
-            opts.input_size,
-        ),
+        } => {
+            ensure!(
+                opts.normalisation.is_valid(),
+                "invalid image normalisation {:?}: every mean and std must be finite and every \
+                 std > 0",
+                opts.normalisation
+            );
+            let mut net = image(
+                &Tensors(sd),
+                spherical,
+                attention && !opts.no_attention,
+                opts.input_size,
+            )?;
+            net.normalisation = Some(opts.normalisation);
+            Ok(net)
+        }
         Variant::Points { attention } => {
             points(&Tensors(sd), attention && !opts.no_attention, opts.points)
         }

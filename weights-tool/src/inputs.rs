@@ -7,10 +7,34 @@ use anyhow::{bail, ensure, Context, Result};
 use rand::seq::index::sample;
 use rand::SeedableRng;
 
-/// Per-channel mean of the reference's image normalisation (RGB).
-pub const MEAN: [f32; 3] = [0.396197, 0.452953, 0.490031];
-/// Per-channel standard deviation of the reference's image normalisation (RGB).
-pub const STD: [f32; 3] = [0.315778, 0.343629, 0.369563];
+use panoloc::format::Normalisation;
+
+/// The reference's image normalisation (its `mean_std.txt`, computed from its
+/// training images): the default of `convert --mean/--std`, and what blobs
+/// older than format version 3, which do not record theirs, are taken to use.
+pub const REFERENCE_NORMALISATION: Normalisation = Normalisation {
+    mean: [0.396197, 0.452953, 0.490031],
+    std: [0.315778, 0.343629, 0.369563],
+};
+
+/// The normalisation with which to prepare the images of `model`: the one it
+/// records, or for an image blob older than format version 3 (which records
+/// none) the reference's, with a warning.
+pub fn blob_normalisation(model: &panoloc::Model) -> Normalisation {
+    match model.normalisation() {
+        Some(n) => n,
+        None => {
+            if model.header().branch == panoloc::Branch::Image {
+                eprintln!(
+                    "warning: this format v{} image blob does not record its normalisation; \
+                     using the reference's (reconvert it to store the one it was trained with)",
+                    model.header().version
+                );
+            }
+            REFERENCE_NORMALISATION
+        }
+    }
+}
 
 /// Reads an `.npy` file of `T` values (e.g. `f32`, `u8`) with its shape, in
 /// row-major (C) order: a Fortran-order file is transposed on reading.
@@ -133,25 +157,26 @@ pub const POINT_INPUTS: &str = "this is a point blob; it takes .npy float32 [N, 
     [B, N, 3] (metres), or KITTI .bin scans";
 
 /// The reference's preprocessing of u8 RGB pixels (HWC) into the normalised
-/// CHW float tensor: `(v / 255 - mean) / std` per channel, in f32.
-pub fn normalize_rgb(rgb: &[u8], h: usize, w: usize) -> Vec<f32> {
+/// CHW float tensor: `(v / 255 - mean) / std` per channel with `norm`, in
+/// f32 (as `panoloc` does for a float blob given u8 pixels).
+pub fn normalize_rgb(rgb: &[u8], h: usize, w: usize, norm: &Normalisation) -> Vec<f32> {
     let mut out = vec![0.0; 3 * h * w];
     for (p, px) in rgb.chunks_exact(3).enumerate() {
         for c in 0..3 {
-            out[c * h * w + p] = (px[c] as f32 / 255.0 - MEAN[c]) / STD[c];
+            out[c * h * w + p] = norm.apply(px[c], c);
         }
     }
     out
 }
 
-/// The inverse of [`normalize_rgb`]: CHW normalised floats back to u8 RGB,
-/// HWC (exact for tensors made from u8 pixels).
-pub fn denormalize_rgb(chw: &[f32]) -> Vec<u8> {
+/// The inverse of [`normalize_rgb`] with `norm`: CHW normalised floats back
+/// to u8 RGB, HWC (exact for tensors made from u8 pixels with `norm`).
+pub fn denormalize_rgb(chw: &[f32], norm: &Normalisation) -> Vec<u8> {
     let plane = chw.len() / 3;
     let mut out = vec![0u8; chw.len()];
     for (p, px) in out.chunks_exact_mut(3).enumerate() {
         for c in 0..3 {
-            px[c] = ((chw[c * plane + p] * STD[c] + MEAN[c]) * 255.0)
+            px[c] = ((chw[c * plane + p] * norm.std[c] + norm.mean[c]) * 255.0)
                 .round()
                 .clamp(0.0, 255.0) as u8;
         }
@@ -163,8 +188,9 @@ pub fn denormalize_rgb(chw: &[f32]) -> Vec<u8> {
 /// tensor `[3, h, w]` or batch `[B, 3, h, w]` already normalised, an `.npy`
 /// u8 RGB image `[h, w, 3]` or batch `[B, h, w, 3]`, or a PNG/JPEG file
 /// (decoded strictly, resized to `h x w` with a warning if needed, bilinear).
-/// u8 pixels are normalised as the reference does.
-pub fn load_images(path: &Path, h: usize, w: usize) -> Result<Vec<Vec<f32>>> {
+/// u8 pixels are normalised with `norm` (`.npy` float tensors are taken as
+/// normalised already).
+pub fn load_images(path: &Path, h: usize, w: usize, norm: &Normalisation) -> Result<Vec<Vec<f32>>> {
     if has_ext(path, &["npy"]) {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let is_u8 = npyz::NpyFile::new(&bytes[..])
@@ -186,7 +212,7 @@ pub fn load_images(path: &Path, h: usize, w: usize) -> Result<Vec<Vec<f32>>> {
             };
             let per = 3 * h * w;
             return Ok((0..batch)
-                .map(|i| normalize_rgb(&data[i * per..(i + 1) * per], h, w))
+                .map(|i| normalize_rgb(&data[i * per..(i + 1) * per], h, w, norm))
                 .collect());
         }
         let (shape, data) =
@@ -233,7 +259,7 @@ pub fn load_images(path: &Path, h: usize, w: usize) -> Result<Vec<Vec<f32>>> {
     } else {
         img
     };
-    Ok(vec![normalize_rgb(img.as_raw(), h, w)])
+    Ok(vec![normalize_rgb(img.as_raw(), h, w, norm)])
 }
 
 /// Decodes a PNG or JPEG, failing on truncated or corrupt data instead of
@@ -310,8 +336,8 @@ fn check_jpeg_segments(b: &[u8]) -> Result<()> {
 
 /// One image as the network's input `[3][h][w]` (see [`load_images`]; the
 /// file must hold exactly one).
-pub fn load_image(path: &Path, h: usize, w: usize) -> Result<Vec<f32>> {
-    let mut images = load_images(path, h, w)?;
+pub fn load_image(path: &Path, h: usize, w: usize, norm: &Normalisation) -> Result<Vec<f32>> {
+    let mut images = load_images(path, h, w, norm)?;
     ensure!(
         images.len() == 1,
         "{}: holds {} images, expected one",
@@ -374,7 +400,7 @@ pub fn kitti_from_bytes(
     seed: u64,
 ) -> Result<(Vec<f32>, usize)> {
     ensure!(
-        bytes.len() % 16 == 0,
+        bytes.len().is_multiple_of(16),
         "{}: not a KITTI scan (length {} is not a multiple of 16 bytes)",
         path.display(),
         bytes.len()

@@ -29,6 +29,15 @@ pub struct OpInfo {
     pub zero_point: Option<i32>,
 }
 
+/// An image normalisation, `(v / 255 - mean) / std` per RGB channel.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct NormalisationReport {
+    /// Per-channel mean (R, G, B).
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation (R, G, B).
+    pub std: [f32; 3],
+}
+
 /// A whole blob.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
@@ -49,6 +58,11 @@ pub struct Report {
     pub descriptor_len: usize,
     /// What the input must be, as `embed` prepares it.
     pub preprocessing: String,
+    /// The image normalisation the blob records (`None` for point blobs and
+    /// image blobs older than format version 3).
+    pub normalisation: Option<NormalisationReport>,
+    /// Blob format version.
+    pub format_version: u32,
     /// Ops.
     pub ops: Vec<OpInfo>,
     /// Bytes of weights, biases and int8 parameters.
@@ -241,7 +255,12 @@ pub fn inspect(bytes: &[u8]) -> Result<Report> {
         u8_input: h.u8_input,
         input_len: h.input_dims.iter().map(|&d| d.max(1)).product(),
         descriptor_len: h.descriptor_len,
-        preprocessing: preprocessing(&h),
+        preprocessing: preprocessing(&h, blob.normalisation()),
+        normalisation: blob.normalisation().map(|n| NormalisationReport {
+            mean: n.mean,
+            std: n.std,
+        }),
+        format_version: h.version,
         macs: ops.iter().map(|o| o.macs).sum(),
         ops,
         weight_bytes,
@@ -278,16 +297,28 @@ fn int8_output(blob: &Blob<'_>, r: &[u32; 16]) -> (Option<f32>, Option<i32>) {
 }
 
 /// The input preprocessing a blob expects.
-fn preprocessing(h: &panoloc::Header) -> String {
-    let m = crate::inputs::MEAN;
-    let sd = crate::inputs::STD;
-    match h.branch {
-        panoloc::Branch::Image if h.u8_input => {
-            "raw u8 RGB, HWC; the normalisation (v / 255 - mean) / std is folded into the first layer"
-                .into()
+fn preprocessing(h: &panoloc::Header, norm: Option<panoloc::format::Normalisation>) -> String {
+    let stats = match norm {
+        Some(n) => format!("mean {:?}, std {:?}", n.mean, n.std),
+        None => {
+            let n = crate::inputs::REFERENCE_NORMALISATION;
+            format!(
+                "not recorded (format v{} blob), taken as the reference's mean {:?}, std {:?}",
+                h.version, n.mean, n.std
+            )
         }
+    };
+    match h.branch {
+        panoloc::Branch::Image if h.u8_input => format!(
+            "raw u8 RGB, HWC; the normalisation (v / 255 - mean) / std is folded into the first layer, {stats}"
+        ),
         panoloc::Branch::Image => format!(
-            "RGB as f32 CHW, (v / 255 - mean) / std per channel, mean {m:?}, std {sd:?} (the reference's)"
+            "RGB as f32 CHW, (v / 255 - mean) / std per channel, {stats}{}",
+            if norm.is_some() {
+                " (or raw u8 RGB, HWC, which panoloc normalises so)"
+            } else {
+                ""
+            }
         ),
         panoloc::Branch::Points => format!(
             "{} points (x, y, z) in metres as the sensor gives them, not centred or scaled; KITTI scans: a seeded random subset of {} without replacement, intensity dropped",

@@ -88,8 +88,7 @@ pub fn convert_int8_state_dict(
     let variant = Variant::detect(sd)?;
     let net = import::import(sd, opts)?;
     let measured = calibrate::calibrate(&net, calibration)?;
-    let features = features::feature_ranges(&net, calibration)?;
-    let qnet = quantize_net::quantize_network(&net, &measured, &features, u8_input)?;
+    let qnet = quantize_net::quantize_network(&net, &measured, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
 }
@@ -117,8 +116,9 @@ impl Default for RunLimits {
 
 /// Runs a blob on each input with `panoloc` and returns the descriptors
 /// concatenated (`inputs.len() * descriptor_len` floats). Images are given
-/// normalised (CHW f32); a u8-input blob gets them back as u8 RGB, which is
-/// exact for tensors that came from u8 pixels. Uses [`RunLimits::default`].
+/// normalised (CHW f32); a u8-input blob gets them back as u8 RGB with its
+/// normalisation (the reference's for a blob older than format version 3),
+/// which is exact for tensors that came from u8 pixels. Uses [`RunLimits::default`].
 pub fn embed_all(blob: &AlignedBytes, inputs: &[Vec<f32>]) -> Result<Vec<f32>> {
     embed_all_within(blob, inputs, &RunLimits::default())
 }
@@ -157,7 +157,10 @@ pub fn embed_all_within(
     {
         match model.header().branch {
             panoloc::Branch::Image if model.header().u8_input => {
-                model.embed_image_u8(&inputs::denormalize_rgb(input), &mut arena, desc)
+                let norm = model
+                    .normalisation()
+                    .unwrap_or(inputs::REFERENCE_NORMALISATION);
+                model.embed_image_u8(&inputs::denormalize_rgb(input, &norm), &mut arena, desc)
             }
             panoloc::Branch::Image => model.embed_image(input, &mut arena, desc),
             panoloc::Branch::Points => model.embed_points(input, &mut arena, desc),
@@ -165,4 +168,47 @@ pub fn embed_all_within(
         .map_err(|e| anyhow!("inference failed: {e}"))?;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An int8 conversion runs the float network once per calibration input:
+    /// the activation ranges, channel means and NetVLAD feature ranges come
+    /// from one pass (there were two).
+    #[test]
+    fn int8_conversion_calibrates_in_one_pass() {
+        let golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("../host-tests/golden");
+        let sd = load_model_checkpoint(&golden.join("point_plain.ckpt")).unwrap();
+        let opts = ImportOptions {
+            input_size: (16, 32),
+            points: 64,
+            no_attention: false,
+            max_memory: import::DEFAULT_MAX_MEMORY,
+            normalisation: inputs::REFERENCE_NORMALISATION,
+        };
+        let inputs: Vec<Vec<f32>> = (0..5)
+            .map(|k| {
+                (0..64 * 3)
+                    .map(|i| ((i * 7 + k * 13) % 17) as f32 * 0.1)
+                    .collect()
+            })
+            .collect();
+        let net = import::import(&sd, &opts).unwrap();
+        assert!(
+            !features::unseen(&net).is_empty(),
+            "the point branch has NetVLAD features to calibrate"
+        );
+        calibrate::FLOAT_RUNS.with(|n| n.set(0));
+        let (blob, _, _) = convert_int8_state_dict(&sd, &opts, &inputs, false).unwrap();
+        assert_eq!(calibrate::FLOAT_RUNS.with(|n| n.get()), inputs.len());
+        let measured = calibrate::calibrate(&net, &inputs).unwrap();
+        assert!(measured
+            .features
+            .values()
+            .flatten()
+            .all(|(lo, hi)| lo.is_finite() && lo <= hi));
+        assert!(panoloc::Model::from_blob(AlignedBytes::new(&blob).bytes()).is_ok());
+    }
 }

@@ -61,6 +61,15 @@ enum Command {
         /// Leave out the squeeze-and-excitation attention even if present.
         #[arg(long)]
         no_attention: bool,
+        /// Image checkpoints: per-channel mean R,G,B of the normalisation
+        /// `(v / 255 - mean) / std` the model was trained with (stored in the
+        /// blob; default the reference's 0.396197,0.452953,0.490031).
+        #[arg(long, value_parser = parse_rgb)]
+        mean: Option<[f32; 3]>,
+        /// Image checkpoints: per-channel std R,G,B (default the reference's
+        /// 0.315778,0.343629,0.369563).
+        #[arg(long, value_parser = parse_rgb)]
+        std: Option<[f32; 3]>,
         /// Also write a Rust source with the blob's constants (for firmware).
         #[arg(long)]
         emit_rs: Option<PathBuf>,
@@ -90,6 +99,15 @@ enum Command {
         /// Number of points (point checkpoints; default 4096).
         #[arg(long)]
         points: Option<usize>,
+        /// Image checkpoints: per-channel mean R,G,B of the normalisation
+        /// `(v / 255 - mean) / std` the model was trained with (stored in the
+        /// blob; default the reference's 0.396197,0.452953,0.490031).
+        #[arg(long, value_parser = parse_rgb)]
+        mean: Option<[f32; 3]>,
+        /// Image checkpoints: per-channel std R,G,B (default the reference's
+        /// 0.315778,0.343629,0.369563).
+        #[arg(long, value_parser = parse_rgb)]
+        std: Option<[f32; 3]>,
         /// Compare an int8 blob taking raw u8 RGB input.
         #[arg(long)]
         u8_input: bool,
@@ -285,6 +303,7 @@ const DEFAULT_POINTS: usize = 4096;
 /// The import options for `variant` from the size options the user gave:
 /// refuses options that do not apply to the variant and says which size is
 /// used and why.
+#[allow(clippy::too_many_arguments)]
 fn import_options(
     variant: Variant,
     input_size: Option<(usize, usize)>,
@@ -292,8 +311,21 @@ fn import_options(
     u8_input: bool,
     no_attention: bool,
     max_memory_mib: u64,
+    mean: Option<[f32; 3]>,
+    std: Option<[f32; 3]>,
 ) -> Result<ImportOptions> {
     let name = variant.name();
+    let reference = inputs::REFERENCE_NORMALISATION;
+    let normalisation = panoloc::format::Normalisation {
+        mean: mean.unwrap_or(reference.mean),
+        std: std.unwrap_or(reference.std),
+    };
+    if !normalisation.std.iter().all(|s| *s > 0.0) {
+        bail!(
+            "--std {:?}: every standard deviation must be > 0",
+            normalisation.std
+        );
+    }
     match variant {
         Variant::Image { spherical, .. } => {
             if points.is_some() {
@@ -323,6 +355,9 @@ fn import_options(
             if u8_input {
                 bail!("--u8-input is for image checkpoints; this is a point-cloud checkpoint ({name})");
             }
+            if mean.is_some() || std.is_some() {
+                bail!("--mean/--std are the image normalisation, for image checkpoints; this is a point-cloud checkpoint ({name}), whose points are used as given");
+            }
             if points.is_none() {
                 eprintln!(
                     "note: {DEFAULT_POINTS} points, the reference's default: a checkpoint does not record its point count; pass --points N if the model takes another"
@@ -335,6 +370,7 @@ fn import_options(
         points: points.unwrap_or(DEFAULT_POINTS),
         no_attention,
         max_memory: max_memory_mib.saturating_mul(1 << 20),
+        normalisation,
     })
 }
 
@@ -382,6 +418,19 @@ fn check_calibration(
     Ok(())
 }
 
+/// Three finite numbers `R,G,B`.
+fn parse_rgb(s: &str) -> Result<[f32; 3], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [r, g, b] if v.iter().all(|x| x.is_finite()) => Ok([*r, *g, *b]),
+        [_, _, _] => Err("values must be finite".into()),
+        _ => Err(format!("expected three values R,G,B, got {}", v.len())),
+    }
+}
+
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (h, w) = s
         .split_once(['x', 'X'])
@@ -404,6 +453,8 @@ fn run(cli: Cli) -> Result<()> {
             calib,
             u8_input,
             no_attention,
+            mean,
+            std,
             emit_rs,
         } => {
             let precision = match precision {
@@ -430,6 +481,8 @@ fn run(cli: Cli) -> Result<()> {
                 u8_input,
                 no_attention,
                 max_memory,
+                mean,
+                std,
             )?;
             let converted = if precision == Precision::Int8 {
                 let branch = variant.branch();
@@ -439,6 +492,7 @@ fn run(cli: Cli) -> Result<()> {
                     [opts.input_size.0, opts.input_size.1],
                     opts.points,
                     0,
+                    &opts.normalisation,
                 )?;
                 check_calibration(&calib, &inputs, branch)?;
                 weights_tool::convert_int8_state_dict(&sd, &opts, &inputs, u8_input)
@@ -490,23 +544,22 @@ fn run(cli: Cli) -> Result<()> {
             min_top1,
             output,
             max_memory,
+            mean,
+            std,
         } => {
             let sd = weights_tool::load_model_checkpoint(&checkpoint)?;
             let variant = Variant::detect(&sd)?;
-            let opts = import_options(variant, input_size, points, u8_input, false, max_memory)?;
+            let opts = import_options(
+                variant, input_size, points, u8_input, false, max_memory, mean, std,
+            )?;
             let net = weights_tool::import::import(&sd, &opts)?;
             let hw = [opts.input_size.0, opts.input_size.1];
-            let calib_inputs = load_inputs(&calib, net.branch, hw, opts.points, 0)?;
+            let norm = opts.normalisation;
+            let calib_inputs = load_inputs(&calib, net.branch, hw, opts.points, 0, &norm)?;
             check_calibration(&calib, &calib_inputs, net.branch)?;
-            let inputs = load_inputs(&paths, net.branch, hw, opts.points, 0)?;
+            let inputs = load_inputs(&paths, net.branch, hw, opts.points, 0, &norm)?;
             let calibration = weights_tool::calibrate::calibrate(&net, &calib_inputs)?;
-            let features = weights_tool::features::feature_ranges(&net, &calib_inputs)?;
-            let qnet = weights_tool::quantize_net::quantize_network(
-                &net,
-                &calibration,
-                &features,
-                u8_input,
-            )?;
+            let qnet = weights_tool::quantize_net::quantize_network(&net, &calibration, u8_input)?;
             let v = weights_tool::verify::verify(&net, &qnet, &inputs)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -587,6 +640,7 @@ fn run(cli: Cli) -> Result<()> {
                 [h.input_dims[1], h.input_dims[2]],
                 h.input_dims[0],
                 seed,
+                &inputs::blob_normalisation(&model),
             )?;
             let limits = RunLimits {
                 max_arena_bytes: max_arena,
@@ -705,13 +759,14 @@ fn run_db(command: DbCommand) -> Result<()> {
 }
 
 /// Loads the inputs of `branch` (each file may hold a batch): images of
-/// `hw`, or clouds of `points` points.
+/// `hw` (u8 pixels normalised with `norm`), or clouds of `points` points.
 fn load_inputs(
     paths: &[PathBuf],
     branch: panoloc::Branch,
     hw: [usize; 2],
     points: usize,
     seed: u64,
+    norm: &panoloc::format::Normalisation,
 ) -> Result<Vec<Vec<f32>>> {
     if paths.is_empty() {
         bail!("no inputs");
@@ -719,7 +774,7 @@ fn load_inputs(
     let mut all = Vec::new();
     for path in paths {
         all.extend(match branch {
-            panoloc::Branch::Image => inputs::load_images(path, hw[0], hw[1])?,
+            panoloc::Branch::Image => inputs::load_images(path, hw[0], hw[1], norm)?,
             panoloc::Branch::Points => inputs::load_clouds(path, points, seed)?,
         });
     }

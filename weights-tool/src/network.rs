@@ -355,6 +355,9 @@ pub struct Network {
     pub layers: Vec<Node>,
     /// Whether layers pushed now keep f32 weights at every precision.
     pub precise: bool,
+    /// The image normalisation the network was trained with (image branch;
+    /// stored in the blob).
+    pub normalisation: Option<panoloc::format::Normalisation>,
 }
 
 /// A layer with its name and storage policy.
@@ -384,6 +387,7 @@ impl Network {
             output: 0,
             layers: Vec::new(),
             precise: false,
+            normalisation: None,
         }
     }
 

@@ -10,11 +10,13 @@
 use std::collections::{HashMap, HashSet};
 
 use anyhow::{ensure, Result};
+use panoloc::format::Normalisation;
 use panoloc::kernels::gemm::Act;
 use panoloc::kernels::vlad_i8::VLAD_MAX_POINTS;
 
 use crate::calibrate::Calibration;
-use crate::features::{channel_quantization, FeatureRanges};
+use crate::features::channel_quantization;
+use crate::inputs::REFERENCE_NORMALISATION;
 use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Value};
 use crate::quantize::{corrected_bias, quantize_weights};
 
@@ -30,6 +32,10 @@ struct Builder<'a> {
     gates: HashMap<Value, Value>,
     /// Int8 twins quantized per channel: value and channels.
     channels: HashMap<Value, (Value, Vec<(f32, f32)>)>,
+    /// Old values that stay int8 into the NetVLAD (see [`int8_tail_values`]).
+    int8_tail: HashSet<Value>,
+    /// Old values that float ops read (see [`float_read_values`]).
+    float_readers: HashSet<Value>,
 }
 
 fn qweights(w: &[f32], inp: usize, out: usize) -> QWeights {
@@ -111,9 +117,10 @@ impl Builder<'_> {
             .cloned()
             .unwrap_or_default();
         if rgb {
-            use crate::inputs::{MEAN, STD};
+            // Reading `rgb` implies an image network, which has its normalisation.
+            let n = self.old.normalisation.unwrap_or(REFERENCE_NORMALISATION);
             for (c, m) in mean.iter_mut().enumerate() {
-                *m = *m * f64::from(STD[c]) + f64::from(MEAN[c]);
+                *m = *m * f64::from(n.std[c]) + f64::from(n.mean[c]);
             }
         }
         let bias = corrected_bias(bias, weight, &q.values, &q.scales, &mean);
@@ -127,42 +134,42 @@ impl Builder<'_> {
     }
 }
 
-/// Folds the reference's normalisation `(x - mean) / std` of an input in
-/// [0, 1] into a conv weight `[taps * cin + c][cout]` and bias, and gives the
-/// int8 value (of `v - 128`) closest to each channel's real zero, which
-/// padding taps must read.
+/// Folds the normalisation `(x - mean) / std` of an input in [0, 1] into a
+/// conv weight `[taps * cin + c][cout]` and bias, and gives the int8 value
+/// (of `v - 128`) closest to each channel's real zero, which padding taps
+/// must read.
 fn fold_normalization(
     weight: &[f32],
     bias: &[f32],
     cin: usize,
     cout: usize,
+    norm: &Normalisation,
 ) -> (Vec<f32>, Vec<f32>, Option<Vec<i8>>) {
-    use crate::inputs::{MEAN, STD};
+    let (mean, std) = (norm.mean, norm.std);
     let mut w = weight.to_vec();
     let mut b: Vec<f64> = bias.iter().map(|&v| v as f64).collect();
     for (p, row) in w.chunks_exact_mut(cout).enumerate() {
         let c = p % cin;
         for (o, v) in row.iter_mut().enumerate() {
-            b[o] -= *v as f64 * MEAN[c] as f64 / STD[c] as f64;
-            *v = (*v as f64 / STD[c] as f64) as f32;
+            b[o] -= *v as f64 * mean[c] as f64 / std[c] as f64;
+            *v = (*v as f64 / std[c] as f64) as f32;
         }
     }
     let fill = (0..cin)
-        .map(|c| ((255.0 * MEAN[c]).round() - 128.0) as i8)
+        .map(|c| ((255.0 * mean[c]).round().clamp(0.0, 255.0) - 128.0) as i8)
         .collect();
     (w, b.iter().map(|&v| v as f32).collect(), Some(fill))
 }
 
 /// The int8 network of `net`, with activation scales and bias corrections
 /// from `calibration` (see [`crate::calibrate::calibrate`]); the NetVLAD
-/// features in `features` ([`crate::features::feature_ranges`]) are
+/// features whose ranges it holds ([`crate::features`]) are
 /// quantized per channel when a dense layer without activation produces
 /// them. With `u8_input` (image branch), the network takes raw u8 RGB and
-/// the reference's normalisation is folded into the first convolution.
+/// the network's normalisation is folded into the first convolution.
 pub fn quantize_network(
     net: &Network,
     calibration: &Calibration,
-    features: &FeatureRanges,
     u8_input: bool,
 ) -> Result<Network> {
     ensure!(
@@ -170,14 +177,31 @@ pub fn quantize_network(
         "u8 input is for the image branch"
     );
     ensure!(
+        !u8_input || net.normalisation.is_some(),
+        "u8 input needs the image normalisation to fold into the first layer"
+    );
+    ensure!(
         calibration.ranges.len() == net.values.len(),
         "one calibration range per value needed"
     );
-    // Features that only a NetVLAD without input normalisation reads (after
-    // an optional SE in place): they stay int8, and the NetVLAD reads them so
-    // (up to the point count the int8 NetVLAD takes).
-    let int8_tail: HashSet<Value> = net
-        .layers
+    let int8_tail = int8_tail_values(net);
+    let float_readers = float_read_values(net, &int8_tail);
+    let mut b = Builder::new(net, calibration, int8_tail, float_readers);
+    if u8_input {
+        b.take_u8_input();
+    }
+    for node in &net.layers {
+        b.quantize_layer(node.name.clone(), &node.layer)?;
+    }
+    b.net.output = b.float(net.output);
+    Ok(b.net)
+}
+
+/// Features that only a NetVLAD without input normalisation reads (after an
+/// optional SE in place): they stay int8, and the NetVLAD reads them so (up
+/// to the point count the int8 NetVLAD takes).
+fn int8_tail_values(net: &Network) -> HashSet<Value> {
+    net.layers
         .iter()
         .filter_map(|node| match &node.layer {
             Layer::NetVlad {
@@ -196,8 +220,12 @@ pub fn quantize_network(
                 other => !other.reads().contains(&v),
             })
         })
-        .collect();
-    // Values read by float ops: layers producing them give f32 outputs.
+        .collect()
+}
+
+/// Values read by float ops (and the output): layers producing them give
+/// f32 outputs.
+fn float_read_values(net: &Network, int8_tail: &HashSet<Value>) -> HashSet<Value> {
     let mut float_readers: HashSet<Value> = HashSet::from([net.output]);
     for node in &net.layers {
         match &node.layer {
@@ -214,24 +242,41 @@ pub fn quantize_network(
             _ => {}
         }
     }
-    let mut b = Builder {
-        net: Network::new(net.branch, net.input_dims, net.values[net.input]),
-        calibration,
-        old: net,
-        int8: HashMap::new(),
-        float: HashMap::from([(net.input, 0)]),
-        gates: HashMap::new(),
-        channels: HashMap::new(),
-    };
-    b.net.spherical = net.spherical;
-    b.net.attention = net.attention;
-    if u8_input {
-        // The input value holds u8 pixels as int8 (v - 128): real v / 255.
-        b.net.u8_input = true;
-        b.net.int8[0] = true;
-        b.float.clear();
-        b.int8.insert(
-            net.input,
+    float_readers
+}
+
+impl<'a> Builder<'a> {
+    /// An int8 network to be built from `net`, its input still f32.
+    fn new(
+        net: &'a Network,
+        calibration: &'a Calibration,
+        int8_tail: HashSet<Value>,
+        float_readers: HashSet<Value>,
+    ) -> Self {
+        let mut b = Builder {
+            net: Network::new(net.branch, net.input_dims, net.values[net.input]),
+            calibration,
+            old: net,
+            int8: HashMap::new(),
+            float: HashMap::from([(net.input, 0)]),
+            gates: HashMap::new(),
+            channels: HashMap::new(),
+            int8_tail,
+            float_readers,
+        };
+        b.net.spherical = net.spherical;
+        b.net.attention = net.attention;
+        b.net.normalisation = net.normalisation;
+        b
+    }
+
+    /// Makes the input raw u8 RGB: held as int8 (v - 128), real v / 255.
+    fn take_u8_input(&mut self) {
+        self.net.u8_input = true;
+        self.net.int8[0] = true;
+        self.float.clear();
+        self.int8.insert(
+            self.old.input,
             (
                 0,
                 QParams {
@@ -241,9 +286,11 @@ pub fn quantize_network(
             ),
         );
     }
-    for node in &net.layers {
-        let name = node.name.clone();
-        match &node.layer {
+
+    /// Appends the int8 (or, where it stays float, f32) twin of `layer`.
+    fn quantize_layer(&mut self, name: String, layer: &Layer) -> Result<()> {
+        let calibration = self.calibration;
+        match layer {
             Layer::Conv {
                 src,
                 dst,
@@ -255,18 +302,19 @@ pub fn quantize_network(
                 bias,
                 relu,
             } => {
-                let reads_rgb = b.net.u8_input && *src == net.input;
+                let reads_rgb = self.net.u8_input && *src == self.old.input;
                 let (weight, bias, fill) = if reads_rgb {
-                    fold_normalization(weight, bias, *cin, *cout)
+                    let norm = self.old.normalisation.unwrap_or(REFERENCE_NORMALISATION);
+                    fold_normalization(weight, bias, *cin, *cout, &norm)
                 } else {
                     (weight.clone(), bias.clone(), None)
                 };
                 let fill = fill.filter(|_| win.sampling != crate::network::Sampling::Spherical);
                 let (weight, bias) =
-                    b.weights(*src, reads_rgb, &weight, &bias, win.k * win.k * cin);
-                let (src, input) = b.int8_params(*src);
-                let residual = residual.map(|r| b.int8_params(r));
-                let (dst, output) = b.new_int8(*dst);
+                    self.weights(*src, reads_rgb, &weight, &bias, win.k * win.k * cin);
+                let (src, input) = self.int8_params(*src);
+                let residual = residual.map(|r| self.int8_params(r));
+                let (dst, output) = self.new_int8(*dst);
                 let layer = Layer::ConvI8 {
                     src,
                     dst,
@@ -281,13 +329,13 @@ pub fn quantize_network(
                     relu: *relu,
                     fill,
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             Layer::MaxPool { src, dst, win, c } => {
-                let (src, q) = b.int8_params(*src);
-                let out = b.net.value_i8(net.values[*dst]);
-                b.int8.insert(*dst, (out, q));
-                b.net.push(
+                let (src, q) = self.int8_params(*src);
+                let out = self.net.value_i8(self.old.values[*dst]);
+                self.int8.insert(*dst, (out, q));
+                self.net.push(
                     name,
                     Layer::MaxPoolI8 {
                         src,
@@ -309,8 +357,8 @@ pub fn quantize_network(
                 act,
             } if *inp <= 3 => {
                 // Layers reading raw coordinates stay f32 (points come as f32).
-                let src = b.float(*src);
-                let dst = b.new_float(*dst);
+                let src = self.float(*src);
+                let dst = self.new_float(*dst);
                 let layer = Layer::Dense {
                     src,
                     dst,
@@ -321,7 +369,7 @@ pub fn quantize_network(
                     bias: bias.clone(),
                     act: *act,
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             Layer::Dense {
                 src,
@@ -335,22 +383,22 @@ pub fn quantize_network(
             } => {
                 // the correction gives a layer without bias one
                 let bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
-                let (weight, bias) = b.weights(*src, false, weight, &bias, *inp);
-                let (src, input) = b.int8_params(*src);
-                let f32_out = float_readers.contains(dst) || *act == Act::Sigmoid;
-                let per_channel = features
-                    .get(dst)
-                    .filter(|r| int8_tail.contains(dst) && *act == Act::None && r.len() == *out);
+                let (weight, bias) = self.weights(*src, false, weight, &bias, *inp);
+                let (src, input) = self.int8_params(*src);
+                let f32_out = self.float_readers.contains(dst) || *act == Act::Sigmoid;
+                let per_channel = calibration.features.get(dst).filter(|r| {
+                    self.int8_tail.contains(dst) && *act == Act::None && r.len() == *out
+                });
                 let (new_dst, output) = if f32_out {
-                    (b.new_float(*dst), DenseOutput::F32)
+                    (self.new_float(*dst), DenseOutput::F32)
                 } else if let Some(r) = per_channel {
                     let pairs: Vec<(f32, f32)> =
                         r.iter().map(|&r| channel_quantization(r)).collect();
-                    let v = b.net.value_i8(rows * out);
-                    b.channels.insert(*dst, (v, pairs.clone()));
+                    let v = self.net.value_i8(rows * out);
+                    self.channels.insert(*dst, (v, pairs.clone()));
                     (v, DenseOutput::Channels(pairs))
                 } else {
-                    let (v, q) = b.new_int8(*dst);
+                    let (v, q) = self.new_int8(*dst);
                     (v, DenseOutput::Tensor(q))
                 };
                 let layer = Layer::DenseI8 {
@@ -365,7 +413,7 @@ pub fn quantize_network(
                     output,
                     act: *act,
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             Layer::Transform {
                 src,
@@ -374,9 +422,9 @@ pub fn quantize_network(
                 rows,
                 d,
             } => {
-                let (src, matrix) = (b.float(*src), b.float(*matrix));
-                let dst = b.new_float(*dst);
-                b.net.push(
+                let (src, matrix) = (self.float(*src), self.float(*matrix));
+                let dst = self.new_float(*dst);
+                self.net.push(
                     name,
                     Layer::Transform {
                         src,
@@ -388,10 +436,10 @@ pub fn quantize_network(
                 );
             }
             Layer::MaxRows { src, dst, rows, c } => {
-                if let Some(&(src, q)) = b.int8.get(src) {
-                    let out = b.net.value_i8(*c);
-                    b.int8.insert(*dst, (out, q));
-                    b.net.push(
+                if let Some(&(src, q)) = self.int8.get(src) {
+                    let out = self.net.value_i8(*c);
+                    self.int8.insert(*dst, (out, q));
+                    self.net.push(
                         name,
                         Layer::MaxRowsI8 {
                             src,
@@ -401,9 +449,9 @@ pub fn quantize_network(
                         },
                     );
                 } else {
-                    let src = b.float(*src);
-                    let dst = b.new_float(*dst);
-                    b.net.push(
+                    let src = self.float(*src);
+                    let dst = self.new_float(*dst);
+                    self.net.push(
                         name,
                         Layer::MaxRows {
                             src,
@@ -421,11 +469,11 @@ pub fn quantize_network(
                 hidden,
                 fc1,
                 fc2,
-            } if int8_tail.contains(x) => {
-                let (src, features) = b.features(*x, *c);
-                let dst = b.net.value(*c);
-                b.gates.insert(*x, dst);
-                b.net.push(
+            } if self.int8_tail.contains(x) => {
+                let (src, features) = self.features(*x, *c);
+                let dst = self.net.value(*c);
+                self.gates.insert(*x, dst);
+                self.net.push(
                     format!("{name}.gates"),
                     Layer::SqueezeExciteI8 {
                         src,
@@ -447,9 +495,9 @@ pub fn quantize_network(
                 fc1,
                 fc2,
             } => {
-                let fx = b.float(*x);
-                b.int8.remove(x); // the SE rescales x in place: its int8 twin is stale
-                b.net.push(
+                let fx = self.float(*x);
+                self.int8.remove(x); // the SE rescales x in place: its int8 twin is stale
+                self.net.push(
                     name,
                     Layer::SqueezeExcite {
                         x: fx,
@@ -471,10 +519,10 @@ pub fn quantize_network(
                 bias,
                 centroids,
                 ..
-            } if int8_tail.contains(src) => {
-                let gates = b.gates.get(src).copied();
-                let (q, features) = b.features(*src, *c);
-                let dst = b.new_float(*dst);
+            } if self.int8_tail.contains(src) => {
+                let gates = self.gates.get(src).copied();
+                let (q, features) = self.features(*src, *c);
+                let dst = self.new_float(*dst);
                 let layer = Layer::NetVladI8 {
                     src: q,
                     gates,
@@ -487,7 +535,7 @@ pub fn quantize_network(
                     centroids: centroids.clone(),
                     features,
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             Layer::NetVlad {
                 src,
@@ -500,8 +548,8 @@ pub fn quantize_network(
                 bias,
                 centroids,
             } => {
-                let src = b.float(*src);
-                let dst = b.new_float(*dst);
+                let src = self.float(*src);
+                let dst = self.new_float(*dst);
                 let layer = Layer::NetVlad {
                     src,
                     dst,
@@ -513,7 +561,7 @@ pub fn quantize_network(
                     bias: bias.clone(),
                     centroids: centroids.clone(),
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             Layer::Gating {
                 src,
@@ -522,10 +570,10 @@ pub fn quantize_network(
                 weight,
                 bias,
             } => {
-                let (weight, bias) = b.weights(*src, false, weight, bias, *d);
-                let input = b.params(*src);
-                let src = b.float(*src);
-                let dst = b.new_float(*dst);
+                let (weight, bias) = self.weights(*src, false, weight, bias, *d);
+                let input = self.params(*src);
+                let src = self.float(*src);
+                let dst = self.new_float(*dst);
                 let layer = Layer::GatingI8 {
                     src,
                     dst,
@@ -534,11 +582,10 @@ pub fn quantize_network(
                     bias,
                     input,
                 };
-                b.net.push(name, layer);
+                self.net.push(name, layer);
             }
             other => anyhow::bail!("layer `{name}` ({}) is already quantized", other.kind()),
         }
+        Ok(())
     }
-    b.net.output = b.float(net.output);
-    Ok(b.net)
 }

@@ -135,7 +135,10 @@ impl Runner {
         let mut out = vec![0.0; model.descriptor_len()];
         let seen = |i, a: &[u8]| seen(i, a, &self.stats);
         if model.header().u8_input {
-            let rgb = crate::inputs::denormalize_rgb(input);
+            let norm = model
+                .normalisation()
+                .ok_or_else(|| anyhow!("a u8-input blob without its normalisation"))?;
+            let rgb = crate::inputs::denormalize_rgb(input, &norm);
             model.embed_image_u8_traced(&rgb, &mut arena, &mut out, seen)
         } else {
             model.embed_traced(input, &mut arena, &mut out, seen)

@@ -516,8 +516,54 @@ fn channel_pairs(features: &[(f32, f32)], c: usize) -> Result<Vec<(i32, i32)>> {
         .collect())
 }
 
-/// Serialises `net` with weights in `precision`; returns the blob and its sizes.
+/// Serialises `net` with weights in `precision`; returns the blob and its
+/// sizes. The steps: the op records and their sections ([`op_records`]),
+/// the arena plan of values and scratch ([`plan_arena`]), the records'
+/// arena offsets ([`place_ops`]), the normalisation section
+/// ([`normalisation_section`]), the section layout ([`lay_out`]) and the
+/// header ([`write_header`]).
 pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobStats)> {
+    let (mut sections, mut records) = op_records(net, precision)?;
+    let arena = plan_arena(net, &records)?;
+    place_ops(net, &arena, &mut records);
+    sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
+    let norm_section = normalisation_section(net, &mut sections)?;
+    let mut blob = lay_out(&sections)?;
+    // The lowest format version that has every op and field of the blob.
+    let version = records
+        .iter()
+        .map(|r| opcode::since(r.0[0]))
+        .fold(format::MIN_VERSION, u32::max)
+        .max(if norm_section != 0 {
+            format::NORMALISATION_VERSION
+        } else {
+            format::MIN_VERSION
+        });
+    anyhow::ensure!(version <= format::VERSION, "unknown op code");
+    write_header(
+        &mut blob,
+        &HeaderFields {
+            net,
+            precision,
+            version,
+            section_count: sections.list.len(),
+            arena: &arena,
+            norm_section,
+        },
+    )?;
+    let stats = BlobStats {
+        value_offsets: arena.plan.offsets[..net.values.len()].to_vec(),
+        arena_bytes: arena.plan.arena_bytes,
+        peak_live_bytes: peak_live_bytes(&arena.buffers),
+        blob_bytes: blob.len(),
+    };
+    Ok((blob, stats))
+}
+
+/// Step 1: the op record of every layer, its weights and tables collected
+/// in sections (section 0 reserved for the records), arena offsets unset.
+fn op_records(net: &Network, precision: Precision) -> Result<(Sections, Vec<OpRecord>)> {
+    anyhow::ensure!(!net.layers.is_empty(), "a network without layers");
     let mut sections = Sections {
         list: Vec::new(),
         tables: HashMap::new(),
@@ -535,9 +581,30 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
             record(&node.layer, &mut sections).with_context(|| format!("layer `{}`", node.name))?,
         );
     }
+    Ok((sections, records))
+}
 
-    // Lifetimes: values from the op that writes them to the last op that reads
-    // them (the input from op 0, the output to the end); scratch for its op.
+/// The arena of a network: a buffer per value (indices equal to the value
+/// numbers), then one per op with scratch, and their placement.
+struct Arena {
+    buffers: Vec<Buffer>,
+    /// For each op, its scratch buffer, if it needs one.
+    scratch: Vec<Option<usize>>,
+    plan: crate::plan::Plan,
+}
+
+impl Arena {
+    /// Arena offset of buffer `b` (below the arena size, which fits 32 bits).
+    fn offset(&self, b: usize) -> u32 {
+        self.plan.offsets[b] as u32
+    }
+}
+
+/// Step 2: the lifetimes of values (from the op that writes them to the
+/// last op that reads them; the input from op 0, the output to the end) and
+/// of scratch (its op), planned into one arena that a 32-bit header field
+/// can describe.
+fn plan_arena(net: &Network, records: &[OpRecord]) -> Result<Arena> {
     let last_op = net.layers.len() - 1;
     let mut first = vec![usize::MAX; net.values.len()];
     let mut last = vec![0; net.values.len()];
@@ -551,11 +618,8 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
             last[r] = last[r].max(i);
         }
     }
-    let mut buffers: Vec<Buffer> = net
-        .values
-        .iter()
-        .enumerate()
-        .map(|(v, _)| Buffer {
+    let mut buffers: Vec<Buffer> = (0..net.values.len())
+        .map(|v| Buffer {
             bytes: net.value_bytes(v),
             first: first[v].min(last[v]),
             last: last[v],
@@ -573,11 +637,19 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
             buffers.len() - 1
         }));
     }
-    let p = plan(&buffers);
-    u32_field(p.arena_bytes, "the arena size in bytes")
+    let plan = plan(&buffers);
+    u32_field(plan.arena_bytes, "the arena size in bytes")
         .context("the network's activations do not fit a blob's 4 GiB arena")?;
-    // Every offset lies below the arena size, which fits 32 bits.
-    let offset = |b: usize| p.offsets[b] as u32;
+    Ok(Arena {
+        buffers,
+        scratch,
+        plan,
+    })
+}
+
+/// Step 3: the arena offsets of every record's input, output, scratch and
+/// second input.
+fn place_ops(net: &Network, arena: &Arena, records: &mut [OpRecord]) {
     for (i, (r, layer)) in records
         .iter_mut()
         .zip(net.layers.iter().map(|n| &n.layer))
@@ -590,22 +662,38 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
             Layer::NetVladI8 { src, gates, .. } => (*src, *gates),
             other => (other.reads()[0], None),
         };
-        r.0[2] = offset(src);
-        r.0[3] = offset(layer.writes());
-        r.0[4] = scratch[i].map_or(NONE, offset);
-        r.0[5] = aux.map_or(NONE, offset);
+        r.0[2] = arena.offset(src);
+        r.0[3] = arena.offset(layer.writes());
+        r.0[4] = arena.scratch[i].map_or(NONE, |b| arena.offset(b));
+        r.0[5] = aux.map_or(NONE, |b| arena.offset(b));
     }
-    sections.list[0].1 = records.iter().flat_map(|r| r.to_bytes()).collect();
+}
 
+/// Step 4: the section of the image normalisation (image blobs, format
+/// version 3), or 0 for none.
+fn normalisation_section(net: &Network, sections: &mut Sections) -> Result<u32> {
+    Ok(match net.normalisation {
+        Some(n) => {
+            anyhow::ensure!(
+                n.is_valid(),
+                "invalid image normalisation {n:?}: means and stds must be finite, stds > 0"
+            );
+            sections.f32s(&n.to_array())
+        }
+        None => 0,
+    })
+}
+
+/// Step 5: header space, the section table and the sections on cache lines
+/// (the format needs 16 bytes; `SECTION_ALIGN` keeps the kernels' 64-byte
+/// weight loads whole). The header is left zero.
+fn lay_out(sections: &Sections) -> Result<Vec<u8>> {
     anyhow::ensure!(
         sections.list.len() <= format::MAX_SECTIONS,
         "the blob would have {} sections, more than the format's limit of {}",
         sections.list.len(),
         format::MAX_SECTIONS
     );
-    // Layout: header, section table, sections on cache lines (the format
-    // needs 16 bytes; `SECTION_ALIGN` keeps the kernels' 64-byte weight
-    // loads whole).
     let table_end = HEADER_BYTES + sections.list.len() * SECTION_ENTRY_BYTES;
     let mut blob = vec![0u8; table_end];
     for (i, (dtype, bytes, elems)) in sections.list.iter().enumerate() {
@@ -624,6 +712,22 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
         }
         blob.extend_from_slice(bytes);
     }
+    Ok(blob)
+}
+
+/// What the header records besides the layout.
+struct HeaderFields<'a> {
+    net: &'a Network,
+    precision: Precision,
+    version: u32,
+    section_count: usize,
+    arena: &'a Arena,
+    norm_section: u32,
+}
+
+/// Step 6: the header fields, magic and checksum.
+fn write_header(blob: &mut [u8], f: &HeaderFields<'_>) -> Result<()> {
+    let net = f.net;
     let input_dims = net
         .input_dims
         .iter()
@@ -632,49 +736,27 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     let descriptor_len = u32_field(net.descriptor_len(), "the descriptor length")?;
     let total = u32::try_from(blob.len()).context("blob larger than 4 GiB")?;
     let mut put = |at: usize, v: u32| blob[at..at + 4].copy_from_slice(&v.to_le_bytes());
-    let flags = precision.code() << 8
-        | if net.spherical {
-            format::FLAG_SPHERICAL
-        } else {
-            0
-        }
-        | if net.attention {
-            format::FLAG_ATTENTION
-        } else {
-            0
-        }
-        | if net.u8_input {
-            format::FLAG_U8_INPUT
-        } else {
-            0
-        };
-    // The lowest format version that has every op of the blob.
-    let version = records
-        .iter()
-        .map(|r| opcode::since(r.0[0]))
-        .fold(format::MIN_VERSION, u32::max);
-    anyhow::ensure!(version <= format::VERSION, "unknown op code");
-    put(field::VERSION, version);
+    let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+    let flags = f.precision.code() << 8
+        | flag(net.spherical, format::FLAG_SPHERICAL)
+        | flag(net.attention, format::FLAG_ATTENTION)
+        | flag(net.u8_input, format::FLAG_U8_INPUT);
+    put(field::VERSION, f.version);
     put(field::TOTAL_BYTES, total);
     put(field::BRANCH, net.branch.code());
     put(field::FLAGS, flags);
-    put(field::SECTION_COUNT, sections.list.len() as u32);
-    put(field::ARENA_BYTES, p.arena_bytes as u32);
-    put(field::INPUT_OFFSET, offset(net.input));
+    // At most MAX_SECTIONS (checked by `lay_out`).
+    put(field::SECTION_COUNT, f.section_count as u32);
+    put(field::ARENA_BYTES, f.arena.plan.arena_bytes as u32);
+    put(field::INPUT_OFFSET, f.arena.offset(net.input));
     for (i, d) in input_dims.into_iter().enumerate() {
         put(field::INPUT_DIMS + 4 * i, d);
     }
-    put(field::OUTPUT_OFFSET, offset(net.output));
+    put(field::OUTPUT_OFFSET, f.arena.offset(net.output));
     put(field::DESCRIPTOR_LEN, descriptor_len);
-    put(field::RESERVED, 0);
+    put(field::NORM_SECTION, f.norm_section);
     blob[..8].copy_from_slice(&format::MAGIC);
-    let crc = format::crc32_skipping(&blob, field::CRC);
+    let crc = format::crc32_skipping(blob, field::CRC);
     blob[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
-    let stats = BlobStats {
-        value_offsets: p.offsets[..net.values.len()].to_vec(),
-        arena_bytes: p.arena_bytes,
-        peak_live_bytes: peak_live_bytes(&buffers),
-        blob_bytes: blob.len(),
-    };
-    Ok((blob, stats))
+    Ok(())
 }

@@ -192,9 +192,9 @@ fn pickle_of(zip_bytes: &[u8]) -> Vec<u8> {
     let mut a = zip::ZipArchive::new(std::io::Cursor::new(zip_bytes)).unwrap();
     let name = a
         .file_names()
+        .map(|n| n.unwrap().into_owned())
         .find(|n| n.ends_with("data.pkl"))
-        .unwrap()
-        .to_string();
+        .unwrap();
     let mut buf = Vec::new();
     std::io::Read::read_to_end(&mut a.by_name(&name).unwrap(), &mut buf).unwrap();
     buf
@@ -277,6 +277,7 @@ fn fuzz_blob_loader() {
         points: 64,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
     };
     let seeds: Vec<Vec<u8>> = ["image_scnn.pth.tar", "point_plain.ckpt"]
         .iter()
@@ -324,7 +325,11 @@ fn fuzz_input_readers() {
     let scan = |points: usize, nan_at: Option<usize>| -> Vec<u8> {
         (0..points * 4)
             .flat_map(|i| {
-                let v = if Some(i) == nan_at { f32::NAN } else { i as f32 * 0.25 };
+                let v = if Some(i) == nan_at {
+                    f32::NAN
+                } else {
+                    i as f32 * 0.25
+                };
                 v.to_le_bytes()
             })
             .collect()

@@ -678,3 +678,135 @@ fn outputs_are_atomic_and_never_overwrite_an_input() {
         .collect();
     assert!(names.iter().all(|n| !n.starts_with(".tmp")), "{names:?}");
 }
+
+// ---------------------------------------------------------------------------
+// The image normalisation lives in the blob
+
+fn cos(a: &[f32], b: &[f32]) -> f32 {
+    let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let n = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    dot / (n(a) * n(b))
+}
+
+#[test]
+fn normalisation_is_stored_in_the_blob_and_used() {
+    let dir = TempDir::new().unwrap();
+    let ck = golden("image_resnet.pth.tar");
+    let custom = panoloc::format::Normalisation {
+        mean: [0.5, 0.4, 0.3],
+        std: [0.2, 0.25, 0.3],
+    };
+    let blob = convert(
+        dir.path(),
+        &ck,
+        "custom.blob",
+        &[
+            "--input-size",
+            "64x128",
+            "--mean",
+            "0.5,0.4,0.3",
+            "--std",
+            "0.2,0.25,0.3",
+        ],
+    );
+    let report: Value =
+        serde_json::from_slice(&run_ok(&["inspect", s(&blob), "--json"]).stdout).unwrap();
+    assert_eq!(report["format_version"], 3);
+    let stored = &report["normalisation"];
+    let vals = |k: &str| -> Vec<f32> {
+        stored[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect()
+    };
+    assert_eq!(vals("mean"), custom.mean);
+    assert_eq!(vals("std"), custom.std);
+    let table = text(&run_ok(&["inspect", s(&blob)]).stdout);
+    assert!(
+        table.contains("mean [0.5, 0.4, 0.3], std [0.2, 0.25, 0.3]"),
+        "{table}"
+    );
+    // A PNG embedded with the blob is normalised with its values: the same
+    // descriptor as the tensor normalised so by hand, not as the reference's.
+    let (_, px) = read_npy::<u8>(&golden("images.npy"));
+    let n = 64 * 128 * 3;
+    let png = dir.path().join("p.png");
+    image::RgbImage::from_raw(128, 64, px[..n].to_vec())
+        .unwrap()
+        .save(&png)
+        .unwrap();
+    let by_hand = dir.path().join("t.npy");
+    let chw = weights_tool::inputs::normalize_rgb(&px[..n], 64, 128, &custom);
+    write_npy(&by_hand, &[3, 64, 128], &chw, false);
+    let from_png = embed(dir.path(), &blob, &[&png]);
+    assert_eq!(from_png, embed(dir.path(), &blob, &[&by_hand]));
+    let default_blob = image_blob(dir.path());
+    let reference = embed(dir.path(), &default_blob, &[&png]);
+    assert!(cos(&from_png[0], &reference[0]) < 0.999);
+    // The int8 u8-input blob folds the same values: close to the float blob.
+    let calib = dir.path().join("calib.npy");
+    write_npy(&calib, &[8, 64, 128, 3], &px[..8 * n], false);
+    let u8_blob = convert(
+        dir.path(),
+        &ck,
+        "custom8.blob",
+        &[
+            "--input-size",
+            "64x128",
+            "--mean",
+            "0.5,0.4,0.3",
+            "--std",
+            "0.2,0.25,0.3",
+            "--precision",
+            "int8",
+            "--u8-input",
+            "--calib",
+            s(&calib),
+        ],
+    );
+    let q = embed(dir.path(), &u8_blob, &[&png]);
+    let c_custom = cos(&q[0], &from_png[0]);
+    let c_reference = cos(&q[0], &reference[0]);
+    assert!(
+        c_custom > 0.95 && c_custom > c_reference,
+        "int8 vs its float blob {c_custom}, vs the reference-normalised one {c_reference}"
+    );
+    // Values that cannot normalise, and options that do not apply.
+    let out = dir.path().join("bad.blob");
+    for (flag, value, says) in [
+        ("--std", "0.2,0,0.3", "must be > 0"),
+        ("--std", "0.2,-1,0.3", "must be > 0"),
+        ("--mean", "0.5,0.4", "three values"),
+        ("--mean", "0.5,nan,0.3", "finite"),
+    ] {
+        let args = [
+            "convert",
+            s(&ck),
+            "-o",
+            s(&out),
+            "--input-size",
+            "64x128",
+            flag,
+            value,
+        ];
+        // Values that do not parse are usage errors (exit code 2).
+        let o = run(&args);
+        let err = text(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(says),
+            "{flag} {value}: {err}"
+        );
+    }
+    let err = run_err(&[
+        "convert",
+        s(&golden("point_plain.ckpt")),
+        "-o",
+        s(&out),
+        "--mean",
+        "0.5,0.4,0.3",
+    ]);
+    assert!(err.contains("point-cloud checkpoint"), "{err}");
+    assert!(!out.exists());
+}

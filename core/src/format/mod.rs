@@ -14,6 +14,7 @@ pub use container::{
     OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
 };
 pub use model::{
-    field, Blob, Branch, Header, Precision, ARENA_ALIGN, FLAG_ATTENTION, FLAG_SPHERICAL,
-    FLAG_U8_INPUT, HEADER_BYTES, MAGIC, MIN_VERSION, VERSION,
+    field, Blob, Branch, Header, Normalisation, Precision, ARENA_ALIGN, FLAG_ATTENTION,
+    FLAG_SPHERICAL, FLAG_U8_INPUT, HEADER_BYTES, MAGIC, MIN_VERSION, NORMALISATION_VERSION,
+    VERSION,
 };

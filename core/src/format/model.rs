@@ -1,4 +1,4 @@
-//! Model blob format v2 (and v1): the flash image that `weights-tool convert`
+//! Model blob format v3 (and v2, v1): the flash image that `weights-tool convert`
 //! writes and [`crate::Model::from_blob`] reads in place, in the
 //! [`container`](super::container) layout.
 //!
@@ -7,7 +7,7 @@
 //! ```text
 //! offset  size  field
 //! 0       8     magic  b"PANOLOC\0"
-//! 8       4     version (1 or 2, see below)
+//! 8       4     version (1, 2 or 3, see below)
 //! 12      4     total_bytes: length of the whole blob
 //! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
 //! 20      4     branch: 1 = image, 2 = point cloud
@@ -19,7 +19,8 @@
 //! 40      12    input_dims: image [3, H, W]; points [N, 3, 0]
 //! 52      4     output_offset: arena byte offset of the descriptor
 //! 56      4     descriptor_len (number of f32)
-//! 60      4     reserved (0)
+//! 60      4     norm_section: index of the image normalisation section
+//!               (version 3 image blobs; 0, none, in point blobs and before version 3)
 //! 64      16*n  section table: n entries of {dtype, offset, bytes, elems}
 //! ...           sections, each starting at a multiple of 16, in ascending order,
 //!               not overlapping, the last one ending exactly at total_bytes
@@ -28,7 +29,11 @@
 //!
 //! Section 0 holds the op list ([`DType::Ops`]: records of [`OP_RECORD_BYTES`]
 //! bytes, see [`crate::graph`]); the others hold weights and spherical tables
-//! that ops refer to by section index. Every section is aligned to 16 bytes
+//! that ops refer to by section index, and (image blobs of version 3) the
+//! image normalisation: an [`DType::F32`] section of 6 elements, the
+//! per-channel mean (R, G, B) then standard deviation of
+//! `(pixel / 255 - mean) / std`, with which the network was trained (all
+//! finite, std > 0, else [`Error::BadValue`]). Every section is aligned to 16 bytes
 //! relative to the blob start (the writer aligns them to 64), and
 //! [`crate::Model::from_blob`] takes the blob at a [`crate::aligned::ALIGN`]
 //! (64) byte aligned address, so weights are read in place (zero copy) from flash.
@@ -46,6 +51,11 @@
 //! | --- | --- |
 //! | 1 | the float ops and the int8 backbone (op codes 1 to 15) |
 //! | 2 | the int8 point tail: `SQUEEZE_EXCITE_I8`, `NETVLAD_I8` (16, 17) |
+//! | 3 | `norm_section` (formerly reserved, 0): every image blob stores its normalisation |
+//!
+//! Image blobs of versions 1 and 2 do not record their normalisation
+//! ([`Blob::normalisation`] is `None`); they still load, and `weights-tool`
+//! assumes the reference's values for them, saying so.
 //!
 //! A change to the header, the section table, the record layout or the
 //! meaning of an existing op code needs a new version that older blobs do
@@ -66,7 +76,9 @@ pub use super::container::{
 /// The first eight bytes of every model blob.
 pub const MAGIC: [u8; 8] = *b"PANOLOC\0";
 /// The newest format version this library reads and writes.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
+/// The first format version that stores the image normalisation.
+pub const NORMALISATION_VERSION: u32 = 3;
 /// The oldest format version this library reads.
 pub const MIN_VERSION: u32 = 1;
 /// Size of the fixed header.
@@ -103,8 +115,8 @@ pub mod field {
     pub const OUTPUT_OFFSET: usize = 52;
     /// `descriptor_len`
     pub const DESCRIPTOR_LEN: usize = 56;
-    /// `reserved`
-    pub const RESERVED: usize = 60;
+    /// `norm_section` (reserved, 0, before version 3)
+    pub const NORM_SECTION: usize = 60;
 }
 
 /// Header flag: the image backbone uses spherical convolutions.
@@ -114,6 +126,57 @@ pub const FLAG_ATTENTION: u32 = 2;
 /// Header flag: the image input is raw u8 RGB, HWC (`H * W * 3` bytes), the
 /// reference's normalisation folded into the first layer (int8 blobs).
 pub const FLAG_U8_INPUT: u32 = 4;
+
+/// The image normalisation a network was trained with: the input tensor is
+/// `(pixel / 255 - mean[c]) / std[c]` per RGB channel `c`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Normalisation {
+    /// Per-channel mean (R, G, B), of pixels scaled to `[0, 1]`.
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation (R, G, B), > 0.
+    pub std: [f32; 3],
+}
+
+impl Normalisation {
+    /// Whether every value is finite and every std positive.
+    pub fn is_valid(&self) -> bool {
+        self.mean.iter().all(|m| m.is_finite())
+            && self.std.iter().all(|s| s.is_finite() && *s > 0.0)
+    }
+
+    /// The normalised value of u8 channel value `v` of channel `c` (0..3;
+    /// others use channel 2).
+    pub fn apply(&self, v: u8, c: usize) -> f32 {
+        let c = c.min(2);
+        (f32::from(v) / 255.0 - self.mean[c]) / self.std[c]
+    }
+
+    /// The six values as stored: mean then std.
+    pub fn to_array(&self) -> [f32; 6] {
+        let (m, s) = (self.mean, self.std);
+        [m[0], m[1], m[2], s[0], s[1], s[2]]
+    }
+
+    /// From a section: 6 `f32`, validated (`BadHeader` if the section is not
+    /// 6 floats, `BadValue` if a value is not finite or a std not > 0).
+    fn from_section(section: &Section<'_>) -> Result<Self> {
+        if section.dtype != DType::F32 || section.elems != 6 || section.bytes.len() != 24 {
+            return Err(Error::BadHeader);
+        }
+        let mut v = [0.0f32; 6];
+        for (i, x) in v.iter_mut().enumerate() {
+            *x = f32::from_bits(read_u32(section.bytes, 4 * i)?);
+        }
+        let n = Normalisation {
+            mean: [v[0], v[1], v[2]],
+            std: [v[3], v[4], v[5]],
+        };
+        if !n.is_valid() {
+            return Err(Error::BadValue);
+        }
+        Ok(n)
+    }
+}
 
 /// Which network a blob holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -200,6 +263,8 @@ pub struct Header {
     pub output_offset: usize,
     /// Descriptor length.
     pub descriptor_len: usize,
+    /// Index of the image normalisation section (0: none).
+    pub norm_section: usize,
 }
 
 impl Header {
@@ -216,6 +281,7 @@ pub struct Blob<'a> {
     bytes: &'a [u8],
     header: Header,
     sections: SectionTable<'a>,
+    normalisation: Option<Normalisation>,
 }
 
 impl<'a> Blob<'a> {
@@ -231,11 +297,24 @@ impl<'a> Blob<'a> {
                 return Err(Error::BadSection);
             }
         }
+        let normalisation = match header.norm_section {
+            0 => None,
+            i => Some(Normalisation::from_section(
+                &sections.get(i).map_err(|_| Error::BadHeader)?,
+            )?),
+        };
         Ok(Blob {
             bytes,
             header,
             sections,
+            normalisation,
         })
+    }
+
+    /// The image normalisation the blob records (image blobs from version
+    /// 3; `None` for point blobs and older image blobs).
+    pub fn normalisation(&self) -> Option<Normalisation> {
+        self.normalisation
     }
 
     /// The header fields.
@@ -287,7 +366,13 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
         input_dims: dims,
         output_offset: read_usize(bytes, field::OUTPUT_OFFSET)?,
         descriptor_len: read_usize(bytes, field::DESCRIPTOR_LEN)?,
+        norm_section: read_usize(bytes, field::NORM_SECTION)?,
     };
+    // From version 3 an image blob names its normalisation section (never
+    // section 0, the ops; the index is checked against the section table by
+    // `Blob::parse`); point blobs and older blobs hold 0 there.
+    let norm_ok = (header.norm_section != 0)
+        == (header.version >= NORMALISATION_VERSION && branch == Branch::Image);
     let input_len = dims[0]
         .checked_mul(dims[1])
         .and_then(|v| v.checked_mul(dims[2].max(1)));
@@ -300,7 +385,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
     };
     if !dims_ok
         || header.descriptor_len == 0
-        || read_u32(bytes, field::RESERVED)? != 0
+        || !norm_ok
         || !fits(header.input_offset, input_len, elem_bytes)
         || !fits(header.output_offset, Some(header.descriptor_len), 4)
         || (header.u8_input && (branch != Branch::Image || precision != Precision::Int8))

@@ -156,7 +156,7 @@ pub fn run(opts: &Options) -> Result<Report> {
     let map_submaps = submaps(&map);
     let calib_images: Vec<Vec<f32>> = render(&calib)
         .iter()
-        .map(|px| inputs::normalize_rgb(px, h, w))
+        .map(|px| inputs::normalize_rgb(px, h, w, &inputs::REFERENCE_NORMALISATION))
         .collect();
     let calib_submaps = submaps(&calib);
     let t_world = t0.elapsed();
@@ -167,6 +167,7 @@ pub fn run(opts: &Options) -> Result<Report> {
         points: config.points,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
     };
     let (image_blob, _, _) = convert_int8(&opts.image_checkpoint, &import, &calib_images, true)
         .with_context(|| format!("converting {}", opts.image_checkpoint.display()))?;
