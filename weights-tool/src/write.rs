@@ -197,20 +197,42 @@ fn spherical(win: &Window) -> bool {
     win.sampling == Sampling::Spherical
 }
 
+/// Sets the dims words 6..=9 of an op record (unused ones 0).
+fn dims(w: &mut [u32; 16], d: &[usize]) -> Result<()> {
+    for (i, &v) in d.iter().enumerate() {
+        w[6 + i] = u32_field(v, "an op dimension")?;
+    }
+    for slot in w.iter_mut().take(10).skip(6 + d.len()) {
+        *slot = 0;
+    }
+    Ok(())
+}
+
 /// One op record without arena offsets (words 2..=5 are filled by the planner).
 fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
     let mut w = [NONE; 16];
     w[15] = 0;
     w[10] = 0;
-    let dims = |w: &mut [u32; 16], d: &[usize]| -> Result<()> {
-        for (i, &v) in d.iter().enumerate() {
-            w[6 + i] = u32_field(v, "an op dimension")?;
-        }
-        for slot in w.iter_mut().take(10).skip(6 + d.len()) {
-            *slot = 0;
-        }
-        Ok(())
-    };
+    let int8 = matches!(
+        layer,
+        Layer::ConvI8 { .. }
+            | Layer::MaxPoolI8 { .. }
+            | Layer::DenseI8 { .. }
+            | Layer::MaxRowsI8 { .. }
+            | Layer::GatingI8 { .. }
+            | Layer::SqueezeExciteI8 { .. }
+            | Layer::NetVladI8 { .. }
+    );
+    if int8 {
+        int8_words(layer, s, &mut w)?;
+    } else {
+        float_words(layer, s, &mut w)?;
+    }
+    Ok(OpRecord(w))
+}
+
+/// The words of a float op, or of a conversion between f32 and int8.
+fn float_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> {
     match layer {
         Layer::Conv {
             win,
@@ -229,7 +251,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[win.h, win.w, *cin, *cout])?;
+            dims(w, &[win.h, win.w, *cin, *cout])?;
             w[10] = geometry(win)?;
             w[11] = s.weights(weight);
             w[12] = s.f32s(bias);
@@ -241,7 +263,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxPool { win, c, .. } => {
             w[0] = opcode::MAX_POOL;
             w[1] = 0;
-            dims(&mut w, &[win.h, win.w, *c])?;
+            dims(w, &[win.h, win.w, *c])?;
             w[10] = geometry(win)?;
             if spherical(win) {
                 w[1] |= flag::SPHERICAL;
@@ -259,19 +281,19 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::DENSE;
             w[1] = act_flags(*act);
-            dims(&mut w, &[*rows, *inp, *out])?;
+            dims(w, &[*rows, *inp, *out])?;
             w[11] = s.weights(weight);
             w[12] = s.opt_f32s(bias);
         }
         Layer::Transform { rows, d, .. } => {
             w[0] = opcode::TRANSFORM;
             w[1] = 0;
-            dims(&mut w, &[*rows, *d])?;
+            dims(w, &[*rows, *d])?;
         }
         Layer::MaxRows { rows, c, .. } => {
             w[0] = opcode::MAX_ROWS;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c])?;
+            dims(w, &[*rows, *c])?;
         }
         Layer::SqueezeExcite {
             rows,
@@ -283,7 +305,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::SQUEEZE_EXCITE;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c, *hidden])?;
+            dims(w, &[*rows, *c, *hidden])?;
             w[11] = s.weights(fc1);
             w[12] = s.weights(fc2);
         }
@@ -299,7 +321,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::NETVLAD;
             w[1] = if *normalize { flag::NORMALIZE_INPUT } else { 0 };
-            dims(&mut w, &[*n, *c, *k])?;
+            dims(w, &[*n, *c, *k])?;
             // Soft assignment is sensitive to its (alpha-scaled) weights, and
             // they are small: NetVLAD keeps f32 at every precision.
             w[11] = s.f32s(assign);
@@ -311,7 +333,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::GATING;
             w[1] = 0;
-            dims(&mut w, &[*d])?;
+            dims(w, &[*d])?;
             w[11] = s.weights(weight);
             w[12] = s.f32s(bias);
         }
@@ -322,9 +344,17 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 opcode::DEQUANTIZE
             };
             w[1] = 0;
-            dims(&mut w, &[*len])?;
+            dims(w, &[*len])?;
             w[15] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
         }
+        other => anyhow::bail!("`{}` is an int8 op", other.kind()),
+    }
+    Ok(())
+}
+
+/// The words of an int8 op.
+fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> {
+    match layer {
         Layer::ConvI8 {
             fill,
             win,
@@ -345,7 +375,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[win.h, win.w, *cin, *cout])?;
+            dims(w, &[win.h, win.w, *cin, *cout])?;
             w[10] = geometry(win)?;
             w[11] = s.i8s(&weight.values);
             w[12] = s.i32s(&quantize_bias(bias, *input, weight, win.k * win.k * cin));
@@ -380,7 +410,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxPoolI8 { win, c, q, .. } => {
             w[0] = opcode::MAX_POOL_I8;
             w[1] = 0;
-            dims(&mut w, &[win.h, win.w, *c])?;
+            dims(w, &[win.h, win.w, *c])?;
             w[10] = geometry(win)?;
             if spherical(win) {
                 w[1] |= flag::SPHERICAL;
@@ -406,7 +436,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
                 } else {
                     0
                 };
-            dims(&mut w, &[*rows, *inp, *out])?;
+            dims(w, &[*rows, *inp, *out])?;
             w[11] = s.i8s(&weight.values);
             let mut real_bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
             if let DenseOutput::Channels(ch) = output {
@@ -446,7 +476,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         Layer::MaxRowsI8 { rows, c, .. } => {
             w[0] = opcode::MAX_ROWS_I8;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c])?;
+            dims(w, &[*rows, *c])?;
         }
         Layer::GatingI8 {
             d,
@@ -457,7 +487,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::GATING_I8;
             w[1] = 0;
-            dims(&mut w, &[*d])?;
+            dims(w, &[*d])?;
             w[11] = s.i8s(&weight.values);
             w[12] = s.i32s(&quantize_bias(bias, *input, weight, *d));
             let requant = requants(*input, weight, None);
@@ -474,7 +504,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::SQUEEZE_EXCITE_I8;
             w[1] = 0;
-            dims(&mut w, &[*rows, *c, *hidden])?;
+            dims(w, &[*rows, *c, *hidden])?;
             w[11] = s.f32s(fc1);
             w[12] = s.f32s(fc2);
             w[15] = s.params(&[], &channel_pairs(features, *c)?);
@@ -491,7 +521,7 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
         } => {
             w[0] = opcode::NETVLAD_I8;
             w[1] = 0;
-            dims(&mut w, &[*n, *c, *k])?;
+            dims(w, &[*n, *c, *k])?;
             // The kernel reads the assignment cluster-major.
             let (c, k) = (*c, *k);
             let cluster_major: Vec<f32> = (0..k * c).map(|i| assign[(i % c) * k + i / c]).collect();
@@ -500,8 +530,9 @@ fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
             w[13] = s.f32s(centroids);
             w[15] = s.params(&[], &channel_pairs(features, c)?);
         }
+        other => anyhow::bail!("`{}` is not an int8 op", other.kind()),
     }
-    Ok(OpRecord(w))
+    Ok(())
 }
 
 /// The `(scale bits, offset bits)` words of `c` feature channels.
