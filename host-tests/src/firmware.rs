@@ -111,6 +111,7 @@ pub fn write_firmware_files_for(
         points: 4096,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
     };
     let mut calib = image_inputs(&golden(model.calibration))?;
     ensure!(
