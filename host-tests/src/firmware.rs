@@ -158,7 +158,14 @@ pub fn write_firmware_files_for(
         let floats: Vec<u8> = queries
             .iter()
             .take(1)
-            .flat_map(|q| weights_tool::inputs::normalize_rgb(q, h, w))
+            .flat_map(|q| {
+                weights_tool::inputs::normalize_rgb(
+                    q,
+                    h,
+                    w,
+                    &weights_tool::inputs::REFERENCE_NORMALISATION,
+                )
+            })
             .flat_map(f32::to_le_bytes)
             .collect();
         write(QUERIES_F32_FILE, &floats)?;
