@@ -19,7 +19,7 @@ fn main() {
             dir.display()
         )
     });
-    for file in ["image.blob", "image_blob.rs", "queries.rgb"] {
+    for file in ["image.blob", "image_blob.rs", "queries.rgb", "database.blob"] {
         let path = dir.join(file);
         assert!(path.is_file(), "{} is missing", path.display());
         println!("cargo:rerun-if-changed={}", path.display());

@@ -1,6 +1,8 @@
 //! What the firmware example (`examples/firmware/`) includes: the int8 image
-//! blob, its `--emit-rs` constants and a few query images, all generated from
-//! committed golden files.
+//! blob, its `--emit-rs` constants, the int8 database of the demo world's
+//! held-out map and a few held-out query images, all generated from committed
+//! files (the golden calibration images, the demo checkpoints and the demo
+//! world's generator).
 //!
 //! Swapping the model is the one line [`MODEL`]; the command that writes the
 //! files is
@@ -18,7 +20,7 @@ use crate::{golden, image_inputs, read_u8};
 
 /// The model the firmware runs: checkpoint, input size (H, W), calibration
 /// images (`.npy` u8 `[m, H, W, 3]`, the first [`CALIBRATION`] used) and
-/// query images (same form, the first [`QUERIES`] bundled).
+/// where the queries and the database come from.
 pub struct FirmwareModel {
     /// Checkpoint, relative to `host-tests/golden/`.
     pub checkpoint: &'static str,
@@ -26,8 +28,20 @@ pub struct FirmwareModel {
     pub input_size: (usize, usize),
     /// Calibration images in `host-tests/golden/`.
     pub calibration: &'static str,
-    /// Query images in `host-tests/golden/`.
-    pub queries: &'static str,
+    /// Queries and database.
+    pub queries: Queries,
+}
+
+/// Where a firmware model's queries and database come from.
+pub enum Queries {
+    /// The demo world (the demo models): the first [`QUERIES`] held-out
+    /// images of the query drive, and the main job's int8 database of the
+    /// held-out mapping drive (`panoloc_demo::build_database`).
+    DemoWorld,
+    /// Images in `host-tests/golden/` (u8 `[m, H, W, 3]`, the first
+    /// [`QUERIES`] bundled), and a database of their own descriptors
+    /// (place ids 0, 1, ...; for models without a point branch).
+    Golden(&'static str),
 }
 
 /// The model of the firmware example (swap this line for another model): the
@@ -37,7 +51,7 @@ pub const MODEL: FirmwareModel = FirmwareModel {
     checkpoint: "../../examples/demo-world/models/image_ae_spherical.pth.tar",
     input_size: (64, 128),
     calibration: "demo/calib_images.npy",
-    queries: "demo/images.npy",
+    queries: Queries::DemoWorld,
 };
 
 /// The committed small models (`host-tests/golden/`, 64x128, random
@@ -59,7 +73,7 @@ const fn small(checkpoint: &'static str) -> FirmwareModel {
         checkpoint,
         input_size: (64, 128),
         calibration: "extra_images.npy",
-        queries: "images.npy",
+        queries: Queries::Golden("images.npy"),
     }
 }
 
@@ -74,6 +88,13 @@ pub const BLOB_FILE: &str = "image.blob";
 pub const CONSTANTS_FILE: &str = "image_blob.rs";
 /// The query images, raw u8 RGB HWC, concatenated.
 pub const QUERIES_FILE: &str = "queries.rgb";
+/// The int8 database blob the queries are matched against.
+pub const DATABASE_FILE: &str = "database.blob";
+/// The checkpoint of the point branch trained with [`MODEL`].
+pub const DEMO_POINT_CHECKPOINT: &str = "../../examples/demo-world/models/point_ae_spherical.ckpt";
+/// The database blob is calibrated on the mapping drive's training places
+/// whose id is a multiple of this (the main job's default).
+pub const DEMO_CALIBRATION_STRIDE: u32 = 2;
 /// With an f32 blob: the first query image normalised (the CHW floats
 /// `Model::embed_image` takes), little-endian f32.
 pub const QUERIES_F32_FILE: &str = "queries.f32";
@@ -89,11 +110,17 @@ pub struct FirmwareFiles {
     pub blob: AlignedBytes,
     /// The query images, each raw u8 RGB HWC.
     pub queries: Vec<Vec<u8>>,
+    /// Per query, the place id of the database entry nearest to its true
+    /// position (the match to hope for; the firmware test checks the
+    /// firmware's matches against the host's, and only prints these).
+    pub true_place_ids: Vec<u32>,
+    /// The int8 database blob.
+    pub database: AlignedBytes,
 }
 
 /// Converts [`MODEL`] to int8 with u8 input (calibrated on the first
-/// [`CALIBRATION`] images) and writes [`BLOB_FILE`], [`CONSTANTS_FILE`] and
-/// [`QUERIES_FILE`] into `dir`.
+/// [`CALIBRATION`] images) and writes [`BLOB_FILE`], [`CONSTANTS_FILE`],
+/// [`QUERIES_FILE`] and [`DATABASE_FILE`] into `dir`.
 pub fn write_firmware_files(dir: &Path) -> Result<FirmwareFiles> {
     write_firmware_files_for(&MODEL, false, dir)
 }
@@ -127,18 +154,25 @@ pub fn write_firmware_files_for(
     };
     let report = weights_tool::inspect::inspect(AlignedBytes::new(&blob).bytes())?;
 
-    let (shape, rgb) = read_u8(&golden(model.queries))?;
     let (h, w) = model.input_size;
-    ensure!(
-        shape.len() == 4 && shape[0] >= QUERIES && shape[1..] == [h, w, 3],
-        "{}: shape {shape:?}, want [>= {QUERIES}, {h}, {w}, 3]",
-        model.queries
-    );
-    let queries: Vec<Vec<u8>> = rgb
-        .chunks_exact(h * w * 3)
-        .take(QUERIES)
-        .map(<[u8]>::to_vec)
-        .collect();
+    let (queries, true_place_ids, database) = match model.queries {
+        Queries::DemoWorld => demo_queries_and_database((h, w))?,
+        Queries::Golden(file) => {
+            let (shape, rgb) = read_u8(&golden(file))?;
+            ensure!(
+                shape.len() == 4 && shape[0] >= QUERIES && shape[1..] == [h, w, 3],
+                "{file}: shape {shape:?}, want [>= {QUERIES}, {h}, {w}, 3]",
+            );
+            let queries: Vec<Vec<u8>> = rgb
+                .chunks_exact(h * w * 3)
+                .take(QUERIES)
+                .map(<[u8]>::to_vec)
+                .collect();
+            let database = self_database(AlignedBytes::new(&blob).bytes(), &queries, (h, w), f32)?;
+            let ids = (0..queries.len() as u32).collect();
+            (queries, ids, database)
+        }
+    };
 
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let write = |name: &str, bytes: &[u8]| {
@@ -151,6 +185,7 @@ pub fn write_firmware_files_for(
         weights_tool::emit_rs::constants_rs(&report).as_bytes(),
     )?;
     write(QUERIES_FILE, &queries.concat())?;
+    write(DATABASE_FILE, database.bytes())?;
     if f32 {
         // One query: the demo model's f32 blob nearly fills the board's
         // 4 MiB of flash.
@@ -165,7 +200,85 @@ pub fn write_firmware_files_for(
     Ok(FirmwareFiles {
         blob: AlignedBytes::new(&blob),
         queries,
+        true_place_ids,
+        database,
     })
+}
+
+/// The demo world's first [`QUERIES`] held-out query-drive images (raw u8
+/// RGB), the place ids of the map places nearest to them, and the main job's
+/// int8 database of the held-out mapping drive.
+fn demo_queries_and_database(
+    (h, w): (usize, usize),
+) -> Result<(Vec<Vec<u8>>, Vec<u32>, AlignedBytes)> {
+    let world = demo_world::World::generate(&demo_world::WorldConfig::default());
+    let config = world.config();
+    ensure!(
+        (config.image_height as usize, config.image_width as usize) == (h, w),
+        "the demo world renders {}x{}, the model takes {h}x{w}",
+        config.image_height,
+        config.image_width
+    );
+    let poses: Vec<_> = panoloc_demo::held_out(&world, demo_world::Traversal::Query)
+        .into_iter()
+        .take(QUERIES)
+        .collect();
+    ensure!(poses.len() == QUERIES, "{} held-out queries", poses.len());
+    let queries = poses
+        .iter()
+        .map(|p| world.render_image(p).into_raw())
+        .collect();
+    let database = panoloc_demo::build_database(
+        &world,
+        &golden(DEMO_POINT_CHECKPOINT),
+        DEMO_CALIBRATION_STRIDE,
+    )?
+    .blob;
+    let map = panoloc_demo::held_out(&world, demo_world::Traversal::Map);
+    let nearest = poses
+        .iter()
+        .map(|q| {
+            let d2 = |p: &demo_world::Pose| (p.x - q.x).powi(2) + (p.y - q.y).powi(2);
+            map.iter()
+                .min_by(|a, b| d2(a).total_cmp(&d2(b)))
+                .map_or(u32::MAX, |p| p.id)
+        })
+        .collect();
+    Ok((queries, nearest, database))
+}
+
+/// An int8 database of the queries' own descriptors under `blob` (place
+/// id = query index, positions 10 m apart), for models without a point
+/// branch.
+fn self_database(
+    blob: &[u8],
+    queries: &[Vec<u8>],
+    (h, w): (usize, usize),
+    f32_blob: bool,
+) -> Result<AlignedBytes> {
+    let model = panoloc::Model::from_blob(blob).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut arena = vec![0u8; model.arena_bytes()];
+    let mut desc = vec![0.0f32; model.descriptor_len()];
+    let mut descriptors = Vec::new();
+    for q in queries {
+        if f32_blob {
+            let chw = weights_tool::inputs::normalize_rgb(q, h, w);
+            model.embed_image(&chw, &mut arena, &mut desc)
+        } else {
+            model.embed_image_u8(q, &mut arena, &mut desc)
+        }
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+        descriptors.extend_from_slice(&desc);
+    }
+    let n = queries.len();
+    let entries = weights_tool::database::DatabaseEntries {
+        dim: desc.len(),
+        descriptors,
+        place_ids: (0..n as u32).collect(),
+        positions: (0..n).map(|i| [10.0 * i as f32, 0.0]).collect(),
+        headings: None,
+    };
+    weights_tool::database::build_blob(&entries, panoloc::format::database::Storage::I8, 5.0)
 }
 
 /// FNV-1a (64-bit) of the descriptor's f32 bit patterns, little-endian: the

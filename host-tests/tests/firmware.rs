@@ -1,7 +1,9 @@
 //! The firmware example (`examples/firmware/`) under QEMU: builds the blob
 //! files, builds the firmware for each Cortex-M target, runs it on the
 //! `mps2-an386` board (Cortex-M4F) and checks every descriptor bit-identical
-//! to the host's int8 run of the same blob and input; reports the
+//! to the host's int8 run of the same blob and input, and every match (place
+//! id, distance and confidence bits) identical to the host's
+//! `Database::top_k` on the same database blob; reports the
 //! instruction counts per op, `.text`, flash, arena and painted stack.
 //!
 //! Skipped (with the reason printed) when `qemu-system-arm` or a Cortex-M
@@ -14,7 +16,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use host_tests::firmware::{descriptor_hash, write_firmware_files, FirmwareFiles, QUERIES};
-use panoloc::Model;
+use panoloc::{Database, Model};
 
 /// The runner of `examples/firmware/.cargo/config.toml` (checked to agree).
 const RUNNER: &str = "qemu-system-arm -cpu cortex-m4 -machine mps2-an386 -nographic \
@@ -157,7 +159,7 @@ fn field(line: &str, key: &str) -> u64 {
         .position(|w| *w == key)
         .unwrap_or_else(|| panic!("no {key} in {line:?}"));
     let value = words[at + 1];
-    if key == "hash" {
+    if key == "hash" || key.ends_with("_bits") {
         u64::from_str_radix(value, 16).unwrap()
     } else {
         value.parse().unwrap()
@@ -209,12 +211,23 @@ fn check_target(target: &str) {
     let model = Model::from_blob(files.blob.bytes()).unwrap();
     let mut arena = vec![0u8; model.arena_bytes()];
     let mut desc = vec![0.0f32; model.descriptor_len()];
-    let want: Vec<u64> = files
+    let db = Database::from_blob(files.database.bytes()).unwrap();
+    let mut scratch = vec![0i8; db.scratch_bytes()];
+    // Per query: descriptor hash, and the best match's place id, distance
+    // bits and confidence bits (the firmware's `top_k::<5>`).
+    let want: Vec<[u64; 4]> = files
         .queries
         .iter()
         .map(|q| {
             model.embed_image_u8(q, &mut arena, &mut desc).unwrap();
-            descriptor_hash(&desc)
+            let top = db.top_k::<5>(&desc, &mut scratch).unwrap();
+            let best = top[0];
+            [
+                descriptor_hash(&desc),
+                u64::from(best.entry.place_id),
+                u64::from(best.distance.to_bits()),
+                u64::from(best.confidence.to_bits()),
+            ]
         })
         .collect();
 
@@ -229,8 +242,28 @@ fn check_target(target: &str) {
         assert_eq!(field(line, "query"), i as u64, "{line}");
         assert_eq!(
             field(line, "hash"),
-            *want,
+            want[0],
             "{target}: query {i}: descriptor differs from the host's:\n{stdout}"
+        );
+        let got = [
+            field(line, "match"),
+            field(line, "distance_bits"),
+            field(line, "confidence_bits"),
+        ];
+        assert_eq!(
+            got,
+            want[1..],
+            "{target}: query {i}: match (place id, distance bits, confidence bits) \
+             differs from the host's:\n{stdout}"
+        );
+        println!(
+            "{target}: query {i} (nearest map place {}): matched place {} at squared distance {}, \
+             confidence {}, in {} instructions",
+            files.true_place_ids[i],
+            got[0],
+            f32::from_bits(got[1] as u32),
+            f32::from_bits(got[2] as u32),
+            field(line, "match_instructions")
         );
     }
     assert_eq!(lines.last(), Some(&"done"), "{stdout}");
@@ -244,6 +277,7 @@ fn report(target: &str, elf: &Path, stdout: &str, files: &FirmwareFiles) {
     let info = weights_tool::inspect::inspect(files.blob.bytes()).unwrap();
     let lines: Vec<&str> = stdout.lines().collect();
     let model_line = lines.iter().find(|l| l.starts_with("model ")).unwrap();
+    let db_line = lines.iter().find(|l| l.starts_with("database ")).unwrap();
     let per_op: Vec<u64> = lines
         .iter()
         .filter(|l| l.starts_with("op "))
@@ -281,10 +315,13 @@ fn report(target: &str, elf: &Path, stdout: &str, files: &FirmwareFiles) {
         mean / 480e3
     );
     println!(
-        "{target}: blob validation {} instructions; flash: blob {} B, .text {} B, .rodata {} B; \
+        "{target}: blob validation {} instructions, database validation {}; \
+         flash: blob {} B, database {} B, .text {} B, .rodata {} B; \
          RAM: arena {} B (.bss {} B), peak stack {} B (painted)",
         field(model_line, "load_instructions"),
+        field(db_line, "load_instructions"),
         field(model_line, "blob_bytes"),
+        field(db_line, "blob_bytes"),
         section_size(elf, ".text").map_or("?".into(), |s| s.to_string()),
         section_size(elf, ".rodata").map_or("?".into(), |s| s.to_string()),
         field(model_line, "arena_bytes"),

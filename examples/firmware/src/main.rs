@@ -1,15 +1,19 @@
 //! panoloc on a Cortex-M4F (QEMU `mps2-an386`): validates the int8 image
-//! blob in flash, embeds the bundled query images with a `static` arena and
-//! prints, per query, the descriptor's FNV-1a hash and the instructions it
-//! took (and, for the first query, per op). Exits QEMU through semihosting:
-//! success, or failure on any error, panic or HardFault.
+//! blob and the int8 database in flash, embeds the bundled query images with
+//! a `static` arena, matches each descriptor against the database
+//! (`Database::top_k`) and prints, per query, the descriptor's FNV-1a hash,
+//! the instructions it took (and, for the first query, per op), the matched
+//! place id, the squared distance's and the confidence's f32 bits and the
+//! matcher's instructions. Exits QEMU through semihosting: success, or
+//! failure on any error, panic or HardFault.
 //!
 //! Output lines (parsed by `host-tests/tests/firmware.rs`):
 //!
 //! ```text
 //! model blob_bytes B arena_bytes A input_bytes I descriptor_len D ops N load_instructions L
+//! database blob_bytes B entries E dim D load_instructions L
 //! op K instructions X                 (first query, every op)
-//! query Q hash H instructions X
+//! query Q hash H instructions X match P distance_bits F confidence_bits C match_instructions M
 //! stack_peak_bytes S
 //! done
 //! ```
@@ -22,7 +26,7 @@ mod stack;
 
 use cortex_m_rt::{entry, exception, ExceptionFrame};
 use cortex_m_semihosting::debug::{self, EXIT_FAILURE, EXIT_SUCCESS};
-use panoloc::{Aligned, Model};
+use panoloc::{Aligned, Database, Model};
 
 use out::{Out, OutError};
 
@@ -47,6 +51,15 @@ const QUERY_BYTES: usize = if blob::U8_INPUT {
     4 * blob::INPUT_LEN
 };
 
+/// The database blob (int8, `firmware_blobs` writes it).
+static DATABASE: &[u8] = panoloc::include_blob!(concat!(
+    env!("PANOLOC_FIRMWARE_BLOBS"),
+    "/database.blob"
+));
+
+/// Candidates `Database::top_k` keeps (the confidence looks at them).
+const TOP_K: usize = 5;
+
 /// Most ops whose instruction counts are kept.
 const MAX_OPS: usize = 128;
 
@@ -61,6 +74,7 @@ enum Failure {
     Out,
     NoPeripherals,
     Mismatch,
+    EmptyDatabase,
 }
 
 impl From<panoloc::Error> for Failure {
@@ -87,6 +101,7 @@ fn main() -> ! {
                 Failure::Out => "semihosting output failed",
                 Failure::NoPeripherals => "peripherals taken",
                 Failure::Mismatch => "traced and untraced descriptors differ",
+                Failure::EmptyDatabase => "the database has no entries",
             };
             if let Ok(mut out) = Out::open() {
                 let _ = out.str("error: ").and_then(|o| o.str(why)?.str("\n"));
@@ -122,6 +137,21 @@ fn run(arena: &mut [u8]) -> Result<(), Failure> {
         .dec(load)?
         .str("\n")?;
 
+    let t = clock::now();
+    let db = Database::from_blob(DATABASE)?;
+    let load = clock::instructions(t, clock::now());
+    out.str("database blob_bytes ")?
+        .dec(DATABASE.len() as u64)?
+        .str(" entries ")?
+        .dec(db.len() as u64)?
+        .str(" dim ")?
+        .dec(db.dim() as u64)?
+        .str(" load_instructions ")?
+        .dec(load)?
+        .str("\n")?;
+    // The int8 query scratch: the descriptor length bytes.
+    let mut scratch = [0i8; blob::DESCRIPTOR_LEN];
+
     let mut desc = [0.0f32; blob::DESCRIPTOR_LEN];
     for (q, query) in QUERIES.chunks_exact(QUERY_BYTES).enumerate() {
         if q == 0 {
@@ -150,12 +180,24 @@ fn run(arena: &mut [u8]) -> Result<(), Failure> {
         if q == 0 && hash(&desc) != traced {
             return Err(Failure::Mismatch);
         }
+        let t = clock::now();
+        let top = db.top_k::<TOP_K>(&desc, &mut scratch)?;
+        let matching = clock::instructions(t, clock::now());
+        let best = top.first().ok_or(Failure::EmptyDatabase)?;
         out.str("query ")?
             .dec(q as u64)?
             .str(" hash ")?
             .hex(hash(&desc))?
             .str(" instructions ")?
             .dec(n)?
+            .str(" match ")?
+            .dec(u64::from(best.entry.place_id))?
+            .str(" distance_bits ")?
+            .hex(u64::from(best.distance.to_bits()))?
+            .str(" confidence_bits ")?
+            .hex(u64::from(best.confidence.to_bits()))?
+            .str(" match_instructions ")?
+            .dec(matching)?
             .str("\n")?;
     }
     out.str("stack_peak_bytes ")?

@@ -90,11 +90,14 @@ pub struct Report {
     pub sequence_recall_at_1: f64,
     /// The positive radius, metres.
     pub radius_m: f32,
-    /// Wall time of each stage: world, conversion, database, localization.
+    /// Wall time of each stage: world (with the query and calibration
+    /// images), image conversion, database (sub-maps, point conversion,
+    /// embedding), localization.
     pub stages: [Duration; 4],
 }
 
-fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
+/// The held-out (test split) poses of drive `t`, in driving order.
+pub fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
     world
         .poses_of(t)
         .iter()
@@ -108,7 +111,7 @@ fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
 /// commands, so the main job's blobs are the ones those commands make. With
 /// 16 places instead of 164, int8 recall@1 of the ResNet run was 1.5 points
 /// below f32's.
-fn calibration_poses(world: &World, stride: u32) -> Vec<Pose> {
+pub fn calibration_poses(world: &World, stride: u32) -> Vec<Pose> {
     world
         .poses_of(Traversal::Map)
         .iter()
@@ -125,53 +128,40 @@ fn distance_m(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
-/// Runs the main job.
-pub fn run(opts: &Options) -> Result<Report> {
-    let t0 = Instant::now();
-    let config = WorldConfig::default();
-    let world = World::generate(&config);
-    let (h, w) = (config.image_height as usize, config.image_width as usize);
-    let map = held_out(&world, Traversal::Map);
-    let mut queries = held_out(&world, Traversal::Query);
-    if let Some(n) = opts.max_queries {
-        queries.truncate(n);
-    }
-    let calib = calibration_poses(&world, opts.calibration_stride);
-    let render = |poses: &[Pose]| -> Vec<Vec<u8>> {
-        poses
-            .par_iter()
-            .map(|p| world.render_image(p).into_raw())
-            .collect()
-    };
+/// The demo database and the point blob it was made with.
+pub struct DemoDatabase {
+    /// The int8 point blob (calibrated on [`calibration_poses`]).
+    pub point_blob: AlignedBytes,
+    /// The int8 database blob of the mapping drive's held-out places.
+    pub blob: AlignedBytes,
+}
+
+/// Builds the main job's database: the point checkpoint converted to int8
+/// (calibrated on the sub-maps of [`calibration_poses`] with
+/// `calibration_stride`) and an int8 database of the held-out mapping
+/// drive's sub-maps ([`held_out`]) with the world's positive radius.
+pub fn build_database(
+    world: &World,
+    point_checkpoint: &Path,
+    calibration_stride: u32,
+) -> Result<DemoDatabase> {
+    let config = world.config();
+    let map = held_out(world, Traversal::Map);
+    let calib = calibration_poses(world, calibration_stride);
     let submaps = |poses: &[Pose]| -> Vec<Vec<f32>> {
         poses.par_iter().map(|p| xyz(&world.submap(p))).collect()
     };
-    let query_images = render(&queries);
     let map_submaps = submaps(&map);
-    let calib_images: Vec<Vec<f32>> = render(&calib)
-        .iter()
-        .map(|px| inputs::normalize_rgb(px, h, w))
-        .collect();
     let calib_submaps = submaps(&calib);
-    let t_world = t0.elapsed();
-
-    let t1 = Instant::now();
     let import = ImportOptions {
-        input_size: (h, w),
+        input_size: (config.image_height as usize, config.image_width as usize),
         points: config.points,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
     };
-    let (image_blob, _, _) = convert_int8(&opts.image_checkpoint, &import, &calib_images, true)
-        .with_context(|| format!("converting {}", opts.image_checkpoint.display()))?;
-    let (point_blob, _, _) =
-        convert_int8(&opts.point_checkpoint, &import, &calib_submaps, false)
-            .with_context(|| format!("converting {}", opts.point_checkpoint.display()))?;
-    let image_blob = AlignedBytes::new(&image_blob);
+    let (point_blob, _, _) = convert_int8(point_checkpoint, &import, &calib_submaps, false)
+        .with_context(|| format!("converting {}", point_checkpoint.display()))?;
     let point_blob = AlignedBytes::new(&point_blob);
-    let t_convert = t1.elapsed();
-
-    let t2 = Instant::now();
     let point_model = Model::from_blob(point_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
     let d = point_model.descriptor_len();
     let descriptors: Vec<f32> = map_submaps
@@ -197,6 +187,54 @@ pub fn run(opts: &Options) -> Result<Report> {
     };
     let radius = config.positive_radius_m;
     let db_blob = build_blob(&entries, Storage::I8, radius)?;
+    Ok(DemoDatabase {
+        point_blob,
+        blob: db_blob,
+    })
+}
+
+/// Runs the main job.
+pub fn run(opts: &Options) -> Result<Report> {
+    let t0 = Instant::now();
+    let config = WorldConfig::default();
+    let world = World::generate(&config);
+    let (h, w) = (config.image_height as usize, config.image_width as usize);
+    let mut queries = held_out(&world, Traversal::Query);
+    if let Some(n) = opts.max_queries {
+        queries.truncate(n);
+    }
+    let calib = calibration_poses(&world, opts.calibration_stride);
+    let render = |poses: &[Pose]| -> Vec<Vec<u8>> {
+        poses
+            .par_iter()
+            .map(|p| world.render_image(p).into_raw())
+            .collect()
+    };
+    let query_images = render(&queries);
+    let calib_images: Vec<Vec<f32>> = render(&calib)
+        .iter()
+        .map(|px| inputs::normalize_rgb(px, h, w))
+        .collect();
+    let t_world = t0.elapsed();
+
+    let t1 = Instant::now();
+    let import = ImportOptions {
+        input_size: (h, w),
+        points: config.points,
+        no_attention: false,
+        max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    };
+    let (image_blob, _, _) = convert_int8(&opts.image_checkpoint, &import, &calib_images, true)
+        .with_context(|| format!("converting {}", opts.image_checkpoint.display()))?;
+    let image_blob = AlignedBytes::new(&image_blob);
+    let t_convert = t1.elapsed();
+
+    let t2 = Instant::now();
+    let DemoDatabase {
+        point_blob,
+        blob: db_blob,
+    } = build_database(&world, &opts.point_checkpoint, opts.calibration_stride)?;
+    let radius = config.positive_radius_m;
     let db = Database::from_blob(db_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
     let t_database = t2.elapsed();
 
@@ -218,7 +256,7 @@ pub fn run(opts: &Options) -> Result<Report> {
     };
     let mut desc = vec![0.0f32; image_model.descriptor_len()];
     let mut results = Vec::with_capacity(queries.len());
-    let mut all_desc = Vec::with_capacity(queries.len() * d);
+    let mut all_desc = Vec::with_capacity(queries.len() * db.dim());
     for (i, (pose, rgb)) in queries.iter().zip(&query_images).enumerate() {
         let start = Instant::now();
         image_model

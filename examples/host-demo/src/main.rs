@@ -103,7 +103,7 @@ fn main() -> Result<ExitCode> {
     }
     let per_query = report.stages[3].as_secs_f64() * 1e3 / report.queries.len().max(1) as f64;
     println!(
-        "time: world {:.1} s, conversion {:.1} s, database {:.1} s, localization {:.1} s ({per_query:.1} ms per query)",
+        "time: world {:.1} s, image conversion {:.1} s, database {:.1} s, localization {:.1} s ({per_query:.1} ms per query)",
         report.stages[0].as_secs_f64(),
         report.stages[1].as_secs_f64(),
         report.stages[2].as_secs_f64(),
