@@ -30,7 +30,8 @@ pub enum Error {
     /// The blob bytes (or a table in them) are not aligned to
     /// [`crate::aligned::ALIGN`] (64) bytes in memory.
     Misaligned,
-    /// This target cannot run the blob (for example a big-endian CPU).
+    /// This target or build cannot run the blob (for example a big-endian
+    /// CPU, or an op or weight type whose cargo feature is off).
     Unsupported,
     /// The input slice does not have the length the model expects.
     WrongInputSize,
@@ -70,7 +71,7 @@ impl Error {
             Error::BadGraph => "invalid op record in blob",
             Error::BadTable => "invalid spherical sampling table",
             Error::Misaligned => "buffer not aligned to 64 bytes",
-            Error::Unsupported => "blob not supported on this target",
+            Error::Unsupported => "blob not supported on this target or build",
             Error::WrongInputSize => "input has the wrong size",
             Error::WrongOutputSize => "output has the wrong size",
             Error::NonFiniteInput => "input contains NaN or infinity",

@@ -73,6 +73,7 @@ use crate::kernels::vlad::{netvlad, VladWeights};
 use crate::sphere::{BilinearTable, BilinearTap, NearestTable, SphereGeom};
 
 mod int8;
+mod op_set;
 pub use int8::QPARAM_HEAD;
 
 /// Word value meaning "no offset" / "no section".
@@ -200,11 +201,24 @@ impl Weights<'_> {
 }
 
 /// Runs `$body` with `$w` bound to the typed weight slice.
+#[cfg(feature = "f16")]
 macro_rules! with_weights {
     ($weights:expr, $w:ident => $body:expr) => {
         match $weights {
             Weights::F32($w) => $body,
             Weights::F16($w) => $body,
+        }
+    };
+}
+
+/// Runs `$body` with `$w` bound to the f32 weights (f16 weights are
+/// rejected at load time without the `f16` feature).
+#[cfg(not(feature = "f16"))]
+macro_rules! with_weights {
+    ($weights:expr, $w:ident => $body:expr) => {
+        match $weights {
+            Weights::F32($w) => $body,
+            Weights::F16(_) => Err(Error::Unsupported),
         }
     };
 }
@@ -269,6 +283,10 @@ impl Sampler<'_> {
 
 /// A decoded, validated op.
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(
+    not(all(feature = "f32", feature = "int8", feature = "points")),
+    allow(dead_code)
+)]
 enum Op<'a> {
     Conv {
         src: Region,
@@ -437,7 +455,8 @@ impl<'a> Graph<'a> {
         let s = self.section(index)?;
         let w = match s.dtype {
             DType::F32 => Weights::F32(cast(s.bytes)?),
-            DType::F16 => Weights::F16(cast(s.bytes)?),
+            DType::F16 if op_set::F16 => Weights::F16(cast(s.bytes)?),
+            DType::F16 => return Err(Error::Unsupported),
             _ => return Err(Error::BadGraph),
         };
         if w.len() != elems {
@@ -522,6 +541,9 @@ impl<'a> Graph<'a> {
             flag::SIGMOID => Act::Sigmoid,
             _ => return Err(Error::BadGraph),
         };
+        if !op_set::enabled(code) {
+            return Err(Error::Unsupported);
+        }
         let op = match code {
             opcode::CONV => {
                 let geom = self.geom(&r)?;
@@ -807,7 +829,9 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
 
 fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
     match op {
+        #[cfg(feature = "int8")]
         Op::Int8(q) => q.run(arena),
+        #[cfg(feature = "f32")]
         Op::Conv {
             src,
             dst,
@@ -845,6 +869,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             }
             Ok(())
         }
+        #[cfg(feature = "f32")]
         Op::MaxPool {
             src,
             dst,
@@ -870,6 +895,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             }
             Ok(())
         }
+        #[cfg(feature = "f32")]
         Op::Dense {
             src,
             dst,
@@ -884,6 +910,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
             with_weights!(weight, w => gemm(rows, inp, out, src, w, bias, None, act, dst))
         }
+        #[cfg(feature = "points")]
         Op::Transform {
             src,
             matrix,
@@ -896,6 +923,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
                 (cast(src)?, cast(matrix)?, cast_mut(dst)?);
             gemm(rows, d, d, src, matrix, None, None, Act::None, dst)
         }
+        #[cfg(feature = "points")]
         Op::MaxRows { src, dst, c } => {
             let [src, dst] = carve(arena, [src, dst])?;
             max_rows(cast(src)?, c, cast_mut(dst)?)
@@ -957,5 +985,8 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             }
             Ok(())
         }
+        // Ops this build leaves out (never decoded: `op_set`).
+        #[allow(unreachable_patterns)]
+        _ => Err(Error::Unsupported),
     }
 }

@@ -19,7 +19,12 @@ fn main() {
             dir.display()
         )
     });
-    for file in ["image.blob", "image_blob.rs", "queries.rgb", "database.blob"] {
+    for file in [
+        "image.blob",
+        "image_blob.rs",
+        "queries.rgb",
+        "database.blob",
+    ] {
         let path = dir.join(file);
         assert!(path.is_file(), "{} is missing", path.display());
         println!("cargo:rerun-if-changed={}", path.display());

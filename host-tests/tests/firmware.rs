@@ -15,7 +15,10 @@ use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use host_tests::firmware::{descriptor_hash, write_firmware_files, FirmwareFiles, QUERIES};
+use host_tests::firmware::{
+    descriptor_hash, write_firmware_files, write_firmware_files_for, FirmwareFiles, QUERIES,
+    SMALL_MODELS,
+};
 use panoloc::{Database, Model};
 
 /// The runner of `examples/firmware/.cargo/config.toml` (checked to agree).
@@ -87,7 +90,16 @@ fn files() -> &'static (PathBuf, FirmwareFiles) {
 /// Builds the firmware for `target` (release, with `features`, at
 /// `opt_level`) and returns the ELF path, or the build's stderr.
 fn build(target: &str, features: &str, opt_level: &str) -> Result<PathBuf, String> {
-    let (blobs, _) = files();
+    build_with(target, features, opt_level, &files().0)
+}
+
+/// [`build`] with the blob folder `blobs`.
+fn build_with(
+    target: &str,
+    features: &str,
+    opt_level: &str,
+    blobs: &Path,
+) -> Result<PathBuf, String> {
     let target_dir = tmp().join(format!("firmware-{features}-{opt_level}"));
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
@@ -115,6 +127,14 @@ fn build(target: &str, features: &str, opt_level: &str) -> Result<PathBuf, Strin
 /// Runs `elf` under QEMU; returns stdout, failing on a non-zero exit or a
 /// timeout.
 fn run_qemu(elf: &Path) -> String {
+    let (ok, stdout) = run_qemu_status(elf);
+    assert!(ok, "firmware failed:\n{stdout}");
+    stdout
+}
+
+/// Runs `elf` under QEMU; returns whether it exited with success, and its
+/// stdout and stderr.
+fn run_qemu_status(elf: &Path) -> (bool, String) {
     let config = std::fs::read_to_string(firmware_dir().join(".cargo/config.toml")).unwrap();
     let runner = RUNNER.split_whitespace().collect::<Vec<_>>().join(" ");
     assert!(
@@ -142,13 +162,10 @@ fn run_qemu(elf: &Path) -> String {
     }
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
+    (
         out.status.success(),
-        "firmware exited with {}:\n{stdout}\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
+        format!("{stdout}{}", String::from_utf8_lossy(&out.stderr)),
+    )
 }
 
 /// `key value key value ...` after the line's first word.
@@ -396,4 +413,25 @@ fn firmware_links_without_panic_paths_allocator_or_fmt() {
             section_size(&elf, ".text").map_or("?".into(), |s| s.to_string())
         );
     }
+}
+
+/// The firmware links core's int8 op set only: an f32 blob (the committed
+/// small model) fails to load there with `Error::Unsupported`, and the
+/// firmware exits with failure saying so.
+#[test]
+fn firmware_without_the_f32_ops_rejects_an_f32_blob() {
+    let target = "thumbv7em-none-eabihf";
+    if !tools_present(target) {
+        return;
+    }
+    let dir = tmp().join("firmware-blobs-f32");
+    write_firmware_files_for(&SMALL_MODELS[0].1, true, &dir).unwrap();
+    let elf = build_with(target, "f32-input", "s", &dir)
+        .unwrap_or_else(|e| panic!("firmware build failed:\n{e}"));
+    let (ok, out) = run_qemu_status(&elf);
+    assert!(!ok, "an f32 blob ran without the f32 ops:\n{out}");
+    assert!(
+        out.contains("error: blob not supported on this target or build"),
+        "{out}"
+    );
 }

@@ -86,6 +86,7 @@ impl Params<'_> {
 
 /// A decoded int8 op.
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(not(feature = "points"), allow(dead_code))]
 pub(super) enum QOp<'a> {
     Conv {
         src: Region,
@@ -665,6 +666,7 @@ impl QOp<'_> {
                 }
                 Ok(())
             }
+            #[cfg(feature = "points")]
             QOp::MaxRows { src, dst, c } => {
                 let [src, dst] = carve(arena, [src, dst])?;
                 let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
@@ -757,6 +759,9 @@ impl QOp<'_> {
                 };
                 netvlad_i8(cast(src)?, n, c, k, features, gates, weights, scratch, dst)
             }
+            // Ops this build leaves out (never decoded: `graph::op_set`).
+            #[allow(unreachable_patterns)]
+            _ => Err(Error::Unsupported),
         }
     }
 }

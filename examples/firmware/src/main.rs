@@ -52,10 +52,8 @@ const QUERY_BYTES: usize = if blob::U8_INPUT {
 };
 
 /// The database blob (int8, `firmware_blobs` writes it).
-static DATABASE: &[u8] = panoloc::include_blob!(concat!(
-    env!("PANOLOC_FIRMWARE_BLOBS"),
-    "/database.blob"
-));
+static DATABASE: &[u8] =
+    panoloc::include_blob!(concat!(env!("PANOLOC_FIRMWARE_BLOBS"), "/database.blob"));
 
 /// Candidates `Database::top_k` keeps (the confidence looks at them).
 const TOP_K: usize = 5;
