@@ -1,7 +1,9 @@
 //! The firmware example (`examples/firmware/`) under QEMU: builds the blob
 //! files, builds the firmware for each Cortex-M target, runs it on the
 //! `mps2-an386` board (Cortex-M4F) and checks every descriptor bit-identical
-//! to the host's int8 run of the same blob and input; reports the
+//! to the host's int8 run of the same blob and input, and every match (place
+//! id, distance and confidence bits) identical to the host's
+//! `Database::top_k` on the same database blob; reports the
 //! instruction counts per op, `.text`, flash, arena and painted stack.
 //!
 //! Skipped (with the reason printed) when `qemu-system-arm` or a Cortex-M
@@ -13,8 +15,11 @@ use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use host_tests::firmware::{descriptor_hash, write_firmware_files, FirmwareFiles, QUERIES};
-use panoloc::Model;
+use host_tests::firmware::{
+    descriptor_hash, write_firmware_files, write_firmware_files_for, FirmwareFiles, QUERIES,
+    SMALL_MODELS,
+};
+use panoloc::{Database, Model};
 
 /// The runner of `examples/firmware/.cargo/config.toml` (checked to agree).
 const RUNNER: &str = "qemu-system-arm -cpu cortex-m4 -machine mps2-an386 -nographic \
@@ -85,7 +90,16 @@ fn files() -> &'static (PathBuf, FirmwareFiles) {
 /// Builds the firmware for `target` (release, with `features`, at
 /// `opt_level`) and returns the ELF path, or the build's stderr.
 fn build(target: &str, features: &str, opt_level: &str) -> Result<PathBuf, String> {
-    let (blobs, _) = files();
+    build_with(target, features, opt_level, &files().0)
+}
+
+/// [`build`] with the blob folder `blobs`.
+fn build_with(
+    target: &str,
+    features: &str,
+    opt_level: &str,
+    blobs: &Path,
+) -> Result<PathBuf, String> {
     let target_dir = tmp().join(format!("firmware-{features}-{opt_level}"));
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
@@ -113,6 +127,14 @@ fn build(target: &str, features: &str, opt_level: &str) -> Result<PathBuf, Strin
 /// Runs `elf` under QEMU; returns stdout, failing on a non-zero exit or a
 /// timeout.
 fn run_qemu(elf: &Path) -> String {
+    let (ok, stdout) = run_qemu_status(elf);
+    assert!(ok, "firmware failed:\n{stdout}");
+    stdout
+}
+
+/// Runs `elf` under QEMU; returns whether it exited with success, and its
+/// stdout and stderr.
+fn run_qemu_status(elf: &Path) -> (bool, String) {
     let config = std::fs::read_to_string(firmware_dir().join(".cargo/config.toml")).unwrap();
     let runner = RUNNER.split_whitespace().collect::<Vec<_>>().join(" ");
     assert!(
@@ -140,13 +162,10 @@ fn run_qemu(elf: &Path) -> String {
     }
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
+    (
         out.status.success(),
-        "firmware exited with {}:\n{stdout}\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
+        format!("{stdout}{}", String::from_utf8_lossy(&out.stderr)),
+    )
 }
 
 /// `key value key value ...` after the line's first word.
@@ -157,7 +176,7 @@ fn field(line: &str, key: &str) -> u64 {
         .position(|w| *w == key)
         .unwrap_or_else(|| panic!("no {key} in {line:?}"));
     let value = words[at + 1];
-    if key == "hash" {
+    if key == "hash" || key.ends_with("_bits") {
         u64::from_str_radix(value, 16).unwrap()
     } else {
         value.parse().unwrap()
@@ -209,12 +228,23 @@ fn check_target(target: &str) {
     let model = Model::from_blob(files.blob.bytes()).unwrap();
     let mut arena = vec![0u8; model.arena_bytes()];
     let mut desc = vec![0.0f32; model.descriptor_len()];
-    let want: Vec<u64> = files
+    let db = Database::from_blob(files.database.bytes()).unwrap();
+    let mut scratch = vec![0i8; db.scratch_bytes()];
+    // Per query: descriptor hash, and the best match's place id, distance
+    // bits and confidence bits (the firmware's `top_k::<5>`).
+    let want: Vec<[u64; 4]> = files
         .queries
         .iter()
         .map(|q| {
             model.embed_image_u8(q, &mut arena, &mut desc).unwrap();
-            descriptor_hash(&desc)
+            let top = db.top_k::<5>(&desc, &mut scratch).unwrap();
+            let best = top[0];
+            [
+                descriptor_hash(&desc),
+                u64::from(best.entry.place_id),
+                u64::from(best.distance.to_bits()),
+                u64::from(best.confidence.to_bits()),
+            ]
         })
         .collect();
 
@@ -229,8 +259,28 @@ fn check_target(target: &str) {
         assert_eq!(field(line, "query"), i as u64, "{line}");
         assert_eq!(
             field(line, "hash"),
-            *want,
+            want[0],
             "{target}: query {i}: descriptor differs from the host's:\n{stdout}"
+        );
+        let got = [
+            field(line, "match"),
+            field(line, "distance_bits"),
+            field(line, "confidence_bits"),
+        ];
+        assert_eq!(
+            got,
+            want[1..],
+            "{target}: query {i}: match (place id, distance bits, confidence bits) \
+             differs from the host's:\n{stdout}"
+        );
+        println!(
+            "{target}: query {i} (nearest map place {}): matched place {} at squared distance {}, \
+             confidence {}, in {} instructions",
+            files.true_place_ids[i],
+            got[0],
+            f32::from_bits(got[1] as u32),
+            f32::from_bits(got[2] as u32),
+            field(line, "match_instructions")
         );
     }
     assert_eq!(lines.last(), Some(&"done"), "{stdout}");
@@ -244,6 +294,7 @@ fn report(target: &str, elf: &Path, stdout: &str, files: &FirmwareFiles) {
     let info = weights_tool::inspect::inspect(files.blob.bytes()).unwrap();
     let lines: Vec<&str> = stdout.lines().collect();
     let model_line = lines.iter().find(|l| l.starts_with("model ")).unwrap();
+    let db_line = lines.iter().find(|l| l.starts_with("database ")).unwrap();
     let per_op: Vec<u64> = lines
         .iter()
         .filter(|l| l.starts_with("op "))
@@ -281,10 +332,13 @@ fn report(target: &str, elf: &Path, stdout: &str, files: &FirmwareFiles) {
         mean / 480e3
     );
     println!(
-        "{target}: blob validation {} instructions; flash: blob {} B, .text {} B, .rodata {} B; \
+        "{target}: blob validation {} instructions, database validation {}; \
+         flash: blob {} B, database {} B, .text {} B, .rodata {} B; \
          RAM: arena {} B (.bss {} B), peak stack {} B (painted)",
         field(model_line, "load_instructions"),
+        field(db_line, "load_instructions"),
         field(model_line, "blob_bytes"),
+        field(db_line, "blob_bytes"),
         section_size(elf, ".text").map_or("?".into(), |s| s.to_string()),
         section_size(elf, ".rodata").map_or("?".into(), |s| s.to_string()),
         field(model_line, "arena_bytes"),
@@ -359,4 +413,25 @@ fn firmware_links_without_panic_paths_allocator_or_fmt() {
             section_size(&elf, ".text").map_or("?".into(), |s| s.to_string())
         );
     }
+}
+
+/// The firmware links core's int8 op set only: an f32 blob (the committed
+/// small model) fails to load there with `Error::Unsupported`, and the
+/// firmware exits with failure saying so.
+#[test]
+fn firmware_without_the_f32_ops_rejects_an_f32_blob() {
+    let target = "thumbv7em-none-eabihf";
+    if !tools_present(target) {
+        return;
+    }
+    let dir = tmp().join("firmware-blobs-f32");
+    write_firmware_files_for(&SMALL_MODELS[0].1, true, &dir).unwrap();
+    let elf = build_with(target, "f32-input", "s", &dir)
+        .unwrap_or_else(|e| panic!("firmware build failed:\n{e}"));
+    let (ok, out) = run_qemu_status(&elf);
+    assert!(!ok, "an f32 blob ran without the f32 ops:\n{out}");
+    assert!(
+        out.contains("error: blob not supported on this target or build"),
+        "{out}"
+    );
 }
