@@ -1,18 +1,19 @@
 //! Host speed at paper size (512 x 1024 image, 4096 points), one thread, best
-//! of 5 after a warm-up, on the set of `generate.py --paper --out target/paper`
-//! (or `$PANOLOC_PAPER_DIR`). Compare with `time_reference.py` run in the same
-//! session: `cargo bench -p host-tests --bench paper`. Int8 image blobs take
-//! u8 RGB (as on a device).
+//! (and median) of 5 after a warm-up, on the set of `generate.py --paper --out
+//! target/paper` (or `$PANOLOC_PAPER_DIR`), timed by `weights_tool::bench` (the
+//! code of `weights-tool bench`) on the set's first image and cloud. Compare
+//! the best times with `time_reference.py` run in the same session: `cargo
+//! bench -p host-tests --bench paper`. Int8 image blobs take u8 RGB (as on a
+//! device).
 //!
 //! `PANOLOC_BENCH=point_ae:Int8` runs only the cases whose `name:Precision`
 //! label contains that string (several filters separated by commas);
-//! `PANOLOC_BENCH_OPS=1` also prints the best time of every op (float-input
-//! blobs only), `PANOLOC_BENCH_REPS` sets the number of timed runs (5).
-
-use std::time::{Duration, Instant};
+//! `PANOLOC_BENCH_OPS=1` also prints the best time of every op,
+//! `PANOLOC_BENCH_REPS` sets the number of timed runs (5).
 
 use host_tests::{image_inputs, paper_dir, point_inputs};
 use panoloc::format::Precision;
+use weights_tool::bench::{self, Input};
 use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
@@ -21,76 +22,6 @@ const OPTS: ImportOptions = ImportOptions {
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
 };
-
-fn best_of(reps: usize, mut f: impl FnMut()) -> Duration {
-    f();
-    (0..reps)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed()
-        })
-        .min()
-        .unwrap_or_default()
-}
-
-/// Short name of an opcode.
-fn op_name(code: u32) -> &'static str {
-    use panoloc::graph::opcode::*;
-    match code {
-        CONV => "conv",
-        MAX_POOL => "max_pool",
-        DENSE => "dense",
-        TRANSFORM => "transform",
-        MAX_ROWS => "max_rows",
-        SQUEEZE_EXCITE => "squeeze_excite",
-        NETVLAD => "netvlad",
-        GATING => "gating",
-        CONV_I8 => "conv_i8",
-        MAX_POOL_I8 => "max_pool_i8",
-        DENSE_I8 => "dense_i8",
-        MAX_ROWS_I8 => "max_rows_i8",
-        QUANTIZE => "quantize",
-        DEQUANTIZE => "dequantize",
-        GATING_I8 => "gating_i8",
-        SQUEEZE_EXCITE_I8 => "squeeze_excite_i8",
-        NETVLAD_I8 => "netvlad_i8",
-        _ => "?",
-    }
-}
-
-/// Best time of every op of `model` on `input` over `reps` traced runs.
-fn per_op(model: &panoloc::Model<'_>, input: &[f32], reps: usize) {
-    let mut arena = vec![0u8; model.arena_bytes()];
-    let mut out = vec![0.0; model.descriptor_len()];
-    let ops = model.graph().len();
-    let mut best = vec![f64::INFINITY; ops];
-    for _ in 0..reps + 1 {
-        let mut last = Instant::now();
-        model
-            .embed_traced(input, &mut arena, &mut out, |i, _| {
-                let now = Instant::now();
-                best[i] = best[i].min((now - last).as_secs_f64());
-                last = now;
-            })
-            .unwrap();
-    }
-    for (i, t) in best.iter().enumerate() {
-        let r = model.graph().record(i).unwrap().0;
-        let dims: Vec<String> = r[6..10]
-            .iter()
-            .filter(|&&d| d != 0)
-            .map(u32::to_string)
-            .collect();
-        println!(
-            "  op {i:>2} {:<14} {:<16} {:>8.3} ms",
-            op_name(r[0]),
-            dims.join("x"),
-            t * 1e3
-        );
-    }
-    println!("  sum of best ops {:.3} ms", best.iter().sum::<f64>() * 1e3);
-}
 
 fn main() {
     let dir = paper_dir();
@@ -130,17 +61,17 @@ fn main() {
                 continue;
             }
             let ckpt = dir.join(ckpt);
+            let tensor = if name.starts_with("image") {
+                &image
+            } else {
+                &points
+            };
             let blob = if precision == Precision::Int8 {
                 // Calibrated on the benchmark's own input: enough for timing.
-                let calib = if name.starts_with("image") {
-                    &image
-                } else {
-                    &points
-                };
                 convert_int8(
                     &ckpt,
                     &OPTS,
-                    std::slice::from_ref(calib),
+                    std::slice::from_ref(tensor),
                     name.starts_with("image"),
                 )
                 .unwrap()
@@ -149,28 +80,32 @@ fn main() {
                 convert(&ckpt, &OPTS, precision).unwrap().0
             };
             let blob = AlignedBytes::new(&blob);
-            let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
-            let mut arena = vec![0u8; model.arena_bytes()];
-            let mut out = vec![0.0; model.descriptor_len()];
-            let rgb = weights_tool::inputs::denormalize_rgb(&image);
-            let time = best_of(reps, || {
-                let r = if model.header().u8_input {
-                    model.embed_image_u8(&rgb, &mut arena, &mut out)
-                } else if name.starts_with("image") {
-                    model.embed_image(&image, &mut arena, &mut out)
-                } else {
-                    model.embed_points(&points, &mut arena, &mut out)
-                };
-                r.unwrap();
-            });
-            println!("{name} {precision:?}: {:.3} s", time.as_secs_f64());
-            if ops && !model.header().u8_input {
-                let input = if name.starts_with("image") {
-                    &image
-                } else {
-                    &points
-                };
-                per_op(&model, input, reps);
+            let header = *panoloc::Model::from_blob(blob.bytes()).unwrap().header();
+            let options = bench::Options {
+                iters: reps,
+                per_op: ops,
+                ..bench::Options::default()
+            };
+            let r = bench::run(&blob, Some(&Input::for_blob(&header, tensor)), &options).unwrap();
+            println!(
+                "{name} {precision:?}: {:.3} s (median {:.3} s; {:.2} GMAC/s at the best; {})",
+                r.latency_min_s,
+                r.latency_median_s,
+                r.macs as f64 / r.latency_min_s * 1e-9,
+                r.kernel
+            );
+            if let Some(ops) = &r.ops {
+                for o in ops {
+                    println!(
+                        "  op {:>2} {:<28} {:<18} {:>9.3} ms",
+                        o.index,
+                        o.op,
+                        format!("{:?}", o.output),
+                        o.min_s * 1e3
+                    );
+                }
+                let sum: f64 = ops.iter().map(|o| o.min_s).sum();
+                println!("  sum of best ops {:.3} ms", sum * 1e3);
             }
         }
     }

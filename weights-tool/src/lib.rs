@@ -1,6 +1,7 @@
 //! weights-tool: converts AE-CrossModal checkpoints into panoloc blobs,
 //! inspects blobs and runs them on the host.
 
+pub mod bench;
 pub mod blob_file;
 pub mod calibrate;
 pub mod checkpoint;
@@ -115,6 +116,25 @@ impl Default for RunLimits {
     }
 }
 
+/// Refuses `model`, whose inference takes `macs` multiply-accumulates, if
+/// its arena or work exceeds `limits`.
+pub fn check_limits(model: &panoloc::Model<'_>, macs: u64, limits: &RunLimits) -> Result<()> {
+    anyhow::ensure!(
+        model.arena_bytes() <= limits.max_arena_bytes,
+        "the blob asks for a {} byte arena, more than the limit of {} bytes (raise it with \
+         --max-arena)",
+        model.arena_bytes(),
+        limits.max_arena_bytes
+    );
+    anyhow::ensure!(
+        macs <= limits.max_macs,
+        "one inference of this blob takes {macs} multiply-accumulates, more than the limit of \
+         {} (raise it with --max-macs)",
+        limits.max_macs
+    );
+    Ok(())
+}
+
 /// Runs a blob on each input with `panoloc` and returns the descriptors
 /// concatenated (`inputs.len() * descriptor_len` floats). Images are given
 /// normalised (CHW f32); a u8-input blob gets them back as u8 RGB, which is
@@ -131,20 +151,7 @@ pub fn embed_all_within(
 ) -> Result<Vec<f32>> {
     let model =
         panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
-    anyhow::ensure!(
-        model.arena_bytes() <= limits.max_arena_bytes,
-        "the blob asks for a {} byte arena, more than the limit of {} bytes (raise it with \
-         --max-arena)",
-        model.arena_bytes(),
-        limits.max_arena_bytes
-    );
-    let macs = inspect::inspect(blob.bytes())?.macs;
-    anyhow::ensure!(
-        macs <= limits.max_macs,
-        "one inference of this blob takes {macs} multiply-accumulates, more than the limit of \
-         {} (raise it with --max-macs)",
-        limits.max_macs
-    );
+    check_limits(&model, inspect::inspect(blob.bytes())?.macs, limits)?;
     let mut arena = Vec::new();
     arena
         .try_reserve_exact(model.arena_bytes())

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use panoloc::format::Precision;
 use weights_tool::output::Outputs;
-use weights_tool::{inputs, inspect, AlignedBytes, ImportOptions, RunLimits, Variant};
+use weights_tool::{bench, inputs, inspect, AlignedBytes, ImportOptions, RunLimits, Variant};
 
 /// Converts AE-CrossModal PyTorch checkpoints into panoloc flash blobs,
 /// inspects blobs and runs them on the host.
@@ -125,6 +125,36 @@ enum Command {
         /// Seed of the random point subset drawn from larger KITTI scans.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Refuse a blob whose arena is larger than this many bytes.
+        #[arg(long, default_value_t = RunLimits::default().max_arena_bytes)]
+        max_arena: usize,
+        /// Refuse a blob whose inference takes more multiply-accumulates than this.
+        #[arg(long, default_value_t = RunLimits::default().max_macs)]
+        max_macs: u64,
+    },
+    /// Times a blob on this machine with a synthetic input (no data set
+    /// needed): latency min and median, MAC/s, kernel variant, arena and
+    /// flash bytes.
+    Bench {
+        /// The blob.
+        blob: PathBuf,
+        /// Timed inferences per thread.
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
+        iters: u32,
+        /// Untimed inferences per thread before the timed ones.
+        #[arg(long, default_value_t = 1)]
+        warmup: u32,
+        /// Threads running independent inferences at once, each on its own
+        /// arena (one inference always runs on one thread: more threads
+        /// measure throughput).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        threads: u32,
+        /// Also time every op (best of --iters traced runs).
+        #[arg(long)]
+        ops: bool,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
         /// Refuse a blob whose arena is larger than this many bytes.
         #[arg(long, default_value_t = RunLimits::default().max_arena_bytes)]
         max_arena: usize,
@@ -609,6 +639,35 @@ fn run(cli: Cli) -> Result<()> {
                 model.descriptor_len(),
                 output.display()
             );
+        }
+        Command::Bench {
+            blob,
+            iters,
+            warmup,
+            threads,
+            ops,
+            json,
+            max_arena,
+            max_macs,
+        } => {
+            let bytes = AlignedBytes::read(&blob)?;
+            let options = bench::Options {
+                iters: iters as usize,
+                warmup: warmup as usize,
+                threads: threads as usize,
+                per_op: ops,
+                limits: RunLimits {
+                    max_arena_bytes: max_arena,
+                    max_macs,
+                },
+            };
+            let report = bench::run(&bytes, None, &options)
+                .with_context(|| format!("benchmarking {}", blob.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", bench::render(&report));
+            }
         }
         Command::Db { command } => run_db(command)?,
     }

@@ -1,5 +1,5 @@
 //! End-to-end tests of the `weights-tool` binary (`convert`, `inspect`,
-//! `embed`) on the golden checkpoints and inputs of `host-tests/golden`.
+//! `embed`, `bench`) on the golden checkpoints and inputs of `host-tests/golden`.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -974,4 +974,120 @@ fn int8_convert_inspect_embed_and_verify() {
             && out.contains("descriptor: cosine mean"),
         "{out}"
     );
+}
+
+/// `bench --json` on an int8 u8-input image blob and a float point blob:
+/// every field present, the sizes and MAC count those of `inspect`, the times
+/// consistent (0 < min <= median, MAC/s = MACs / median); `--threads 2` runs
+/// both threads' inferences; the text form and bad options.
+#[test]
+fn bench_reports_consistent_times_and_inspect_figures() {
+    let dir = TempDir::new().unwrap();
+    let pngs: Vec<PathBuf> = (0..2)
+        .map(|i| {
+            let p = dir.path().join(format!("img{i}.png"));
+            golden_image(i).save(&p).unwrap();
+            p
+        })
+        .collect();
+    let mut extra = vec!["--precision", "int8", "--u8-input", "--calib"];
+    extra.extend(pngs.iter().map(|p| s(p)));
+    let (image8, _) = convert_in(dir.path(), "image_ae_spherical.pth.tar", "i8.blob", &extra);
+    let points = convert(dir.path(), "point_ae.ckpt", "p.blob");
+
+    for (blob, precision, u8_input) in [(&image8, "int8", true), (&points, "f32", false)] {
+        for threads in ["1", "2"] {
+            let o = run_ok(&[
+                "bench",
+                s(blob),
+                "--iters",
+                "2",
+                "--threads",
+                threads,
+                "--json",
+            ]);
+            let b: Value = serde_json::from_slice(&o.stdout).expect("bench --json prints JSON");
+            let i = inspect_json(blob);
+            for key in [
+                "branch",
+                "variant",
+                "precision",
+                "input_shape",
+                "u8_input",
+                "macs",
+            ] {
+                assert_eq!(b[key], i[key], "{key} of {}", blob.display());
+            }
+            assert_eq!(b["arena_bytes"], i["arena_bytes"]);
+            assert_eq!(b["flash_bytes"], i["flash_bytes"]);
+            assert_eq!(
+                b["flash_bytes"].as_u64(),
+                Some(std::fs::metadata(blob).unwrap().len())
+            );
+            assert_eq!(b["precision"], precision);
+            assert_eq!(b["u8_input"], u8_input);
+            assert_eq!(b["synthetic_input"], true);
+            assert_eq!(b["iters"], 2);
+            assert_eq!(b["warmup"], 1);
+            assert_eq!(b["threads"].to_string(), threads);
+            let kernel = b["kernel"].as_str().unwrap();
+            assert!(kernel.contains("f32 gemm"), "{kernel}");
+            assert_eq!(
+                kernel.contains("int8 gemm"),
+                precision == "int8",
+                "{kernel}"
+            );
+            let macs = b["macs"].as_u64().unwrap();
+            assert!(macs > 1_000_000, "{macs}");
+            let min = b["latency_min_s"].as_f64().unwrap();
+            let median = b["latency_median_s"].as_f64().unwrap();
+            assert!(
+                min > 0.0 && min <= median && median < 60.0,
+                "{min} {median}"
+            );
+            let rate = b["macs_per_s"].as_f64().unwrap();
+            assert!((rate * median / macs as f64 - 1.0).abs() < 1e-9, "{rate}");
+            // The timed runs of all threads take at least the shortest one each.
+            let throughput = b["throughput_per_s"].as_f64().unwrap();
+            let threads: f64 = threads.parse().unwrap();
+            assert!(
+                throughput > 0.0 && throughput <= threads / min,
+                "{throughput}"
+            );
+            assert!(b.get("ops").is_none());
+        }
+    }
+
+    let o = run_ok(&["bench", s(&points), "--iters", "2", "--ops", "--json"]);
+    let b: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let i = inspect_json(&points);
+    let (bench_ops, ops) = (b["ops"].as_array().unwrap(), i["ops"].as_array().unwrap());
+    assert_eq!(bench_ops.len(), ops.len());
+    for (b, i) in bench_ops.iter().zip(ops) {
+        assert_eq!((&b["op"], &b["macs"]), (&i["op"], &i["macs"]));
+        assert!(b["min_s"].as_f64().unwrap() >= 0.0);
+    }
+
+    let text = stdout(&run_ok(&["bench", s(&image8), "--iters", "2", "--ops"]));
+    for needle in [
+        "AE-Spherical",
+        "int8",
+        "u8 RGB",
+        "synthetic",
+        "median",
+        "GMAC/s",
+        "arena",
+    ] {
+        assert!(text.contains(needle), "{needle} missing from:\n{text}");
+    }
+    assert!(text.contains("conv_i8"), "{text}");
+
+    let err = run_err(&["bench", s(&points), "--iters", "0"]);
+    assert!(err.contains("--iters"), "{err}");
+    let err = run_err(&["bench", s(&points), "--threads", "0"]);
+    assert!(err.contains("--threads"), "{err}");
+    let err = run_err(&["bench", s(&golden("points.npy"))]);
+    assert!(err.contains("not a panoloc blob"), "{err}");
+    let err = run_err(&["bench", s(&points), "--max-macs", "1000"]);
+    assert!(err.contains("--max-macs"), "{err}");
 }
