@@ -11,9 +11,22 @@ pub fn golden(name: &str) -> PathBuf {
 }
 
 /// Runs the tool with `args` (in the current directory; all paths are absolute).
+///
+/// When the tests run under an emulator (a cross target, whose runner in
+/// `.cargo/config.toml` sets `PANOLOC_EXE_RUNNER`), the tool is run through
+/// `PANOLOC_EXE_RUNNER` (a program and its arguments, split at whitespace)
+/// too: the host cannot execute the target's binary by itself.
 pub fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_weights-tool"))
-        .args(args)
-        .output()
-        .expect("running weights-tool")
+    let exe = env!("CARGO_BIN_EXE_weights-tool");
+    let runner = std::env::var("PANOLOC_EXE_RUNNER").unwrap_or_default();
+    let mut runner = runner.split_whitespace();
+    let mut command = match runner.next() {
+        Some(program) => {
+            let mut c = Command::new(program);
+            c.args(runner).arg(exe);
+            c
+        }
+        None => Command::new(exe),
+    };
+    command.args(args).output().expect("running weights-tool")
 }
