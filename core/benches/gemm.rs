@@ -1,13 +1,14 @@
 //! GFLOP/s of `panoloc::kernels::gemm::gemm` on the shapes the models use.
 //!
 //! `cargo bench -p panoloc --bench gemm` (add
-//! `RUSTFLAGS="-C target-cpu=native"` for the host's full vector ISA).
+//! `PANOLOC_ISA=portable` (or another `Isa::name`) to force a kernel
+//! variant; the fastest this CPU has by default).
 //! Optional argument: a substring of the shape label to run only those.
 //! GFLOP/s = 2 * m * n * k / time, best of several timed batches.
 
 use std::hint::black_box;
 mod common;
-use common::time;
+use common::{kernels, time};
 
 use half::f16;
 use panoloc::kernels::gemm::{gemm, Act, Weight};
@@ -23,8 +24,10 @@ fn fill(v: &mut [f32], seed: &mut u32) {
 
 fn run<W: Weight>(label: &str, m: usize, k: usize, n: usize, b: &[W], a: &[f32], bias: &[f32]) {
     let mut c = vec![0.0f32; m * n];
+    let kernels = kernels();
     let secs = time(|| {
         gemm(
+            kernels,
             m,
             k,
             n,

@@ -1,9 +1,8 @@
 //! GMAC/s of `panoloc::kernels::int8::gemm_i8` (and `gemm_i8_i32`) on the
 //! shapes of the int8 models.
 //!
-//! `cargo bench -p panoloc --bench int8` (add
-//! `RUSTFLAGS="-C target-cpu=native"` for the host's full vector ISA, which
-//! selects the AVX-512 VNNI kernel where available). Optional argument: a
+//! `cargo bench -p panoloc --bench int8` (the fastest kernel variant this
+//! CPU has, or the one `PANOLOC_ISA` names, e.g. `sse2`). Optional argument: a
 //! substring of the shape label to run only those. GMAC/s = m * n * k / time,
 //! best of several timed batches.
 
@@ -11,7 +10,9 @@ use std::hint::black_box;
 mod common;
 use common::time;
 
-use panoloc::kernels::int8::{gemm_i8, gemm_i8_i32, OutputStage, Requant, Residual, GEMM_KERNEL};
+use panoloc::kernels::int8::{
+    gemm_i8, gemm_i8_i32, gemm_kernel_name, OutputStage, Requant, Residual,
+};
 
 fn fill(v: &mut [i8], seed: &mut u32) {
     for x in v {
@@ -35,7 +36,8 @@ fn main() {
         .skip(1)
         .find(|a| !a.starts_with("--"))
         .unwrap_or_default();
-    println!("kernel: {GEMM_KERNEL}");
+    let kernels = common::kernels();
+    println!("kernel: {}", gemm_kernel_name(kernels));
     let shapes: &[(usize, usize, usize)] = &[
         (512, 147, 64),
         (256, 576, 64),
@@ -80,7 +82,18 @@ fn main() {
         };
         let mut c = vec![0i8; m * n];
         let secs = time(|| {
-            gemm_i8(m, k, n, black_box(&a), black_box(&b), &stage, None, &mut c).unwrap();
+            gemm_i8(
+                kernels,
+                m,
+                k,
+                n,
+                black_box(&a),
+                black_box(&b),
+                &stage,
+                None,
+                &mut c,
+            )
+            .unwrap();
             black_box(&mut c);
         });
         report("i8", m, k, n, secs);
@@ -94,6 +107,7 @@ fn main() {
         };
         let secs = time(|| {
             gemm_i8(
+                kernels,
                 m,
                 k,
                 n,
@@ -109,7 +123,17 @@ fn main() {
         report("i8+res", m, k, n, secs);
         let mut c32 = vec![0i32; m * n];
         let secs = time(|| {
-            gemm_i8_i32(m, k, n, black_box(&a), black_box(&b), &bias, &mut c32).unwrap();
+            gemm_i8_i32(
+                kernels,
+                m,
+                k,
+                n,
+                black_box(&a),
+                black_box(&b),
+                &bias,
+                &mut c32,
+            )
+            .unwrap();
             black_box(&mut c32);
         });
         report("i32", m, k, n, secs);

@@ -3,7 +3,7 @@
 //! f32 vs int8 storage, and the top-1 agreement of int8 with f32.
 //!
 //! `cargo bench -p panoloc --bench matcher` (add
-//! `RUSTFLAGS="-C target-cpu=native"` for the host's full vector ISA).
+//! the fastest kernel variant this CPU has).
 //! Optional argument: the largest N to run. Entries are uniform in [-1, 1]
 //! times a per-entry norm in [0.5, 4.5] (descriptors are not normalised);
 //! queries are an entry plus uniform noise of +-0.5 per value ("revisit")
@@ -48,7 +48,7 @@ fn main() {
         .unwrap_or(100_000);
     println!(
         "dim {DIM}, {QUERIES} queries for agreement; time = best per query, top-10; int8 kernel {}",
-        panoloc::kernels::distance::DOT_KERNEL
+        panoloc::kernels::distance::dot_kernel_name(panoloc::Kernels::detect())
     );
     for n in [1_000, 10_000, 100_000] {
         if n > max_n {

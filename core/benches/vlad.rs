@@ -2,8 +2,8 @@
 //! 1024 channels, 64 clusters): the f32 `netvlad`, the int8 `netvlad_i8`, and
 //! its two integer contractions alone (`sums::logits`, `sums::aggregate`).
 //!
-//! `cargo bench -p panoloc --bench vlad` (add `RUSTFLAGS="-C
-//! target-cpu=native"` for the host's full vector ISA).
+//! `cargo bench -p panoloc --bench vlad` (the fastest kernel variant this
+//! CPU has, or the one `PANOLOC_ISA` names).
 
 use std::hint::black_box;
 mod common;
@@ -18,6 +18,7 @@ use panoloc::kernels::vlad_i8::{
 };
 
 fn main() {
+    let kernels = common::kernels();
     let (n, c, k) = (4096, 1024, 64);
     let mut seed = 0x1234_5678u32;
     let mut next = move || {
@@ -50,7 +51,18 @@ fn main() {
     let mut out = vec![0.0f32; k * c];
     let secs = time(|| {
         xs.copy_from_slice(&x);
-        netvlad(&mut xs, n, c, k, false, weights, &mut scratch, &mut out).unwrap();
+        netvlad(
+            kernels,
+            &mut xs,
+            n,
+            c,
+            k,
+            false,
+            weights,
+            &mut scratch,
+            &mut out,
+        )
+        .unwrap();
         black_box(&mut out);
     });
     println!("netvlad f32    {n}x{c}x{k} {:>9.1} us", secs * 1e6);
@@ -68,7 +80,7 @@ fn main() {
         // Byte views of u32 buffers (4-byte aligned).
         let s = bytemuck(&mut scratch);
         let o = &mut bytemuck(&mut out)[..k * c * 4];
-        netvlad_i8(&q, n, c, k, &features, None, weights_i8, s, o).unwrap();
+        netvlad_i8(kernels, &q, n, c, k, &features, None, weights_i8, s, o).unwrap();
         black_box(&mut out);
     });
     println!("netvlad_i8     {n}x{c}x{k} {:>9.1} us", secs * 1e6);
@@ -80,7 +92,7 @@ fn main() {
     let mut scratch = vec![0u128; logits_scratch_bytes(n, c, k).unwrap().div_ceil(16)];
     let mut l = vec![0i32; n * 2 * k];
     let secs = time(|| {
-        logits(n, c, k, &q, &w, bytemuck(&mut scratch), &mut l).unwrap();
+        logits(kernels, n, c, k, &q, &w, bytemuck(&mut scratch), &mut l).unwrap();
         black_box(&mut l);
     });
     report("logits", n, c, k, secs);
@@ -89,7 +101,7 @@ fn main() {
     let mut scratch = vec![0u128; aggregate_scratch_bytes(n, c, k).unwrap().div_ceil(16)];
     let mut s = vec![0i64; k * c];
     let secs = time(|| {
-        aggregate(n, c, k, &a, &q, bytemuck(&mut scratch), &mut s).unwrap();
+        aggregate(kernels, n, c, k, &a, &q, bytemuck(&mut scratch), &mut s).unwrap();
         black_box(&mut s);
     });
     report("aggregate", n, c, k, secs);

@@ -54,6 +54,9 @@ pub enum Error {
     /// A parameter (radius, temperature, motion) is NaN, infinite or out of
     /// range.
     InvalidArgument,
+    /// The requested kernel variant ([`crate::Isa`]) is not supported by
+    /// this CPU.
+    UnsupportedIsa,
 }
 
 impl Error {
@@ -80,6 +83,7 @@ impl Error {
             Error::BadValue => "stored value is NaN, infinite or out of range",
             Error::BufferTooSmall => "buffer smaller than the operation needs",
             Error::InvalidArgument => "parameter is NaN, infinite or out of range",
+            Error::UnsupportedIsa => "kernel variant not supported by this CPU",
         }
     }
 }

@@ -63,9 +63,10 @@
 use crate::arena::{carve, Region};
 use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
-use crate::format::{Blob, DType, Section, ALIGN, OP_RECORD_BYTES};
+use crate::format::{Blob, DType, Precision, Section, ALIGN, OP_RECORD_BYTES};
 use crate::kernels::gather::{gather_patches, plain_row_indices};
 use crate::kernels::gemm::{gemm, Act};
+use crate::kernels::isa::Kernels;
 use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row};
 use crate::kernels::rows::{nonzero, rows_mut};
 use crate::kernels::vector::{max_rows, mean_rows, scale_rows};
@@ -348,6 +349,7 @@ enum Op<'a> {
 pub struct Graph<'a> {
     blob: Blob<'a>,
     ops: Section<'a>,
+    kernels: Kernels,
 }
 
 fn f32_bytes(elems: usize) -> Result<usize> {
@@ -367,13 +369,22 @@ fn align_up(bytes: usize) -> usize {
 }
 
 impl<'a> Graph<'a> {
-    /// Reads and validates every op of `blob` against its arena size.
+    /// Reads and validates every op of `blob` against its arena size; the
+    /// ops will run the fastest kernels of this CPU ([`Kernels::detect`]).
     pub fn new(blob: Blob<'a>) -> Result<Self> {
+        Self::with_kernels(blob, Kernels::detect())
+    }
+
+    /// [`Graph::new`], running the given kernel variant (an int8 blob runs
+    /// its float ops [reproducibly](Kernels::reproducible), so that its
+    /// descriptors are the same bits in every variant).
+    pub fn with_kernels(blob: Blob<'a>, kernels: Kernels) -> Result<Self> {
+        let kernels = Self::kernels_for(blob, kernels);
         let ops = blob.section(0)?;
         if ops.dtype != DType::Ops || ops.elems == 0 {
             return Err(Error::BadGraph);
         }
-        let graph = Graph { blob, ops };
+        let graph = Graph { blob, ops, kernels };
         let mut first_src = None;
         let mut last_dst = None;
         for i in 0..ops.elems {
@@ -390,6 +401,28 @@ impl<'a> Graph<'a> {
             return Err(Error::BadHeader);
         }
         Ok(graph)
+    }
+
+    /// The kernel variant the ops run.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// This graph, running kernel variant `kernels` (as
+    /// [`Graph::with_kernels`]).
+    pub fn set_kernels(self, kernels: Kernels) -> Self {
+        Graph {
+            kernels: Self::kernels_for(self.blob, kernels),
+            ..self
+        }
+    }
+
+    fn kernels_for(blob: Blob<'a>, kernels: Kernels) -> Kernels {
+        if blob.header().precision == Precision::Int8 {
+            kernels.reproducible()
+        } else {
+            kernels
+        }
     }
 
     /// Number of ops.
@@ -417,7 +450,7 @@ impl<'a> Graph<'a> {
 
     /// Runs op `index` alone (for calibration and per-layer checks on the host).
     pub fn run_op(&self, index: usize, arena: &mut [u8]) -> Result<()> {
-        run_op(self.op(index)?, arena)
+        run_op(self.op(index)?, self.kernels, arena)
     }
 
     fn region(&self, offset: u32, bytes: usize) -> Result<Region> {
@@ -805,9 +838,9 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
     Ok(())
 }
 
-fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
+fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
     match op {
-        Op::Int8(q) => q.run(arena),
+        Op::Int8(q) => q.run(kernels, arena),
         Op::Conv {
             src,
             dst,
@@ -841,7 +874,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
                     ),
                     None => None,
                 };
-                with_weights!(weight, w => gemm(out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
+                with_weights!(weight, w => gemm(kernels, out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
             }
             Ok(())
         }
@@ -882,7 +915,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
         } => {
             let [src, dst] = carve(arena, [src, dst])?;
             let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
-            with_weights!(weight, w => gemm(rows, inp, out, src, w, bias, None, act, dst))
+            with_weights!(weight, w => gemm(kernels, rows, inp, out, src, w, bias, None, act, dst))
         }
         Op::Transform {
             src,
@@ -894,7 +927,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, matrix, dst] = carve(arena, [src, matrix, dst])?;
             let (src, matrix, dst): (&[f32], &[f32], &mut [f32]) =
                 (cast(src)?, cast(matrix)?, cast_mut(dst)?);
-            gemm(rows, d, d, src, matrix, None, None, Act::None, dst)
+            gemm(kernels, rows, d, d, src, matrix, None, None, Act::None, dst)
         }
         Op::MaxRows { src, dst, c } => {
             let [src, dst] = carve(arena, [src, dst])?;
@@ -914,8 +947,8 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
                 .split_at_mut_checked(c)
                 .ok_or(Error::BadGraph)?;
             mean_rows(x, c, z)?;
-            with_weights!(fc1, w => gemm(1, c, hidden, z, w, None, None, Act::Relu, h))?;
-            with_weights!(fc2, w => gemm(1, hidden, c, h, w, None, None, Act::Sigmoid, z))?;
+            with_weights!(fc1, w => gemm(kernels, 1, c, hidden, z, w, None, None, Act::Relu, h))?;
+            with_weights!(fc2, w => gemm(kernels, 1, hidden, c, h, w, None, None, Act::Sigmoid, z))?;
             scale_rows(x, z)
         }
         Op::NetVlad {
@@ -930,6 +963,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
         } => {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             netvlad(
+                kernels,
                 cast_mut(src)?,
                 n,
                 c,
@@ -951,7 +985,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             let (y, out, g): (&[f32], &mut [f32], &mut [f32]) =
                 (cast(src)?, cast_mut(dst)?, cast_mut(scratch)?);
-            with_weights!(weight, w => gemm(1, d, d, y, w, Some(bias), None, Act::Sigmoid, g))?;
+            with_weights!(weight, w => gemm(kernels, 1, d, d, y, w, Some(bias), None, Act::Sigmoid, g))?;
             for ((o, &v), &gate) in out.iter_mut().zip(y).zip(g.iter()) {
                 *o = v * gate;
             }

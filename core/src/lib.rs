@@ -23,5 +23,6 @@ pub mod sphere;
 pub use aligned::Aligned;
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
+pub use kernels::isa::{Isa, Kernels};
 pub use matcher::{Database, Match};
 pub use model::Model;

@@ -34,11 +34,14 @@ use heapless::Vec;
 use crate::error::{Error, Result};
 use crate::format::database::{DatabaseBlob, Descriptors, Header, Storage};
 use crate::kernels::distance::{dot_norm_i8, squared_l2, squared_l2_f16};
+use crate::kernels::isa::Kernels;
 
 /// A validated database, borrowing its blob (typically `&'static` flash).
 #[derive(Clone, Copy, Debug)]
 pub struct Database<'a> {
     blob: DatabaseBlob<'a>,
+    /// The distance kernels' variant (detected when the blob is opened).
+    kernels: Kernels,
 }
 
 /// One database entry's metadata.
@@ -78,6 +81,7 @@ impl<'a> Database<'a> {
     pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
         Ok(Database {
             blob: DatabaseBlob::parse(bytes)?,
+            kernels: Kernels::detect(),
         })
     }
 
@@ -223,7 +227,7 @@ impl<'a> Database<'a> {
             }
             (Prepared::Int8 { q, scale, norm }, Descriptors::I8 { values, scales }) => {
                 for (i, (x, &s)) in values.chunks_exact(d).zip(scales).enumerate() {
-                    let (dot, xx) = dot_norm_i8(q, x);
+                    let (dot, xx) = dot_norm_i8(self.kernels, q, x);
                     let dist = norm + s * (s * xx as f32 - 2.0 * scale * dot as f32);
                     f(i, clean(dist));
                 }

@@ -9,6 +9,7 @@ use crate::format::{Blob, Branch, Header};
 const _: () =
     assert!(ALIGN.is_multiple_of(crate::format::ALIGN) && ALIGN == crate::format::ARENA_ALIGN);
 use crate::graph::Graph;
+use crate::kernels::isa::{Isa, Kernels};
 
 /// A validated model, borrowing its blob (typically `&'static` flash).
 #[derive(Clone, Copy, Debug)]
@@ -22,13 +23,43 @@ impl<'a> Model<'a> {
     /// `bytes` must start at an [`ALIGN`] (64) byte aligned address
     /// ([`crate::include_blob!`] puts a blob there), or it is
     /// [`Error::Misaligned`].
+    ///
+    /// The model runs the fastest kernel variant of this CPU, detected here
+    /// once ([`Kernels::detect`]); see [`Model::with_isa`] to choose one.
     pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
+        Self::from_blob_with(bytes, Kernels::detect())
+    }
+
+    /// [`Model::from_blob`] running the given (supported) kernel variant.
+    pub fn from_blob_with(bytes: &'a [u8], kernels: Kernels) -> Result<Self> {
         let blob = Blob::parse(bytes)?;
         if !is_aligned(bytes) {
             return Err(Error::Misaligned);
         }
-        let graph = Graph::new(blob)?;
+        let graph = Graph::with_kernels(blob, kernels)?;
         Ok(Model { blob, graph })
+    }
+
+    /// This model running kernel variant `isa` instead (for tests,
+    /// benchmarks, reproducible calibration, or a firmware that knows its
+    /// chip), or [`Error::UnsupportedIsa`] if this CPU lacks it
+    /// ([`Isa::supported`] lists the ones it has).
+    pub fn with_isa(self, isa: Isa) -> Result<Self> {
+        let kernels = Kernels::new(isa).ok_or(Error::UnsupportedIsa)?;
+        Ok(self.with_kernels(kernels))
+    }
+
+    /// This model running the given kernel variant.
+    pub fn with_kernels(self, kernels: Kernels) -> Self {
+        Model {
+            blob: self.blob,
+            graph: self.graph.set_kernels(kernels),
+        }
+    }
+
+    /// The kernel variant the model runs.
+    pub fn isa(&self) -> Isa {
+        self.graph.kernels().isa()
     }
 
     /// The blob's header.

@@ -7,7 +7,9 @@
 //! `PANOLOC_BENCH=point_ae:Int8` runs only the cases whose `name:Precision`
 //! label contains that string (several filters separated by commas);
 //! `PANOLOC_BENCH_OPS=1` also prints the best time of every op (float-input
-//! blobs only), `PANOLOC_BENCH_REPS` sets the number of timed runs (5).
+//! blobs only), `PANOLOC_BENCH_REPS` sets the number of timed runs (5),
+//! `PANOLOC_ISA` forces a kernel variant (an `Isa::name`, e.g. `portable`;
+//! default the fastest this CPU has).
 
 use std::time::{Duration, Instant};
 
@@ -149,7 +151,13 @@ fn main() {
                 convert(&ckpt, &OPTS, precision).unwrap().0
             };
             let blob = AlignedBytes::new(&blob);
-            let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
+            let mut model = panoloc::Model::from_blob(blob.bytes()).unwrap();
+            if let Ok(name) = std::env::var("PANOLOC_ISA") {
+                let isa = panoloc::Isa::from_name(&name).expect("PANOLOC_ISA: a variant name");
+                model = model
+                    .with_isa(isa)
+                    .expect("PANOLOC_ISA: a supported variant");
+            }
             let mut arena = vec![0u8; model.arena_bytes()];
             let mut out = vec![0.0; model.descriptor_len()];
             let rgb = weights_tool::inputs::denormalize_rgb(&image);
@@ -163,7 +171,11 @@ fn main() {
                 };
                 r.unwrap();
             });
-            println!("{name} {precision:?}: {:.3} s", time.as_secs_f64());
+            println!(
+                "{name} {precision:?}: {:.3} s ({})",
+                time.as_secs_f64(),
+                model.isa().name()
+            );
             if ops && !model.header().u8_input {
                 let input = if name.starts_with("image") {
                     &image

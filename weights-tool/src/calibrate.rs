@@ -35,13 +35,34 @@ fn weighted_input(layer: &Layer) -> Option<(Value, usize)> {
     }
 }
 
-/// Calibrates `net` on `inputs`, run in f32 by `panoloc`.
-/// Shows a progress bar on a terminal.
+/// The kernels of every float run of a conversion: `requested` made
+/// [reproducible](panoloc::Kernels::reproducible), whose f32 results are the
+/// same bits in every variant, on every host and build (separate multiply
+/// and add in the reference's order; fused multiply-adds round
+/// differently, which moved scales, biases and multipliers of int8 blobs
+/// between hosts).
+pub fn reproducible(requested: panoloc::Kernels) -> panoloc::Kernels {
+    requested.reproducible()
+}
+
+/// Calibrates `net` on `inputs`, run in f32 by `panoloc` with the
+/// [`reproducible`] kernels. Shows a progress bar on a terminal.
 pub fn calibrate(net: &Network, inputs: &[Vec<f32>]) -> Result<Calibration> {
+    calibrate_with(net, inputs, panoloc::Kernels::detect())
+}
+
+/// [`calibrate`] asked to run kernel variant `kernels` (it runs the
+/// [`reproducible`] one).
+pub fn calibrate_with(
+    net: &Network,
+    inputs: &[Vec<f32>],
+    kernels: panoloc::Kernels,
+) -> Result<Calibration> {
     ensure!(!inputs.is_empty(), "calibration needs at least one input");
     let (blob, stats) = write_blob(net, Precision::F32)?;
     let blob = AlignedBytes::new(&blob);
-    let model = panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("{e}"))?;
+    let model = panoloc::Model::from_blob_with(blob.bytes(), reproducible(kernels))
+        .map_err(|e| anyhow!("{e}"))?;
     let mut arena = vec![0u8; model.arena_bytes()];
     let mut out = vec![0.0; model.descriptor_len()];
     let mut ranges = vec![Range::default(); net.values.len()];

@@ -24,9 +24,19 @@ pub const MARGIN: f32 = 1.5;
 /// The per-channel ranges of the features of every NetVLAD without input
 /// normalisation in `net` (`[rows][c]` values, as the layer producing them
 /// writes them, before any squeeze-and-excitation in place), over `inputs`
-/// run in f32 by `panoloc`. Empty, without running anything, if `net` has
-/// no such NetVLAD.
+/// run in f32 by `panoloc` with the [`crate::calibrate::reproducible`]
+/// kernels. Empty, without running anything, if `net` has no such NetVLAD.
 pub fn feature_ranges(net: &Network, inputs: &[Vec<f32>]) -> Result<FeatureRanges> {
+    feature_ranges_with(net, inputs, panoloc::Kernels::detect())
+}
+
+/// [`feature_ranges`] asked to run kernel variant `kernels` (it runs the
+/// [`crate::calibrate::reproducible`] one).
+pub fn feature_ranges_with(
+    net: &Network,
+    inputs: &[Vec<f32>],
+    kernels: panoloc::Kernels,
+) -> Result<FeatureRanges> {
     let mut ranges: FeatureRanges = net
         .layers
         .iter()
@@ -45,7 +55,9 @@ pub fn feature_ranges(net: &Network, inputs: &[Vec<f32>]) -> Result<FeatureRange
     }
     let (blob, stats) = write_blob(net, Precision::F32)?;
     let blob = AlignedBytes::new(&blob);
-    let model = panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("{e}"))?;
+    let model =
+        panoloc::Model::from_blob_with(blob.bytes(), crate::calibrate::reproducible(kernels))
+            .map_err(|e| anyhow!("{e}"))?;
     let mut arena = vec![0u8; model.arena_bytes()];
     let mut out = vec![0.0; model.descriptor_len()];
     for input in inputs {

@@ -68,11 +68,31 @@ pub fn convert_int8(
     calibration: &[Vec<f32>],
     u8_input: bool,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
-    convert_int8_state_dict(
+    convert_int8_with(
+        checkpoint,
+        opts,
+        calibration,
+        u8_input,
+        panoloc::Kernels::detect(),
+    )
+}
+
+/// [`convert_int8`] with the kernel variant the conversion is asked to run
+/// (see [`convert_int8_state_dict_with`]): the blob is the same for every
+/// variant.
+pub fn convert_int8_with(
+    checkpoint: &Path,
+    opts: &ImportOptions,
+    calibration: &[Vec<f32>],
+    u8_input: bool,
+    kernels: panoloc::Kernels,
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    convert_int8_state_dict_with(
         &load_model_checkpoint(checkpoint)?,
         opts,
         calibration,
         u8_input,
+        kernels,
     )
 }
 
@@ -85,10 +105,26 @@ pub fn convert_int8_state_dict(
     calibration: &[Vec<f32>],
     u8_input: bool,
 ) -> Result<(Vec<u8>, BlobStats, Variant)> {
+    convert_int8_state_dict_with(sd, opts, calibration, u8_input, panoloc::Kernels::detect())
+}
+
+/// [`convert_int8_state_dict`] asked to run kernel variant `kernels`. Every
+/// numeric step of the conversion takes a reproducible path whatever the
+/// variant: the float calibration runs use [`calibrate::reproducible`]
+/// kernels (no FMA, the reference's summation order), so the same checkpoint
+/// and calibration inputs give a byte-identical blob on every host and
+/// build.
+pub fn convert_int8_state_dict_with(
+    sd: &checkpoint::StateDict,
+    opts: &ImportOptions,
+    calibration: &[Vec<f32>],
+    u8_input: bool,
+    kernels: panoloc::Kernels,
+) -> Result<(Vec<u8>, BlobStats, Variant)> {
     let variant = Variant::detect(sd)?;
     let net = import::import(sd, opts)?;
-    let measured = calibrate::calibrate(&net, calibration)?;
-    let features = features::feature_ranges(&net, calibration)?;
+    let measured = calibrate::calibrate_with(&net, calibration, kernels)?;
+    let features = features::feature_ranges_with(&net, calibration, kernels)?;
     let qnet = quantize_net::quantize_network(&net, &measured, &features, u8_input)?;
     let (blob, stats) = write::write_blob(&qnet, Precision::Int8)?;
     Ok((blob, stats, variant))
@@ -129,8 +165,18 @@ pub fn embed_all_within(
     inputs: &[Vec<f32>],
     limits: &RunLimits,
 ) -> Result<Vec<f32>> {
-    let model =
-        panoloc::Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    embed_all_with(blob, inputs, limits, panoloc::Kernels::detect())
+}
+
+/// [`embed_all_within`] running kernel variant `kernels`.
+pub fn embed_all_with(
+    blob: &AlignedBytes,
+    inputs: &[Vec<f32>],
+    limits: &RunLimits,
+    kernels: panoloc::Kernels,
+) -> Result<Vec<f32>> {
+    let model = panoloc::Model::from_blob_with(blob.bytes(), kernels)
+        .map_err(|e| anyhow!("invalid blob: {e}"))?;
     anyhow::ensure!(
         model.arena_bytes() <= limits.max_arena_bytes,
         "the blob asks for a {} byte arena, more than the limit of {} bytes (raise it with \

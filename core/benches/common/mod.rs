@@ -26,3 +26,15 @@ pub fn time(mut f: impl FnMut()) -> f64 {
     }
     best
 }
+
+/// The kernel variant to bench: the one `PANOLOC_ISA` names (an
+/// `Isa::name`, e.g. `portable`), else the fastest this CPU has.
+#[allow(dead_code)]
+pub fn kernels() -> panoloc::Kernels {
+    let Ok(name) = std::env::var("PANOLOC_ISA") else {
+        return panoloc::Kernels::detect();
+    };
+    let isa = panoloc::Isa::from_name(&name)
+        .unwrap_or_else(|| panic!("PANOLOC_ISA={name}: not a variant name"));
+    panoloc::Kernels::new(isa).unwrap_or_else(|| panic!("this CPU does not support {name}"))
+}

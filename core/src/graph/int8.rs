@@ -11,6 +11,7 @@ use crate::kernels::int8::{
     bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
     quantize, OutputStage, Requant, Residual,
 };
+use crate::kernels::isa::Kernels;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
 use crate::kernels::vlad_i8::{
@@ -513,7 +514,7 @@ impl QOp<'_> {
     }
 
     /// Runs the op on `arena`.
-    pub(super) fn run(self, arena: &mut [u8]) -> Result<()> {
+    pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         match self {
             QOp::Conv {
                 src,
@@ -568,6 +569,7 @@ impl QOp<'_> {
                         None => None,
                     };
                     gemm_i8(
+                        kernels,
                         out_w,
                         taps * cin,
                         cout,
@@ -631,9 +633,19 @@ impl QOp<'_> {
                         min,
                         max,
                     };
-                    return gemm_i8(rows, inp, out, src, weight, &stage, None, cast_mut(dst)?);
+                    return gemm_i8(
+                        kernels,
+                        rows,
+                        inp,
+                        out,
+                        src,
+                        weight,
+                        &stage,
+                        None,
+                        cast_mut(dst)?,
+                    );
                 }
-                gemm_i8_i32(rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
+                gemm_i8_i32(kernels, rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
                 let dst: &mut [f32] = cast_mut(dst)?;
                 for row in rows_mut(dst, nonzero(out, Error::BadGraph)?) {
                     for (v, s) in row.iter_mut().zip(params.scales()) {
@@ -689,7 +701,7 @@ impl QOp<'_> {
                 let yq: &mut [i8] = cast_mut::<i8>(yq)?.get_mut(..d).ok_or(Error::BadGraph)?;
                 let acc: &mut [i32] = cast_mut(acc)?;
                 quantize(y, params.scale(1)?, params.zp(0)?, yq)?;
-                gemm_i8_i32(1, d, d, yq, weight, bias, acc)?;
+                gemm_i8_i32(kernels, 1, d, d, yq, weight, bias, acc)?;
                 for (((o, &v), &a), s) in out.iter_mut().zip(y).zip(acc.iter()).zip(params.scales())
                 {
                     *o = v * sigmoid(a as f32 * s);
@@ -737,7 +749,18 @@ impl QOp<'_> {
                     Some(_) => Some(cast(g)?),
                     None => None,
                 };
-                netvlad_i8(cast(src)?, n, c, k, features, gates, weights, scratch, dst)
+                netvlad_i8(
+                    kernels,
+                    cast(src)?,
+                    n,
+                    c,
+                    k,
+                    features,
+                    gates,
+                    weights,
+                    scratch,
+                    dst,
+                )
             }
         }
     }

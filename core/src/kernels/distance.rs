@@ -6,6 +6,8 @@
 
 use half::f16;
 
+use crate::kernels::isa::{Isa, Kernels};
+
 /// Lanes of partial sums of the float kernels (a fixed summation order, the
 /// same on every target).
 const LANES: usize = 8;
@@ -87,31 +89,29 @@ pub fn dot_norm_i8_portable(q: &[i8], x: &[i8]) -> (i32, i32) {
     (dot.iter().sum::<i32>() + d, norm.iter().sum::<i32>() + n)
 }
 
-/// The fastest variant of [`dot_norm_i8_reference`] for the build target,
-/// bit-exact with it: SSE2 `pmaddwd` on x86_64, else
-/// [`dot_norm_i8_portable`].
-pub fn dot_norm_i8(q: &[i8], x: &[i8]) -> (i32, i32) {
-    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
-    {
-        sse2::dot_norm(q, x)
-    }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
-    {
-        dot_norm_i8_portable(q, x)
+/// [`dot_norm_i8_reference`] in the variant `kernels` names, bit-exact
+/// with it: SSE2 `pmaddwd` on x86-64 (every variant but the portable one),
+/// else [`dot_norm_i8_portable`].
+pub fn dot_norm_i8(kernels: Kernels, q: &[i8], x: &[i8]) -> (i32, i32) {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni => sse2::dot_norm(q, x),
+        _ => dot_norm_i8_portable(q, x),
     }
 }
 
-/// Name of the variant [`dot_norm_i8`] runs.
-pub const DOT_KERNEL: &str = if cfg!(all(target_arch = "x86_64", target_feature = "sse2")) {
-    "sse2"
-} else {
-    "portable"
-};
+/// Name of the variant [`dot_norm_i8`] runs for `kernels`.
+pub fn dot_kernel_name(kernels: Kernels) -> &'static str {
+    match kernels.isa() {
+        Isa::Portable => "portable",
+        _ => "sse2",
+    }
+}
 
 /// SSE2: 16 bytes of each vector per step, sign-extended to two `i16`
 /// vectors, multiplied and summed in adjacent pairs by `pmaddwd` (exactly:
 /// two products of at most `2^14` each), accumulated in 4 `i32` lanes.
-#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[cfg(target_arch = "x86_64")]
 mod sse2 {
     use core::arch::x86_64::{
         __m128i, _mm_add_epi32, _mm_loadu_si128, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
@@ -121,8 +121,7 @@ mod sse2 {
     /// The low and high 8 bytes of `v`, sign-extended to `i16` lanes.
     #[inline(always)]
     fn widen(v: __m128i) -> (__m128i, __m128i) {
-        // SAFETY: register-only SSE2, enabled for the build (cfg on this
-        // module). Each byte goes into the high half of its i16 lane, then
+        // SAFETY: register-only SSE2, part of x86-64. Each byte goes into the high half of its i16 lane, then
         // an arithmetic shift back down sign-extends it.
         unsafe {
             (
@@ -146,7 +145,7 @@ mod sse2 {
         let (qr, xr) = (qc.remainder(), xc.remainder());
         // SAFETY: each load reads the 16 bytes of a 16-byte chunk
         // (`_mm_loadu_si128` has no alignment requirement); the rest is
-        // register-only SSE2, enabled for the build.
+        // register-only SSE2, part of x86-64.
         let (dot, norm) = unsafe {
             let mut dot = _mm_setzero_si128();
             let mut norm = _mm_setzero_si128();
@@ -200,19 +199,21 @@ mod tests {
             let q = rng.i8s(len);
             let x = rng.i8s(len);
             let want = dot_norm_i8_reference(&q, &x);
-            assert_eq!(dot_norm_i8(&q, &x), want, "{len}");
+            for kernels in Kernels::supported() {
+                assert_eq!(dot_norm_i8(kernels, &q, &x), want, "{kernels:?} {len}");
+            }
             assert_eq!(dot_norm_i8_portable(&q, &x), want, "{len}");
         }
         // Extremes: -128 * -128 at the largest length the format allows.
         let len = crate::format::database::MAX_DIM;
         let q = std::vec![-128i8; len];
-        let (dot, norm) = dot_norm_i8(&q, &q);
+        let (dot, norm) = dot_norm_i8(Kernels::detect(), &q, &q);
         assert_eq!((dot, norm), dot_norm_i8_reference(&q, &q));
         assert_eq!((dot, norm), dot_norm_i8_portable(&q, &q));
         assert_eq!(dot, 1 << 30);
         let x = std::vec![127i8; len];
         assert_eq!(
-            dot_norm_i8(&q, &x),
+            dot_norm_i8(Kernels::detect(), &q, &x),
             (-128 * 127 * len as i32, 127 * 127 * len as i32)
         );
     }

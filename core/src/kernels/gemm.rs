@@ -1,14 +1,24 @@
 //! Dense matrix multiply with a fused bias / residual / activation epilogue.
 //!
-//! All matrices are row-major. [`gemm`] is the fast path: `b` is packed panel
-//! by panel (`KC` rows x `NR` columns, converted to `f32` once) into a small
-//! stack buffer, and an `MR x NR` register-blocked micro-kernel that LLVM
-//! vectorises walks the rows of `a` over it. `m == 1` (matrix-vector) takes a
-//! streaming path that reads `b` exactly once. With AVX-512 and `f32`
-//! weights, `b` is instead read in place by a `12 x 32` intrinsics kernel
-//! (24 zmm accumulators, `k` blocks of 128, each `96`-row block of `c`
-//! finished while in cache; see `avx512_full`). [`gemm_reference`] is the
-//! plain triple loop the fast path is tested against.
+//! All matrices are row-major. [`gemm`] is the fast path, in the variant the
+//! [`Kernels`] value names (chosen at run time, see [`crate::kernels::isa`]):
+//! `b` is packed panel by panel (`KC` rows x `NR` columns, converted to
+//! `f32` once) into a small stack buffer, and an `MR x NR` register-blocked
+//! micro-kernel that LLVM vectorises walks the rows of `a` over it. `m == 1`
+//! (matrix-vector) takes a streaming path that reads `b` exactly once. The
+//! variants:
+//!
+//! * portable ([`Isa::Portable`], [`Isa::Sse2`]): separate multiply and add,
+//!   `3 x 16` tiles on x86-64 (16 xmm), `6 x 16` on AArch64, `4 x 4` on
+//!   scalar FPUs (Cortex-M4F/M7);
+//! * AVX2 + FMA ([`Isa::Avx2Fma`]): fused multiply-add, `6 x 16` tiles;
+//! * AVX-512 ([`Isa::Avx512`] and up): a `6 x 32` packed micro-kernel with
+//!   512-bit intrinsics, and with `f32` weights `b` read in place by a
+//!   `12 x 32` kernel (24 zmm accumulators, `k` blocks of 128, each
+//!   `96`-row block of `c` finished while in cache; see `avx512_full`).
+//!
+//! [`gemm_reference`] is the plain triple loop every variant is tested
+//! against.
 //!
 //! Neither function allocates, and neither panics: every length is checked
 //! up front and a mismatch (or an `m * k` that overflows) is
@@ -17,6 +27,9 @@
 use core::num::NonZeroUsize;
 
 use crate::error::{Error, Result};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
+use crate::kernels::isa::Kernels;
 use crate::kernels::rows::rows as rows_of;
 
 const FOUR: NonZeroUsize = NonZeroUsize::MIN.saturating_add(3);
@@ -91,79 +104,174 @@ fn relu(x: f32) -> f32 {
 
 #[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + libm::expf(-x))
+    crate::kernels::vector::sigmoid(x)
 }
 
-/// `a * b + c`, as one fused instruction where the build enables FMA.
-#[inline(always)]
-fn fma(a: f32, b: f32, c: f32) -> f32 {
-    #[cfg(all(target_arch = "x86_64", target_feature = "fma"))]
-    {
-        use core::arch::x86_64::{_mm_cvtss_f32, _mm_fmadd_ss, _mm_set_ss};
-        // SAFETY: these intrinsics only operate on registers (no memory
-        // access); the `fma` and `sse` target features they need are enabled
-        // for the whole build (checked by the `cfg` above), so the
-        // instructions exist on every CPU this code can run on.
-        unsafe { _mm_cvtss_f32(_mm_fmadd_ss(_mm_set_ss(a), _mm_set_ss(b), _mm_set_ss(c))) }
-    }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "fma")))]
-    {
-        a * b + c
-    }
-}
-
-// Micro-kernel shape per target: MR rows x NR columns of `c` in registers.
-// NR is a multiple of the vector width; MR * NR / lanes accumulators must fit
-// the register file with room for the `b` row and a broadcast.
-
-/// AVX-512 (32 vector registers; LLVM uses 256-bit ones): 6 x 32 = 24 ymm.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
-mod shape {
-    pub const MR: usize = 6;
-    pub const NR: usize = 32;
-    pub const PACK_FLOATS: usize = 2048;
-}
-/// AVX2 (16 ymm): 6 x 16 = 12 accumulators.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx2",
-    not(target_feature = "avx512f")
-))]
-mod shape {
-    pub const MR: usize = 6;
-    pub const NR: usize = 16;
-    pub const PACK_FLOATS: usize = 2048;
-}
-/// Baseline x86-64 (SSE2, 16 xmm, no FMA): 3 x 16 = 12 accumulators (measured
-/// faster than 6 x 8: fewer broadcasts per multiply-add).
-#[cfg(all(target_arch = "x86_64", not(target_feature = "avx2")))]
-mod shape {
-    pub const MR: usize = 3;
-    pub const NR: usize = 16;
-    pub const PACK_FLOATS: usize = 2048;
-}
-/// AArch64 NEON (32 q registers): 6 x 16 = 24 accumulators.
-#[cfg(target_arch = "aarch64")]
-mod shape {
-    pub const MR: usize = 6;
-    pub const NR: usize = 16;
-    pub const PACK_FLOATS: usize = 2048;
-}
-/// Scalar FPUs (Cortex-M4F/M7: 32 single registers): 4 x 4 accumulators,
-/// and a 2 KB pack buffer to spare small stacks.
+/// Floats of the packed panel of `b` (`KC = PACK_FLOATS / NR` rows).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+const PACK_FLOATS: usize = 2048;
+/// Scalar FPUs: a 2 KB pack buffer spares small stacks.
 #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-mod shape {
-    pub const MR: usize = 4;
-    pub const NR: usize = 4;
-    pub const PACK_FLOATS: usize = 512;
-}
+const PACK_FLOATS: usize = 512;
 
-use shape::{MR, NR, PACK_FLOATS};
-const NR2: usize = NR / 2;
-const NR4: usize = NR / 4;
 /// Rows of `a` per outer block: the `MC x KC` block of `a` stays in L2 while
 /// every column panel of `b` passes over it.
 const MC: usize = 256;
+
+/// One variant of the packed GEMM: its multiply-add and its micro-kernel.
+/// The tile shape (`MR` rows x `NR` columns of `c` in registers) is passed
+/// to the driver as const parameters by the variant's entry point.
+trait Variant {
+    /// `a * b + c` (one rounding where the variant has FMA).
+    fn mul_add(a: f32, b: f32, c: f32) -> f32;
+
+    /// `acc += ap^T * bp` over `min(ap.len(), bp.len())` steps.
+    ///
+    /// # Safety
+    /// The CPU must support the variant's target features.
+    unsafe fn micro_tile<const R: usize, const P: usize>(
+        ap: &[[f32; R]],
+        bp: &[[f32; P]],
+        acc: &mut [[f32; P]; R],
+    );
+}
+
+/// The portable variant: separate multiply and add.
+struct Portable;
+
+impl Variant for Portable {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
+
+    #[inline(always)]
+    unsafe fn micro_tile<const R: usize, const P: usize>(
+        ap: &[[f32; R]],
+        bp: &[[f32; P]],
+        acc: &mut [[f32; P]; R],
+    ) {
+        micro_tile_portable(ap, bp, acc);
+    }
+}
+
+/// `acc += ap^T * bp` with [`Variant::mul_add`] of `V`; the accumulator
+/// lives in registers for the whole loop.
+#[inline(always)]
+fn micro_tile_with<V: Variant, const R: usize, const P: usize>(
+    ap: &[[f32; R]],
+    bp: &[[f32; P]],
+    acc: &mut [[f32; P]; R],
+) {
+    let mut t = *acc;
+    for (ak, bk) in ap.iter().zip(bp) {
+        for r in 0..R {
+            for j in 0..P {
+                t[r][j] = V::mul_add(ak[r], bk[j], t[r][j]);
+            }
+        }
+    }
+    *acc = t;
+}
+
+/// The portable micro-kernel, kept out of line so that LLVM promotes the
+/// accumulator to registers (inlined into the packing loop it spills).
+#[inline(never)]
+fn micro_tile_portable<const R: usize, const P: usize>(
+    ap: &[[f32; R]],
+    bp: &[[f32; P]],
+    acc: &mut [[f32; P]; R],
+) {
+    micro_tile_with::<Portable, R, P>(ap, bp, acc);
+}
+
+/// The x86-64 variants compiled for AVX2 + FMA or AVX-512, with fused
+/// multiply-adds (`FUSED`) or reproducible ones (separate multiply and add,
+/// bit-identical to the portable variant).
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{micro_tile_with, Variant};
+    use core::arch::x86_64::{_mm_cvtss_f32, _mm_fmadd_ss, _mm_set_ss};
+
+    /// `a * b + c` in one `vfmadd` (one rounding) if `FUSED`, else with
+    /// two roundings.
+    #[inline(always)]
+    fn mul_add<const FUSED: bool>(a: f32, b: f32, c: f32) -> f32 {
+        if FUSED {
+            // SAFETY: register-only intrinsics. This is only reached from
+            // the micro-kernels and drivers of the AVX2 + FMA and AVX-512
+            // variants, which run only once a `Kernels` value has proved
+            // that the CPU supports FMA.
+            unsafe { _mm_cvtss_f32(_mm_fmadd_ss(_mm_set_ss(a), _mm_set_ss(b), _mm_set_ss(c))) }
+        } else {
+            a * b + c
+        }
+    }
+
+    /// AVX2 (+ FMA).
+    pub(super) struct Avx2<const FUSED: bool>;
+
+    impl<const FUSED: bool> Variant for Avx2<FUSED> {
+        #[inline(always)]
+        fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+            mul_add::<FUSED>(a, b, c)
+        }
+
+        #[inline(always)]
+        unsafe fn micro_tile<const R: usize, const P: usize>(
+            ap: &[[f32; R]],
+            bp: &[[f32; P]],
+            acc: &mut [[f32; P]; R],
+        ) {
+            // SAFETY: the caller guarantees AVX2 and FMA.
+            unsafe { tile_avx2::<FUSED, R, P>(ap, bp, acc) }
+        }
+    }
+
+    #[inline(never)]
+    #[target_feature(enable = "avx,avx2,fma")]
+    fn tile_avx2<const FUSED: bool, const R: usize, const P: usize>(
+        ap: &[[f32; R]],
+        bp: &[[f32; P]],
+        acc: &mut [[f32; P]; R],
+    ) {
+        micro_tile_with::<Avx2<FUSED>, R, P>(ap, bp, acc);
+    }
+
+    /// AVX-512 F/BW/DQ/VL.
+    pub(super) struct Avx512<const FUSED: bool>;
+
+    impl<const FUSED: bool> Variant for Avx512<FUSED> {
+        #[inline(always)]
+        fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+            mul_add::<FUSED>(a, b, c)
+        }
+
+        #[inline(always)]
+        unsafe fn micro_tile<const R: usize, const P: usize>(
+            ap: &[[f32; R]],
+            bp: &[[f32; P]],
+            acc: &mut [[f32; P]; R],
+        ) {
+            // SAFETY: the caller guarantees the AVX-512 features.
+            unsafe { tile_avx512::<FUSED, R, P>(ap, bp, acc) }
+        }
+    }
+
+    #[inline(never)]
+    #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+    fn tile_avx512<const FUSED: bool, const R: usize, const P: usize>(
+        ap: &[[f32; R]],
+        bp: &[[f32; P]],
+        acc: &mut [[f32; P]; R],
+    ) {
+        if P == 16 || P == 32 {
+            super::avx512::tile::<FUSED, R, P>(ap, bp, acc);
+        } else {
+            micro_tile_with::<Avx512<FUSED>, R, P>(ap, bp, acc);
+        }
+    }
+}
 
 /// Checks every slice length against the shape (overflow-safe).
 #[allow(clippy::too_many_arguments)]
@@ -193,20 +301,9 @@ fn check<W>(
 }
 
 /// Finishes `c` in place when it holds the raw sums:
-/// `c = act(c + bias + residual)`. `n > 0`; lengths already checked.
-fn epilogue_in_place(
-    n: usize,
-    c: &mut [f32],
-    bias: Option<&[f32]>,
-    residual: Option<&[f32]>,
-    act: Act,
-) {
-    epilogue_rows(n, c, bias, residual, act);
-}
-
-/// [`epilogue_in_place`] on whole rows `c` (`n` wide) with the matching rows
-/// `res` of the residual (same length as `c` when given).
-#[inline(never)]
+/// `c = act(c + bias + residual)` on whole rows `c` (`n` wide) with the
+/// matching rows of the residual (same length as `c` when given).
+#[inline(always)]
 fn epilogue_rows(n: usize, c: &mut [f32], bias: Option<&[f32]>, res: Option<&[f32]>, act: Act) {
     if n == 0 {
         return;
@@ -253,20 +350,23 @@ fn finish_in_place(
     }
 }
 
-/// `c[m][n] = act(sum_k a[m][k] * b[k][n] + bias[n] + residual[m][n])`.
+/// `c[m][n] = act(sum_k a[m][k] * b[k][n] + bias[n] + residual[m][n])`,
+/// in the variant `kernels` names.
 ///
 /// All matrices are row-major: `a` is `m * k`, `b` is `k * n`, `bias` is `n`,
 /// `residual` is `m * n` and `c` is `m * n`; `c` is overwritten, not
 /// accumulated into. `bias` and `residual` are optional. The sum is formed
 /// first, then `bias`, then `residual` are added, then `act` is applied
 /// (`Sigmoid` is `1 / (1 + libm::expf(-x))`). Summation order over `k`
-/// differs from [`gemm_reference`] (blocked, fused multiply-add where the
-/// target has it).
+/// differs from [`gemm_reference`] (blocked, fused multiply-add in the FMA
+/// variants), and between variants; the portable variant gives the same
+/// result on every x86-64 build.
 ///
 /// Returns [`Error::BadGraph`] if any slice length does not match the shape
 /// or a product of dimensions overflows `usize`; `c` is then untouched.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm<W: Weight>(
+    kernels: Kernels,
     m: usize,
     k: usize,
     n: usize,
@@ -278,67 +378,183 @@ pub fn gemm<W: Weight>(
     c: &mut [f32],
 ) -> Result<()> {
     check(m, k, n, a, b, bias, residual, c)?;
-    let Some(n_nz) = NonZeroUsize::new(n) else {
+    let Some(n) = NonZeroUsize::new(n) else {
         return Ok(());
     };
     if m == 0 {
         return Ok(());
     }
-    if k == 0 {
-        c.fill(0.0);
-        epilogue_in_place(n, c, bias, residual, act);
-        return Ok(());
-    }
-    if m == 1 {
-        gemv(n_nz, a, b, c);
-        epilogue_in_place(n, c, bias, residual, act);
-        return Ok(());
-    }
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
-    if let Some(b) = W::as_f32_slice(b) {
-        avx512_full::gemm_f32(m, k, n, a, b, c, |i0, rows: &mut [f32]| {
-            let res = residual.and_then(|r| r.get(i0 * n..i0 * n + rows.len()));
-            epilogue_rows(n, rows, bias, res, act);
-        });
-        return Ok(());
-    }
-    let ctx = Ctx {
+    let args = Args {
+        m,
         k,
-        n: n_nz,
+        n,
         a,
         b,
         bias,
         residual,
         act,
     };
+    #[cfg(target_arch = "x86_64")]
+    let fused = kernels.fused();
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma if fused => {
+            // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA.
+            unsafe { gemm_avx2::<W, true>(args, c) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => {
+            // SAFETY: as above.
+            unsafe { gemm_avx2::<W, false>(args, c) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx512Vnni if fused => {
+            // SAFETY: `kernels` proves that the CPU supports the AVX-512
+            // features (and AVX2, FMA).
+            unsafe { gemm_avx512::<W, true>(args, c) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx512Vnni => {
+            // SAFETY: as above.
+            unsafe { gemm_avx512::<W, false>(args, c) }
+        }
+        _ => gemm_portable(args, c),
+    }
+    Ok(())
+}
+
+/// The checked arguments of one [`gemm`] call (`m > 0`).
+struct Args<'a, W> {
+    m: usize,
+    k: usize,
+    n: NonZeroUsize,
+    a: &'a [f32],
+    b: &'a [W],
+    bias: Option<&'a [f32]>,
+    residual: Option<&'a [f32]>,
+    act: Act,
+}
+
+/// The portable entry point.
+#[cfg(target_arch = "x86_64")]
+fn gemm_portable<W: Weight>(args: Args<'_, W>, c: &mut [f32]) {
+    // SAFETY: the portable variant needs no target feature.
+    unsafe { drive::<W, Portable, 3, 16, 8, 4>(args, c) }
+}
+
+/// The portable entry point (AArch64 NEON, 32 q registers: 6 x 16).
+#[cfg(target_arch = "aarch64")]
+fn gemm_portable<W: Weight>(args: Args<'_, W>, c: &mut [f32]) {
+    // SAFETY: the portable variant needs no target feature.
+    unsafe { drive::<W, Portable, 6, 16, 8, 4>(args, c) }
+}
+
+/// The portable entry point (scalar FPUs, Cortex-M4F/M7 with 32 single
+/// registers: 4 x 4).
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+fn gemm_portable<W: Weight>(args: Args<'_, W>, c: &mut [f32]) {
+    // SAFETY: the portable variant needs no target feature.
+    unsafe { drive::<W, Portable, 4, 4, 2, 1>(args, c) }
+}
+
+/// The AVX2 + FMA entry point: 6 x 16 tiles (12 ymm accumulators), fused
+/// multiply-adds if `FUSED`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma")]
+fn gemm_avx2<W: Weight, const FUSED: bool>(args: Args<'_, W>, c: &mut [f32]) {
+    // SAFETY: this function's features are the variant's.
+    unsafe { drive::<W, x86::Avx2<FUSED>, 6, 16, 8, 4>(args, c) }
+}
+
+/// The AVX-512 entry point: with `f32` weights the in-place `12 x 32`
+/// kernel, else packed `6 x 32` tiles.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+fn gemm_avx512<W: Weight, const FUSED: bool>(args: Args<'_, W>, c: &mut [f32]) {
+    let Args {
+        m,
+        k,
+        n,
+        a,
+        b,
+        bias,
+        residual,
+        act,
+    } = args;
+    if m > 1 && k > 0 {
+        if let Some(b) = W::as_f32_slice(b) {
+            let n = n.get();
+            avx512_full::gemm_f32::<FUSED>(m, k, n, a, b, c, |i0, rows: &mut [f32]| {
+                let res = residual.and_then(|r| r.get(i0 * n..i0 * n + rows.len()));
+                epilogue_rows(n, rows, bias, res, act);
+            });
+            return;
+        }
+    }
+    // SAFETY: this function's features are the variant's.
+    unsafe { drive::<W, x86::Avx512<FUSED>, 6, 32, 16, 8>(args, c) }
+}
+
+/// The shared driver: `k == 0` (epilogue only), `m == 1` ([`gemv`]), else
+/// `MC`-row blocks of panels of `NR` columns (the last, narrow one at
+/// `NR2 = NR / 2` or `NR4 = NR / 4` so that little of the padded width is
+/// wasted), with `MR`-row tiles. Inlined into each variant's entry point,
+/// so it is compiled with that variant's features.
+///
+/// # Safety
+/// The CPU must support `V`'s target features.
+#[inline(always)]
+unsafe fn drive<
+    W: Weight,
+    V: Variant,
+    const MR: usize,
+    const NR: usize,
+    const NR2: usize,
+    const NR4: usize,
+>(
+    args: Args<'_, W>,
+    c: &mut [f32],
+) {
+    let (m, k, n) = (args.m, args.k, args.n.get());
+    if k == 0 {
+        c.fill(0.0);
+        epilogue_rows(n, c, args.bias, args.residual, args.act);
+        return;
+    }
+    if m == 1 {
+        gemv::<W, V>(args.n, args.a, args.b, c);
+        epilogue_rows(n, c, args.bias, args.residual, args.act);
+        return;
+    }
     let mut m_lo = 0;
     while m_lo < m {
         let m_hi = m.min(m_lo + MC);
         let mut n0 = 0;
         while n0 < n {
             let rem = n - n0;
-            // Full panels at NR; the last, narrow one at NR/2 or NR/4 so that
-            // little of the padded width is wasted.
             let width = if rem > NR2 {
-                ctx.panel::<NR, { PACK_FLOATS / NR }>(m_lo, m_hi, n0, rem.min(NR), c);
+                // SAFETY: the caller guarantees `V`'s features.
+                unsafe { args.panel::<V, MR, NR>(m_lo, m_hi, n0, rem.min(NR), c) };
                 rem.min(NR)
             } else if rem > NR4 {
-                ctx.panel::<NR2, { PACK_FLOATS / NR2 }>(m_lo, m_hi, n0, rem, c);
+                // SAFETY: the caller guarantees `V`'s features.
+                unsafe { args.panel::<V, MR, NR2>(m_lo, m_hi, n0, rem, c) };
                 rem
             } else {
-                ctx.panel::<NR4, { PACK_FLOATS / NR4 }>(m_lo, m_hi, n0, rem, c);
+                // SAFETY: the caller guarantees `V`'s features.
+                unsafe { args.panel::<V, MR, NR4>(m_lo, m_hi, n0, rem, c) };
                 rem
             };
             n0 += width;
         }
         m_lo = m_hi;
     }
-    Ok(())
 }
 
 /// `c[0..n] = sum_k a[k] * b[k][..]` for `m == 1`: streams `b` once, four
 /// rows at a time, with `c` (one row) as the accumulator. `k, n > 0`.
-fn gemv<W: Weight>(n_nz: NonZeroUsize, a: &[f32], b: &[W], c: &mut [f32]) {
+#[inline(always)]
+fn gemv<W: Weight, V: Variant>(n_nz: NonZeroUsize, a: &[f32], b: &[W], c: &mut [f32]) {
     c.fill(0.0);
     let n = n_nz.get();
     let Some(n4) = n_nz.checked_mul(FOUR) else {
@@ -363,35 +579,28 @@ fn gemv<W: Weight>(n_nz: NonZeroUsize, a: &[f32], b: &[W], c: &mut [f32]) {
             _ => return,
         };
         for ((((cv, w0), w1), w2), w3) in c.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
-            let s = fma(x0, w0.to_f32(), *cv);
-            let s = fma(x1, w1.to_f32(), s);
-            let s = fma(x2, w2.to_f32(), s);
-            *cv = fma(x3, w3.to_f32(), s);
+            let s = V::mul_add(x0, w0.to_f32(), *cv);
+            let s = V::mul_add(x1, w1.to_f32(), s);
+            let s = V::mul_add(x2, w2.to_f32(), s);
+            *cv = V::mul_add(x3, w3.to_f32(), s);
         }
     }
     for (x, row) in a_tail.iter().zip(rows_of(b_tail, n_nz)) {
         for (cv, w) in c.iter_mut().zip(row) {
-            *cv = fma(*x, w.to_f32(), *cv);
+            *cv = V::mul_add(*x, w.to_f32(), *cv);
         }
     }
 }
 
-/// The checked arguments of one [`gemm`] call.
-struct Ctx<'a, W> {
-    k: usize,
-    n: NonZeroUsize,
-    a: &'a [f32],
-    b: &'a [W],
-    bias: Option<&'a [f32]>,
-    residual: Option<&'a [f32]>,
-    act: Act,
-}
-
-impl<W: Weight> Ctx<'_, W> {
+impl<W: Weight> Args<'_, W> {
     /// Computes columns `n0..n0 + width` (`width <= P`) of rows
-    /// `m_lo..m_hi` of `c`, with a `KC x P` packed panel of `b`.
-    #[inline(never)]
-    fn panel<const P: usize, const KC: usize>(
+    /// `m_lo..m_hi` of `c`, with a `KC x P` packed panel of `b`
+    /// (`KC = PACK_FLOATS / P`) and `MR`-row tiles.
+    ///
+    /// # Safety
+    /// The CPU must support `V`'s target features.
+    #[inline(always)]
+    unsafe fn panel<V: Variant, const MR: usize, const P: usize>(
         &self,
         m_lo: usize,
         m_hi: usize,
@@ -401,10 +610,15 @@ impl<W: Weight> Ctx<'_, W> {
     ) {
         let (k, n_nz) = (self.k, self.n);
         let n = n_nz.get();
-        let mut bp = [[0.0f32; P]; KC];
+        let mut pack = [0.0f32; PACK_FLOATS];
+        let (bp, _) = pack.as_chunks_mut::<P>();
+        let kc_max = bp.len();
+        if kc_max == 0 {
+            return;
+        }
         let mut k0 = 0;
         while k0 < k {
-            let kc = KC.min(k - k0);
+            let kc = kc_max.min(k - k0);
             let first = k0 == 0;
             let last = k0 + kc == k;
             // Pack rows k0..k0+kc, columns n0..n0+width of b, zero-padded.
@@ -436,7 +650,8 @@ impl<W: Weight> Ctx<'_, W> {
                         }
                     }
                 }
-                micro(&a_rows, bp, &mut acc);
+                // SAFETY: the caller guarantees `V`'s features.
+                unsafe { micro::<V, MR, P>(&a_rows, bp, &mut acc) };
                 for (r, acc_row) in acc.iter().enumerate().take(rows) {
                     let i = m0 + r;
                     let at = i * n + n0;
@@ -520,8 +735,11 @@ const KA: usize = 64;
 /// Every `a[r]` must hold at least `bp.len()` values (else nothing is done).
 /// `a` is copied `KA` columns at a time into a `[kk][r]` tile so that the hot
 /// loop is a zip of two contiguous arrays, free of bounds checks.
+///
+/// # Safety
+/// The CPU must support `V`'s target features.
 #[inline(always)]
-fn micro<const R: usize, const P: usize>(
+unsafe fn micro<V: Variant, const R: usize, const P: usize>(
     a: &[&[f32]; R],
     bp: &[[f32; P]],
     acc: &mut [[f32; P]; R],
@@ -542,52 +760,40 @@ fn micro<const R: usize, const P: usize>(
                 }
             }
         }
-        micro_tile(&ap, bchunk, acc);
+        // SAFETY: the caller guarantees `V`'s features.
+        unsafe { V::micro_tile(&ap, bchunk, acc) };
     }
-}
-
-/// `acc += ap^T * bp` over `min(ap.len(), bp.len())` steps; the accumulator
-/// lives in registers for the whole loop (kept out of line so that LLVM
-/// promotes it: inlined into the packing loop it spills).
-#[inline(never)]
-fn micro_tile<const R: usize, const P: usize>(
-    ap: &[[f32; R]],
-    bp: &[[f32; P]],
-    acc: &mut [[f32; P]; R],
-) {
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
-    if P == 32 || P == 16 {
-        avx512::tile(ap, bp, acc);
-        return;
-    }
-    let mut t = *acc;
-    for (ak, bk) in ap.iter().zip(bp) {
-        for r in 0..R {
-            for j in 0..P {
-                t[r][j] = fma(ak[r], bk[j], t[r][j]);
-            }
-        }
-    }
-    *acc = t;
 }
 
 /// The AVX-512 micro-kernel. LLVM's autovectoriser sticks to 256-bit
 /// vectors on CPUs where it prefers them (`-C target-cpu=native` on recent
 /// Xeons), which halves the peak of CPUs with two 512-bit FMA units; this
 /// kernel uses 512-bit registers explicitly.
-// The AVX-512 intrinsics are stable since Rust 1.89; this module only
-// exists in builds that enable AVX-512, which need that toolchain.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+// The AVX-512 intrinsics are stable since Rust 1.89, the MSRV.
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod avx512 {
     use core::arch::x86_64::{
-        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
-        _mm512_storeu_ps,
+        __m512, _mm512_add_ps, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mul_ps, _mm512_set1_ps,
+        _mm512_setzero_ps, _mm512_storeu_ps,
     };
 
+    /// `x * b + t` lane-wise: one `vfmadd` if `FUSED`, else a multiply and
+    /// an add (rounded twice, as the portable variant).
+    #[inline]
+    #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+    pub(super) fn mul_add<const FUSED: bool>(x: __m512, b: __m512, t: __m512) -> __m512 {
+        if FUSED {
+            _mm512_fmadd_ps(x, b, t)
+        } else {
+            _mm512_add_ps(_mm512_mul_ps(x, b), t)
+        }
+    }
+
     /// `acc += ap^T * bp` for `P` = 16 or 32 (other widths: nothing done).
-    #[inline(always)]
-    pub(super) fn tile<const R: usize, const P: usize>(
+    #[inline]
+    #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+    pub(super) fn tile<const FUSED: bool, const R: usize, const P: usize>(
         ap: &[[f32; R]],
         bp: &[[f32; P]],
         acc: &mut [[f32; P]; R],
@@ -596,8 +802,8 @@ mod avx512 {
             return;
         }
         let v = P / 16;
-        // SAFETY: `avx512f` is enabled for the whole build (cfg above), so
-        // every intrinsic here is supported by the CPU. Every pointer access
+        // SAFETY: the AVX-512 features are enabled on this function (its
+        // callers prove them), so every intrinsic is supported. Every pointer access
         // reads or writes 16 floats at offset `16 * h` with `h < P / 16` of a
         // `[f32; P]` array borrowed for the duration of the access, so it is
         // in bounds (unaligned loads/stores have no alignment requirement).
@@ -620,7 +826,7 @@ mod avx512 {
                 for (tr, x) in t.iter_mut().zip(ak) {
                     let x = _mm512_set1_ps(*x);
                     for (tv, bv) in tr.iter_mut().zip(&b).take(v) {
-                        *tv = _mm512_fmadd_ps(x, *bv, *tv);
+                        *tv = mul_add::<FUSED>(x, *bv, *tv);
                     }
                 }
             }
@@ -643,12 +849,12 @@ mod avx512 {
 /// `mc`-row block is finished (bias, residual, activation) while it is
 /// still in cache.
 // See `avx512` on the MSRV.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx512f"))]
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod avx512_full {
     use core::arch::x86_64::{
-        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
-        _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps, _mm_prefetch, _MM_HINT_T0,
+        __m512, _mm512_loadu_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps, _mm512_set1_ps,
+        _mm512_setzero_ps, _mm512_storeu_ps, _mm_prefetch, _MM_HINT_T0,
     };
 
     /// Rows per tile.
@@ -677,7 +883,8 @@ mod avx512_full {
     /// (lengths checked by the caller, `m, k, n > 0`), calling
     /// `finish(i0, rows)` on each finished group of whole rows of `c`
     /// starting at row `i0`.
-    pub(super) fn gemm_f32(
+    #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+    pub(super) fn gemm_f32<const FUSED: bool>(
         m: usize,
         k: usize,
         n: usize,
@@ -720,12 +927,12 @@ mod avx512_full {
                             load_c: !first,
                         };
                         match (rows.div_ceil(4), width > 16) {
-                            (3, true) => t.run::<12, 2>(c_t),
-                            (2, true) => t.run::<8, 2>(c_t),
-                            (1, true) => t.run::<4, 2>(c_t),
-                            (3, false) => t.run::<12, 1>(c_t),
-                            (2, false) => t.run::<8, 1>(c_t),
-                            _ => t.run::<4, 1>(c_t),
+                            (3, true) => t.run::<12, 2, FUSED>(c_t),
+                            (2, true) => t.run::<8, 2, FUSED>(c_t),
+                            (1, true) => t.run::<4, 2, FUSED>(c_t),
+                            (3, false) => t.run::<12, 1, FUSED>(c_t),
+                            (2, false) => t.run::<8, 1, FUSED>(c_t),
+                            _ => t.run::<4, 1, FUSED>(c_t),
                         }
                         i0 += rows;
                     }
@@ -759,7 +966,8 @@ mod avx512_full {
         /// Runs the `R x 16 V` kernel (`rows <= R`, `16 (V - 1) < width <=
         /// 16 V`, `V` 1 or 2); does nothing if a slice is too short.
         #[inline(never)]
-        fn run<const R: usize, const V: usize>(&self, c: &mut [f32]) {
+        #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl")]
+        fn run<const R: usize, const V: usize, const FUSED: bool>(&self, c: &mut [f32]) {
             let (rows, kc, width) = (self.rows, self.kc, self.width);
             let ok = rows >= 1
                 && rows <= R
@@ -776,8 +984,8 @@ mod avx512_full {
             // Lanes of the last vector that are inside `width`.
             let mask: u16 = (u32::MAX >> (32 - (width - 16 * (V - 1)))) as u16;
             let (lda, ldb, ldc) = (self.lda, self.ldb, self.ldc);
-            // SAFETY: `avx512f` is enabled for the whole build (cfg on this
-            // module), so every intrinsic is supported. Row `r` of `a` is
+            // SAFETY: the AVX-512 features are enabled on this function
+            // (its callers prove them), so every intrinsic is supported. Row `r` of `a` is
             // read at `min(r, rows - 1) * lda + p` for `p < kc`, at most
             // `(rows - 1) * lda + kc - 1 < a.len()`; row `p` of `b` at
             // `p * ldb + 16 v + l` for the lanes `l` a load reads (full
@@ -825,7 +1033,7 @@ mod avx512_full {
                     for (acc_r, ar) in acc.iter_mut().zip(&a_rows) {
                         let x = _mm512_set1_ps(*ar.add(p));
                         for (t, bv) in acc_r.iter_mut().zip(&bv) {
-                            *t = _mm512_fmadd_ps(x, *bv, *t);
+                            *t = super::avx512::mul_add::<FUSED>(x, *bv, *t);
                         }
                     }
                 }
@@ -874,7 +1082,7 @@ pub fn gemm_reference<W: Weight>(
             *cv = s;
         }
     }
-    epilogue_in_place(n, c, bias, residual, act);
+    epilogue_rows(n, c, bias, residual, act);
     Ok(())
 }
 
@@ -885,6 +1093,7 @@ mod tests {
     use super::*;
     use half::f16;
 
+    use crate::kernels::isa::per_isa;
     use crate::kernels::test_rng::Rng;
 
     const SHAPES: &[(usize, usize, usize)] = &[
@@ -911,7 +1120,14 @@ mod tests {
 
     /// Runs `gemm` and `gemm_reference` on the same random data and compares
     /// them with a tolerance relative to `sum |a*b| + |bias| + |residual|`.
-    fn check_case<W: Weight>(m: usize, k: usize, n: usize, b: &[W], rng: &mut Rng) {
+    fn check_case<W: Weight>(
+        kernels: Kernels,
+        m: usize,
+        k: usize,
+        n: usize,
+        b: &[W],
+        rng: &mut Rng,
+    ) {
         let mut a = [0.0f32; 16384];
         let mut bias = [0.0f32; 2048];
         let mut res = [0.0f32; 16384];
@@ -930,7 +1146,7 @@ mod tests {
                 let mut r = [f32::NAN; 16384];
                 let c = &mut c[..m * n];
                 let r = &mut r[..m * n];
-                gemm(m, k, n, a, b, bias, res, act, c).unwrap();
+                gemm(kernels, m, k, n, a, b, bias, res, act, c).unwrap();
                 gemm_reference(m, k, n, a, b, bias, res, act, r).unwrap();
                 for i in 0..m {
                     for j in 0..n {
@@ -940,9 +1156,17 @@ mod tests {
                         scale += bias.map_or(0.0, |v| v[j].abs())
                             + res.map_or(0.0, |v| v[i * n + j].abs());
                         let (x, y) = (c[i * n + j], r[i * n + j]);
+                        if !kernels.fused() {
+                            // Separate multiply and add in the reference's
+                            // order: the same bits.
+                            assert!(
+                                x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+                                "{kernels:?} m={m} k={k} n={n} act={act:?} bias={use_bias} res={use_res} [{i}][{j}]: {x} vs {y}"
+                            );
+                        }
                         assert!(
                             (x - y).abs() <= 1e-5 * scale.max(1e-3),
-                            "m={m} k={k} n={n} act={act:?} bias={use_bias} res={use_res} [{i}][{j}]: {x} vs {y}"
+                            "{kernels:?} m={m} k={k} n={n} act={act:?} bias={use_bias} res={use_res} [{i}][{j}]: {x} vs {y}"
                         );
                     }
                 }
@@ -950,25 +1174,32 @@ mod tests {
         }
     }
 
-    #[test]
-    fn gemm_matches_reference_f32_and_f16() {
+    per_isa! {
+    /// Fused variants within `1e-5` of `sum |a * b| + |bias| + |residual|`
+    /// of the reference; reproducible ones bit-identical to it.
+    fn gemm_matches_reference_f32_and_f16(kernels) {
         let mut rng = Rng(0x9e37_79b9);
         for &(m, k, n) in SHAPES {
             let mut b = [0.0f32; 16384];
             let b = &mut b[..k * n];
             rng.fill(b);
-            check_case(m, k, n, b, &mut rng);
+            for kernels in [kernels, kernels.reproducible()] {
+                check_case(kernels, m, k, n, b, &mut rng);
+            }
             let mut b16 = [f16::ZERO; 16384];
             let b16 = &mut b16[..k * n];
             b16.iter_mut()
                 .zip(b.iter())
                 .for_each(|(h, x)| *h = f16::from_f32(*x));
-            check_case(m, k, n, b16, &mut rng);
+            for kernels in [kernels, kernels.reproducible()] {
+                check_case(kernels, m, k, n, b16, &mut rng);
+            }
         }
     }
+    }
 
-    #[test]
-    fn gemm_large_shapes() {
+    per_isa! {
+    fn gemm_large_shapes(kernels) {
         // Several k blocks, several m blocks (MC), all panel widths, row and
         // column tails, and the `n >= 1024` blocking.
         let mut rng = Rng(12345);
@@ -984,8 +1215,11 @@ mod tests {
             let mut b = std::vec![0.0f32; k * n];
             let b = &mut b[..];
             rng.fill(b);
-            check_case(m, k, n, b, &mut rng);
+            for kernels in [kernels, kernels.reproducible()] {
+                check_case(kernels, m, k, n, b, &mut rng);
+            }
         }
+    }
     }
 
     #[test]
@@ -1018,7 +1252,10 @@ mod tests {
             Act,
             &mut [f32],
         ) -> Result<()>;
-        for f in [gemm::<f32> as F, gemm_reference::<f32> as F] {
+        let fast: F = |m, k, n, a, b, bias, res, act, c| {
+            gemm::<f32>(Kernels::detect(), m, k, n, a, b, bias, res, act, c)
+        };
+        for f in [fast, gemm_reference::<f32> as F] {
             assert_eq!(
                 f(3, 4, 5, &a, &b, Some(&bias), Some(&res), Act::Relu, &mut c),
                 Ok(())
@@ -1067,12 +1304,13 @@ mod tests {
         }
     }
 
-    #[test]
-    fn gemm_k_zero_is_epilogue_only() {
+    per_isa! {
+    fn gemm_k_zero_is_epilogue_only(kernels) {
         let bias = [1.0f32, -2.0];
         let res = [0.5f32, 0.5, 3.0, -4.0];
         let mut c = [9.0f32; 4];
         gemm::<f32>(
+            kernels,
             2,
             0,
             2,
@@ -1085,5 +1323,6 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c, [1.5, 0.0, 4.0, 0.0]);
+    }
     }
 }

@@ -29,20 +29,29 @@
 //! 128 (that block of `b`, `block * k` bytes, stays in L2), rows in groups of
 //! `MR`, and an `MR x NR` micro-kernel computing `MR * NR` dot products of
 //! contiguous `k`-long rows (no packing, so no large buffer). The kernel is
-//! AVX-512 VNNI with intrinsics when the build enables `avx512vnni` and
-//! `avx512bw` (`-C target-cpu=native` on a recent x86), otherwise SSE2
-//! intrinsics on every other x86-64 (`pmaddwd` on sign-extended bytes,
-//! about 20-24 GMAC/s at large `k`, with the clamp of the output stage
-//! done by saturating packs), otherwise portable Rust (lanes of exact
-//! 16-bit products that LLVM vectorises). On Cortex-M the portable kernel is a plain
-//! 2 x 2 loop over pairs of bytes (an `SMLAD` kernel is future work). With
-//! VNNI and `k <= 256` a packed-panel broadcast kernel is used instead (no
-//! horizontal reductions, which dominate at small `k`).
+//! the one of the variant the caller's [`Kernels`] value names (chosen at
+//! run time, see [`crate::kernels::isa`]):
+//!
+//! * [`Isa::Avx512Vnni`]: AVX-512 VNNI intrinsics; with `k <= 256` a
+//!   packed-panel broadcast kernel instead (no horizontal reductions, which
+//!   dominate at small `k`);
+//! * [`Isa::Sse2`], [`Isa::Avx2Fma`], [`Isa::Avx512`]: SSE2 intrinsics
+//!   (`pmaddwd` on sign-extended bytes, about 20-24 GMAC/s at large `k`),
+//!   the output stage's clamp done by saturating packs under SSE2 and by
+//!   LLVM-vectorised scalar code compiled for AVX2 above it;
+//! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
+//!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
+//!   (the build selects a DSP kernel there at compile time, if any).
+//!
+//! Every variant is bit-identical to the scalar references.
 //!
 //! No function here allocates or panics: lengths are checked up front and a
 //! mismatch is [`Error::BadGraph`].
 
 use crate::error::{Error, Result};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
+use crate::kernels::isa::Kernels;
 use crate::kernels::rows::rows_mut;
 use crate::sphere::{BilinearTap, OUTSIDE};
 
@@ -192,15 +201,19 @@ fn requant_fast(acc: i32, r: Requant, zero_point: i32, min: i8, max: i8) -> i8 {
     v.max(i64::from(min)).min(i64::from(max)) as i8
 }
 
-/// [`requant_fast`] over a row: `out[j] = requant_fast(acc[j], rq[j], ..)`.
+/// [`requant_fast`] over a row: `out[j] = requant_fast(acc[j], rq[j], ..)`,
+/// clamped with SSE2 packs when `SSE2` (see `clamp_rows_sse2`).
 #[inline(always)]
-fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min: i8, max: i8) {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "sse2",
-        not(target_feature = "avx2")
-    ))]
-    let (out, acc, rq) = {
+fn requant_row<const SSE2: bool>(
+    out: &mut [i8],
+    acc: &[i32],
+    rq: &[Requant],
+    zero_point: i32,
+    min: i8,
+    max: i8,
+) {
+    #[cfg(target_arch = "x86_64")]
+    let (out, acc, rq) = if SSE2 {
         let len = out.len().min(acc.len()).min(rq.len());
         let (out, _) = out.split_at_mut(len);
         let done = clamp_rows_sse2(out, min, max, |j| match (acc.get(j), rq.get(j)) {
@@ -212,6 +225,8 @@ fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min
             acc.get(done..).unwrap_or(&[]),
             rq.get(done..).unwrap_or(&[]),
         )
+    } else {
+        (out, acc, rq)
     };
     for ((o, &x), &r) in out.iter_mut().zip(acc).zip(rq) {
         *o = requant_fast(x, r, zero_point, min, max);
@@ -221,11 +236,7 @@ fn requant_row(out: &mut [i8], acc: &[i32], rq: &[Requant], zero_point: i32, min
 /// [`requant_fast`] without the final clamp, as `i32`: `|h| < 2^31` and the
 /// rounding shift does not increase it, so only the zero point can leave
 /// the `i32` range, and saturating there does not change the clamped value.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "sse2",
-    not(target_feature = "avx2")
-))]
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn requant_unclamped(acc: i32, r: Requant, zero_point: i32) -> i32 {
     let left = r.shift.max(0) as u32 & 31;
@@ -242,11 +253,7 @@ fn requant_unclamped(acc: i32, r: Requant, zero_point: i32) -> i32 {
 /// `j < out.len() / 8 * 8` (returned), 8 at a time, the values from scalar
 /// code and the clamp with saturating packs and `i16` min / max (LLVM
 /// compiles a scalar clamp to branches, which mispredict on real data).
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "sse2",
-    not(target_feature = "avx2")
-))]
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn clamp_rows_sse2(out: &mut [i8], min: i8, max: i8, f: impl Fn(usize) -> i32) -> usize {
     use core::arch::x86_64::{
@@ -256,7 +263,7 @@ fn clamp_rows_sse2(out: &mut [i8], min: i8, max: i8, f: impl Fn(usize) -> i32) -
     let full = out.len() / 8 * 8;
     for (c, o) in out.chunks_exact_mut(8).enumerate() {
         let v: [i32; 8] = core::array::from_fn(|l| f(8 * c + l));
-        // SAFETY: SSE2 is enabled for the build (cfg above); the loads read
+        // SAFETY: SSE2 is part of x86-64; the loads read
         // the 32 bytes of `v` (16 at offsets 0 and 16, no alignment
         // needed), the store writes 8 bytes to the 8-byte chunk `o`.
         unsafe {
@@ -364,20 +371,22 @@ fn check_stage(
     }
 }
 
-/// `c[i][j] = stage(bias[j] + sum_p a[i][p] * b[j][p])` for `i < m`, `j < n`.
+/// `c[i][j] = stage(bias[j] + sum_p a[i][p] * b[j][p])` for `i < m`, `j < n`,
+/// in the variant `kernels` names.
 ///
 /// `a` is `[m][k]` int8 activations (row-major; an im2col patch matrix or a
 /// pixel-major feature map), `b` is `[n][k]` int8 weights (output-channel
 /// major, `k` contiguous), `c` is `[m][n]` int8. The accumulator is taken
 /// modulo 2^32 and requantized as documented on [`OutputStage`], or on
 /// [`Residual`] when `residual` is given. The result is bit-identical to
-/// [`gemm_i8_reference`].
+/// [`gemm_i8_reference`] in every variant.
 ///
 /// Returns [`Error::BadGraph`] (with `c` untouched) if a slice length does not
 /// match the shape, a product of dimensions overflows, a [`Requant`] is not
 /// valid, a zero point is outside `-128 ..= 127` or `stage.min > stage.max`.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_i8(
+    kernels: Kernels,
     m: usize,
     k: usize,
     n: usize,
@@ -392,68 +401,19 @@ pub fn gemm_i8(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let (z, lo, hi) = (stage.zero_point, stage.min, stage.max);
-    match residual {
-        None => drive(m, k, n, a, b, stage.bias, |i, j0, acc| {
-            let at = i * n + j0;
-            let (Some(out), Some(rq)) = (
-                c.get_mut(at..at + acc.len()),
-                stage.requant.get(j0..j0 + acc.len()),
-            ) else {
-                return;
-            };
-            requant_row(out, acc, rq, z, lo, hi);
-        }),
-        Some(res) => drive(m, k, n, a, b, stage.bias, |i, j0, acc| {
-            let at = i * n + j0;
-            let (Some(out), Some(rq), Some(rv)) = (
-                c.get_mut(at..at + acc.len()),
-                stage.requant.get(j0..j0 + acc.len()),
-                res.values.get(at..at + acc.len()),
-            ) else {
-                return;
-            };
-            let (rz, rr) = (res.zero_point, res.requant);
-            #[cfg(all(
-                target_arch = "x86_64",
-                target_feature = "sse2",
-                not(target_feature = "avx2")
-            ))]
-            let (out, acc, rq, rv) = {
-                let done = clamp_rows_sse2(out, lo, hi, |j| {
-                    let (x, r, v) = (
-                        acc.get(j).copied().unwrap_or(0),
-                        rq.get(j).copied().unwrap_or(Requant {
-                            multiplier: 0,
-                            shift: 0,
-                        }),
-                        rv.get(j).copied().unwrap_or(0),
-                    );
-                    let v = requant_residual_value(x, r, v, rz, rr, z);
-                    // Saturating to i32 does not change the i8 clamp.
-                    v.clamp(-(1 << 20), 1 << 20) as i32
-                });
-                (
-                    out.get_mut(done..).unwrap_or(&mut []),
-                    acc.get(done..).unwrap_or(&[]),
-                    rq.get(done..).unwrap_or(&[]),
-                    rv.get(done..).unwrap_or(&[]),
-                )
-            };
-            for (((o, &x), &r), &v) in out.iter_mut().zip(acc).zip(rq).zip(rv) {
-                *o = requant_residual(x, r, v, rz, rr, stage);
-            }
-        }),
-    }
+    let out = Out::I8 { stage, residual, c };
+    dispatch(kernels, Gemm { m, k, n, a, b }, stage.bias, out);
     Ok(())
 }
 
 /// `c[i][j] = bias[j] + sum_p a[i][p] * b[j][p]` (modulo 2^32), without
 /// requantization: for layers whose output goes to the float tail. Shapes as
 /// in [`gemm_i8`] (`bias` is `[n]`, `c` is `[m][n]`); bit-identical to
-/// [`gemm_i8_i32_reference`]. Bad lengths or overflowing products are
-/// [`Error::BadGraph`].
+/// [`gemm_i8_i32_reference`] in every variant. Bad lengths or overflowing
+/// products are [`Error::BadGraph`].
+#[allow(clippy::too_many_arguments)]
 pub fn gemm_i8_i32(
+    kernels: Kernels,
     m: usize,
     k: usize,
     n: usize,
@@ -466,13 +426,200 @@ pub fn gemm_i8_i32(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    drive(m, k, n, a, b, bias, |i, j0, acc| {
-        let at = i * n + j0;
-        if let Some(out) = c.get_mut(at..at + acc.len()) {
-            out.copy_from_slice(acc);
-        }
-    });
+    dispatch(kernels, Gemm { m, k, n, a, b }, bias, Out::I32(c));
     Ok(())
+}
+
+/// The checked operands of a GEMM (`m, n > 0`).
+#[derive(Clone, Copy)]
+struct Gemm<'a> {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &'a [i8],
+    b: &'a [i8],
+}
+
+/// What a GEMM writes: requantized int8 or raw `i32` sums.
+enum Out<'a, 'b> {
+    /// [`gemm_i8`]'s output stage.
+    I8 {
+        stage: &'b OutputStage<'a>,
+        residual: Option<Residual<'a>>,
+        c: &'b mut [i8],
+    },
+    /// [`gemm_i8_i32`]'s raw sums.
+    I32(&'b mut [i32]),
+}
+
+/// Runs the variant `kernels` names.
+fn dispatch(kernels: Kernels, g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 => run_sse2(g, bias, out),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 => {
+            // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA.
+            unsafe { run_avx2(g, bias, out) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX-512 F, BW
+            // and VNNI (and AVX2, FMA).
+            unsafe { run_vnni(g, bias, out) }
+        }
+        _ => run_portable(g, bias, out),
+    }
+}
+
+/// The portable variant (the build's base kernel: portable Rust, or the
+/// Cortex-M one the build selects).
+fn run_portable(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: the base kernel needs no target feature beyond the build's.
+    unsafe {
+        run::<Base, { base_kernel::MR }, { base_kernel::NR }, { base_kernel::NR1 }, false>(
+            g, bias, out,
+        )
+    }
+}
+
+/// The SSE2 variant (every x86-64): `pmaddwd` kernel, packs for the clamp.
+#[cfg(target_arch = "x86_64")]
+fn run_sse2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: SSE2 is part of x86-64.
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, true>(g, bias, out) }
+}
+
+/// The AVX2 variant: the `pmaddwd` kernel, the output stage compiled for
+/// AVX2 (LLVM vectorises its scalar clamp).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma")]
+fn run_avx2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: the SSE2 kernel needs nothing beyond x86-64.
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, false>(g, bias, out) }
+}
+
+/// The AVX-512 VNNI variant.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl,avx512vnni")]
+fn run_vnni(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: this function's features are the VNNI kernel's.
+    unsafe { run::<Vnni, { vnni::MR }, { vnni::NR }, { vnni::NR1 }, false>(g, bias, out) }
+}
+
+/// The shared body of both GEMMs for micro-kernel `K` (`MR`, `NR`, `NR1`
+/// its tile shape), the int8 clamp with SSE2 packs when `SSE2`: inlined
+/// into each variant's entry point, so it is compiled with its features.
+///
+/// # Safety
+/// The CPU must support `K`'s target features.
+#[inline(always)]
+unsafe fn run<
+    K: MicroKernel,
+    const MR: usize,
+    const NR: usize,
+    const NR1: usize,
+    const SSE2: bool,
+>(
+    g: Gemm<'_>,
+    bias: &[i32],
+    out: Out<'_, '_>,
+) {
+    let Gemm { m, k, n, a, b } = g;
+    match out {
+        Out::I32(c) => {
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    if let Some(out) = c.get_mut(at..at + acc.len()) {
+                        out.copy_from_slice(acc);
+                    }
+                })
+            }
+        }
+        Out::I8 {
+            stage,
+            residual: None,
+            c,
+        } => {
+            let (z, lo, hi) = (stage.zero_point, stage.min, stage.max);
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    let (Some(out), Some(rq)) = (
+                        c.get_mut(at..at + acc.len()),
+                        stage.requant.get(j0..j0 + acc.len()),
+                    ) else {
+                        return;
+                    };
+                    requant_row::<SSE2>(out, acc, rq, z, lo, hi);
+                })
+            }
+        }
+        Out::I8 {
+            stage,
+            residual: Some(res),
+            c,
+        } => {
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    let (Some(out), Some(rq), Some(rv)) = (
+                        c.get_mut(at..at + acc.len()),
+                        stage.requant.get(j0..j0 + acc.len()),
+                        res.values.get(at..at + acc.len()),
+                    ) else {
+                        return;
+                    };
+                    requant_residual_row::<SSE2>(out, acc, rq, rv, &res, stage);
+                })
+            }
+        }
+    }
+}
+
+/// [`requant_residual`] over a row, clamped with SSE2 packs when `SSE2`.
+#[inline(always)]
+fn requant_residual_row<const SSE2: bool>(
+    out: &mut [i8],
+    acc: &[i32],
+    rq: &[Requant],
+    rv: &[i8],
+    res: &Residual<'_>,
+    stage: &OutputStage<'_>,
+) {
+    let (rz, rr) = (res.zero_point, res.requant);
+    #[cfg(target_arch = "x86_64")]
+    let (out, acc, rq, rv) = if SSE2 {
+        let z = stage.zero_point;
+        let done = clamp_rows_sse2(out, stage.min, stage.max, |j| {
+            let (x, r, v) = (
+                acc.get(j).copied().unwrap_or(0),
+                rq.get(j).copied().unwrap_or(Requant {
+                    multiplier: 0,
+                    shift: 0,
+                }),
+                rv.get(j).copied().unwrap_or(0),
+            );
+            let v = requant_residual_value(x, r, v, rz, rr, z);
+            // Saturating to i32 does not change the i8 clamp.
+            v.clamp(-(1 << 20), 1 << 20) as i32
+        });
+        (
+            out.get_mut(done..).unwrap_or(&mut []),
+            acc.get(done..).unwrap_or(&[]),
+            rq.get(done..).unwrap_or(&[]),
+            rv.get(done..).unwrap_or(&[]),
+        )
+    } else {
+        (out, acc, rq, rv)
+    };
+    for (((o, &x), &r), &v) in out.iter_mut().zip(acc).zip(rq).zip(rv) {
+        *o = requant_residual(x, r, v, rz, rr, stage);
+    }
 }
 
 /// Scalar reference of [`gemm_i8`]: a plain triple loop (wrapping `i32`
@@ -555,34 +702,143 @@ const NB_MAX: usize = 128;
 /// Bytes of `b` per column block, at most (kept in L2).
 const B_BLOCK_BYTES: usize = 384 * 1024;
 
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512vnni",
-    target_feature = "avx512bw"
-))]
-use vnni as kernel;
+/// The interface of an int8 GEMM micro-kernel, as a type. Each variant is a
+/// module defining `MR`, `NR` (the tile: `MR` rows of `a` x `NR` columns of
+/// `c`), `NR1` (columns of a one-row tile), `NAME`, `column_offset(b_row)`
+/// (the per-column term the kernel's sums must be corrected by) and
+/// `tile::<R, C>(a_rows, b_rows, k)` (`out[r][c] = sum_p a[r][p] *
+/// b[c][p] + column_offset(b[c])`, wrapping; rows shorter than `k` give
+/// zeros); [`micro_kernel!`] wraps such a module in a type implementing this
+/// trait, and the tile shape is passed to the driver as const parameters.
+trait MicroKernel {
+    /// The kernel's name, for benchmarks and logs.
+    const NAME: &'static str;
+    /// Largest `k` of the kernel's own small-`k` driver (0: none).
+    const SMALL_K_MAX: usize = 0;
 
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "sse2",
-    not(all(target_feature = "avx512vnni", target_feature = "avx512bw"))
-))]
-use sse2 as kernel;
+    /// The module's `column_offset`.
+    fn column_offset(b_row: &[i8]) -> i32;
 
-#[cfg(not(all(
-    target_arch = "x86_64",
-    any(
-        target_feature = "sse2",
-        all(target_feature = "avx512vnni", target_feature = "avx512bw")
-    )
-)))]
-use portable as kernel;
+    /// The module's `tile`.
+    ///
+    /// # Safety
+    /// The CPU must support the kernel's target features.
+    unsafe fn tile<const R: usize, const C: usize>(
+        a: &[&[i8]; R],
+        b: &[&[i8]; C],
+        k: usize,
+    ) -> [[i32; C]; R];
 
-use kernel::{MR, NR, NR1};
+    /// The small-`k` driver (`k <= SMALL_K_MAX`), same contract as
+    /// [`drive`]; the default does nothing.
+    ///
+    /// # Safety
+    /// The CPU must support the kernel's target features.
+    #[inline(always)]
+    unsafe fn drive_small_k(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[i8],
+        b: &[i8],
+        bias: &[i32],
+        emit: impl FnMut(usize, usize, &[i32]),
+    ) {
+        let _ = (m, k, n, a, b, bias, emit);
+    }
+}
 
-/// Name of the GEMM micro-kernel this build uses (`"avx512vnni"` or
-/// `"portable"`), for benchmarks and logs.
-pub const GEMM_KERNEL: &str = kernel::NAME;
+/// `micro_kernel!(Type = module)`: the type `Type` implementing
+/// [`MicroKernel`] with `module`'s items.
+macro_rules! micro_kernel {
+    ($(#[$meta:meta])* $ty:ident = $module:ident) => {
+        $(#[$meta])*
+        struct $ty;
+
+        impl MicroKernel for $ty {
+            const NAME: &'static str = $module::NAME;
+
+            #[inline(always)]
+            fn column_offset(b_row: &[i8]) -> i32 {
+                $module::column_offset(b_row)
+            }
+
+            #[inline(always)]
+            unsafe fn tile<const R: usize, const C: usize>(
+                a: &[&[i8]; R],
+                b: &[&[i8]; C],
+                k: usize,
+            ) -> [[i32; C]; R] {
+                $module::tile::<R, C>(a, b, k)
+            }
+        }
+    };
+}
+
+// The base kernel, the portable variant's: portable Rust. (A Cortex-M DSP
+// kernel slots in here, selected with
+// `#[cfg(all(target_arch = "arm", target_feature = "dsp"))]`.)
+use portable as base_kernel;
+micro_kernel!(
+    /// The base kernel (see `base_kernel`).
+    Base = base_kernel
+);
+#[cfg(target_arch = "x86_64")]
+micro_kernel!(
+    /// The SSE2 `pmaddwd` kernel.
+    Sse2 = sse2
+);
+
+/// The AVX-512 VNNI kernel, with its small-`k` driver.
+#[cfg(target_arch = "x86_64")]
+struct Vnni;
+
+#[cfg(target_arch = "x86_64")]
+impl MicroKernel for Vnni {
+    const NAME: &'static str = vnni::NAME;
+    const SMALL_K_MAX: usize = vnni::SMALL_K_MAX;
+
+    #[inline(always)]
+    fn column_offset(b_row: &[i8]) -> i32 {
+        vnni::column_offset(b_row)
+    }
+
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const C: usize>(
+        a: &[&[i8]; R],
+        b: &[&[i8]; C],
+        k: usize,
+    ) -> [[i32; C]; R] {
+        // SAFETY: the caller guarantees the VNNI kernel's features.
+        unsafe { vnni::tile::<R, C>(a, b, k) }
+    }
+
+    #[inline(always)]
+    unsafe fn drive_small_k(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[i8],
+        b: &[i8],
+        bias: &[i32],
+        emit: impl FnMut(usize, usize, &[i32]),
+    ) {
+        // SAFETY: the caller guarantees the VNNI kernel's features.
+        unsafe { vnni::drive_small_k(m, k, n, a, b, bias, emit) }
+    }
+}
+
+/// Name of the GEMM micro-kernel the variant `kernels` runs (`"portable"`,
+/// `"sse2"` or `"avx512vnni"`), for benchmarks and logs.
+pub fn gemm_kernel_name(kernels: Kernels) -> &'static str {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => Sse2::NAME,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => Vnni::NAME,
+        _ => Base::NAME,
+    }
+}
 
 /// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
 #[inline(always)]
@@ -590,11 +846,16 @@ fn row(x: &[i8], i: usize, len: usize) -> &[i8] {
     x.get(i * len..(i + 1) * len).unwrap_or(&[])
 }
 
-/// The shared blocked loop: calls `emit(i, j0, acc)` with `acc[jj]` =
+/// The shared blocked loop over micro-kernel `K` (tile shape `MR x NR`,
+/// one-row tiles `1 x NR1`): calls `emit(i, j0, acc)` with `acc[jj]` =
 /// `bias[j0 + jj] + sum_p a[i][p] * b[j0 + jj][p]` (wrapping) for every row
 /// `i` and every column block starting at `j0`. Shapes already checked,
 /// `m, n > 0`.
-fn drive(
+///
+/// # Safety
+/// The CPU must support `K`'s target features.
+#[inline(always)]
+unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usize>(
     m: usize,
     k: usize,
     n: usize,
@@ -603,13 +864,9 @@ fn drive(
     bias: &[i32],
     mut emit: impl FnMut(usize, usize, &[i32]),
 ) {
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512vnni",
-        target_feature = "avx512bw"
-    ))]
-    if k <= vnni::SMALL_K_MAX {
-        vnni::drive_small_k(m, k, n, a, b, bias, emit);
+    if K::SMALL_K_MAX > 0 && k <= K::SMALL_K_MAX {
+        // SAFETY: the caller guarantees `K`'s features.
+        unsafe { K::drive_small_k(m, k, n, a, b, bias, emit) };
         return;
     }
     let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;
@@ -623,7 +880,7 @@ fn drive(
         for (jj, d) in col_add.iter_mut().enumerate().take(nb) {
             let j = j0 + jj;
             let bj = bias.get(j).copied().unwrap_or(0);
-            *d = bj.wrapping_sub(kernel::column_offset(row(b, j, k)));
+            *d = bj.wrapping_sub(K::column_offset(row(b, j, k)));
         }
         let col_add = col_add.get(..nb).unwrap_or(&[]);
         let b_rows = |jj: usize, cols: usize, c: usize| row(b, j0 + jj + c.min(cols - 1), k);
@@ -634,7 +891,8 @@ fn drive(
             while jj < nb {
                 let cols = NR.min(nb - jj);
                 let br: [&[i8]; NR] = core::array::from_fn(|c| b_rows(jj, cols, c));
-                let t = kernel::tile::<MR, NR>(&a_rows, &br, k);
+                // SAFETY: the caller guarantees `K`'s features.
+                let t = unsafe { K::tile::<MR, NR>(&a_rows, &br, k) };
                 for (dst, t) in buf.iter_mut().zip(&t) {
                     let dst = dst.get_mut(jj..jj + cols).unwrap_or(&mut []);
                     let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
@@ -656,7 +914,8 @@ fn drive(
             while jj < nb {
                 let cols = NR1.min(nb - jj);
                 let br: [&[i8]; NR1] = core::array::from_fn(|c| b_rows(jj, cols, c));
-                let [t] = kernel::tile::<1, NR1>(&a_rows, &br, k);
+                // SAFETY: the caller guarantees `K`'s features.
+                let [t] = unsafe { K::tile::<1, NR1>(&a_rows, &br, k) };
                 let dst = buf[0].get_mut(jj..jj + cols).unwrap_or(&mut []);
                 let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
                 for ((d, &s), &o) in dst.iter_mut().zip(&t).zip(add) {
@@ -673,7 +932,6 @@ fn drive(
 
 /// Portable micro-kernels: `R x C` dot products, each with `2 * L` `i32`
 /// lanes of exact `i16` products (`2 * L` bytes per step).
-#[allow(dead_code)]
 mod portable {
     /// Rows of `a` per tile.
     #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
@@ -771,11 +1029,7 @@ mod portable {
 /// accumulator fed by `pmaddwd` (8 bytes of each row sign-extended to `i16`,
 /// multiplied lane-wise and summed in adjacent pairs, exactly), reduced
 /// horizontally at the end; the last `k % 8` bytes are a scalar loop.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "sse2",
-    not(all(target_feature = "avx512vnni", target_feature = "avx512bw"))
-))]
+#[cfg(target_arch = "x86_64")]
 mod sse2 {
     use core::arch::x86_64::{
         __m128i, _mm_add_epi32, _mm_loadl_epi64, _mm_madd_epi16, _mm_setzero_si128, _mm_srai_epi16,
@@ -807,7 +1061,7 @@ mod sse2 {
     unsafe fn load8(p: *const i8) -> __m128i {
         // SAFETY: the caller guarantees 8 readable bytes at `p`;
         // `_mm_loadl_epi64` has no alignment requirement; the rest is
-        // register-only SSE2, enabled for the build (cfg on this module).
+        // register-only SSE2, part of x86-64.
         unsafe {
             let x = _mm_loadl_epi64(p.cast());
             // Each byte into the high half of its i16 lane, then an
@@ -831,7 +1085,7 @@ mod sse2 {
         let full = k / 8 * 8;
         // SAFETY: every row holds at least `k` bytes (checked above) and the
         // loads read bytes `p .. p + 8` with `p + 8 <= full <= k`; the stores
-        // write 4 `i32`s into a `[i32; 4]`. SSE2 is enabled for the build.
+        // write 4 `i32`s into a `[i32; 4]`. SSE2 is part of x86-64.
         unsafe {
             let mut acc = [[_mm_setzero_si128(); C]; R];
             let mut p = 0;
@@ -865,13 +1119,8 @@ mod sse2 {
 /// accumulator over 64-byte chunks of the two rows (the last chunk a masked
 /// load), and the `R * C = 16` accumulators are reduced together by a
 /// shuffle tree into one vector.
-// The AVX-512 intrinsics are stable since Rust 1.89; this module only
-// exists in builds that enable AVX-512 VNNI, which need that toolchain.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512vnni",
-    target_feature = "avx512bw"
-))]
+// The AVX-512 intrinsics are stable since Rust 1.89, the MSRV.
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod vnni {
     use core::arch::x86_64::{
@@ -903,7 +1152,11 @@ mod vnni {
     /// an `8 x 32` kernel broadcasts 4 bytes of each row of `a` against it,
     /// so no horizontal reduction is needed. The offset correction is
     /// `128 * sum_p a[i][p]` per row. Same contract as `super::drive`.
-    pub fn drive_small_k(
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512 F, BW and VNNI.
+    #[inline(always)]
+    pub unsafe fn drive_small_k(
         m: usize,
         k: usize,
         n: usize,
@@ -943,7 +1196,8 @@ mod vnni {
             while i0 < m {
                 if i0 + PR <= m {
                     let rows: [&[i8]; PR] = core::array::from_fn(|r| super::row(a, i0 + r, k));
-                    panel_tile::<PR>(&rows, k, panel, &add, &mut out);
+                    // SAFETY: the caller guarantees the features.
+                    unsafe { panel_tile::<PR>(&rows, k, panel, &add, &mut out) };
                     for (r, o) in out.iter().enumerate() {
                         emit(i0 + r, j0, o.get(..cols).unwrap_or(&[]));
                     }
@@ -954,7 +1208,8 @@ mod vnni {
                     let Ok(o) = <&mut [[i32; PW]; 1]>::try_from(o) else {
                         return;
                     };
-                    panel_tile::<1>(&rows, k, panel, &add, o);
+                    // SAFETY: the caller guarantees the features.
+                    unsafe { panel_tile::<1>(&rows, k, panel, &add, o) };
                     emit(i0, j0, o[0].get(..cols).unwrap_or(&[]));
                     i0 += 1;
                 }
@@ -967,6 +1222,7 @@ mod vnni {
     /// packed panel (`panel.len() == ceil(k / 4)`); rows shorter than `k`
     /// give nothing.
     #[inline(never)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     fn panel_tile<const R: usize>(
         a: &[&[i8]; R],
         k: usize,
@@ -987,7 +1243,7 @@ mod vnni {
             i32::from_le_bytes(t)
         });
         // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target features
-        // are enabled for the whole build (cfg on this module). Each
+        // are enabled on this function (its callers prove them). Each
         // `panel[q]` is 128 bytes (two unaligned 64-byte loads at offsets 0
         // and 64); the 4-byte unaligned reads of row `r` at `4 * q` have
         // `4 * q + 4 <= 4 * full <= k <= a[r].len()` (checked above); the
@@ -1037,6 +1293,7 @@ mod vnni {
     /// `out[r][c] = sum_p (a[r][p] + 128) * b[c][p]` (wrapping) over `p < k`
     /// for `R * C == 16` (otherwise, or if a row is shorter than `k`, zeros).
     #[inline(never)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     pub fn tile<const R: usize, const C: usize>(
         a: &[&[i8]; R],
         b: &[&[i8]; C],
@@ -1048,7 +1305,7 @@ mod vnni {
         }
         let mut lanes = [0i32; 16];
         // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target features
-        // are enabled for the whole build (cfg on this module), so every
+        // are enabled on this function (its callers prove them), so every
         // intrinsic is supported. Every row holds at least `k` bytes (checked
         // above); full loads read bytes `p .. p + 64` with `p + 64 <= k`, the
         // masked load reads (and may fault on) only the `k - p < 64` bytes
@@ -1098,10 +1355,10 @@ mod vnni {
 
     /// Horizontal sums of 16 vectors at once: lane `4 * (s % 4) + s / 4` of
     /// the result is the (wrapping) sum of the 16 lanes of `v[s]`.
-    #[inline(always)]
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     fn reduce16(v: &[__m512i; 16]) -> __m512i {
-        // SAFETY: register-only AVX-512F intrinsics, enabled for the build.
-        unsafe {
+        {
             // Level 1: pair (x, y) -> 128-bit quarters [x0+x2, x1+x3, y0+y2, y1+y3].
             let l1: [__m512i; 8] = core::array::from_fn(|i| {
                 let (x, y) = (v[2 * i], v[2 * i + 1]);
@@ -1325,6 +1582,7 @@ pub fn dequantize(q: &[i8], scale: f32, zero_point: i32, out: &mut [f32]) -> Res
 mod tests {
     extern crate std;
     use super::*;
+    use crate::kernels::isa::per_isa;
     use std::vec;
     use std::vec::Vec;
 
@@ -1479,7 +1737,7 @@ mod tests {
     /// Random stage (requants, biases, zero points, clamps) and residual for
     /// `m x n`, then `gemm_i8` vs the reference and `gemm_i8_i32` vs its
     /// reference: identical results.
-    fn check_case(m: usize, k: usize, n: usize, rng: &mut Rng) {
+    fn check_case(kernels: Kernels, m: usize, k: usize, n: usize, rng: &mut Rng) {
         let a = rng.i8s(m * k);
         let mut b = rng.i8s(n * k);
         if rng.next().is_multiple_of(2) {
@@ -1511,7 +1769,7 @@ mod tests {
             .collect();
         let mut i32_out = vec![0x5a5a_5a5ai32; m * n];
         let mut i32_ref = vec![0x1234_5678i32; m * n];
-        gemm_i8_i32(m, k, n, &a, &b, &bias, &mut i32_out).unwrap();
+        gemm_i8_i32(kernels, m, k, n, &a, &b, &bias, &mut i32_out).unwrap();
         gemm_i8_i32_reference(m, k, n, &a, &b, &bias, &mut i32_ref).unwrap();
         assert_eq!(i32_out, i32_ref, "i32 m={m} k={k} n={n}");
         let res_values = rng.i8s(m * n);
@@ -1548,15 +1806,15 @@ mod tests {
                 });
                 let mut c = vec![0x55i8; m * n];
                 let mut r = vec![-0x33i8; m * n];
-                gemm_i8(m, k, n, &a, &b, &stage, residual, &mut c).unwrap();
+                gemm_i8(kernels, m, k, n, &a, &b, &stage, residual, &mut c).unwrap();
                 gemm_i8_reference(m, k, n, &a, &b, &stage, residual, &mut r).unwrap();
                 assert_eq!(c, r, "i8 m={m} k={k} n={n} round={round} res={with_res}");
             }
         }
     }
 
-    #[test]
-    fn int8_gemm_matches_reference_exactly() {
+    per_isa! {
+    fn int8_gemm_matches_reference_exactly(kernels) {
         let mut rng = Rng(0x9e37_79b9);
         let shapes: &[(usize, usize, usize)] = &[
             (1, 1, 1),
@@ -1583,18 +1841,19 @@ mod tests {
             (0, 0, 0),
         ];
         for &(m, k, n) in shapes {
-            check_case(m, k, n, &mut rng);
+            check_case(kernels, m, k, n, &mut rng);
         }
         for _ in 0..150 {
             let m = rng.range(1, 24) as usize;
             let k = rng.range(1, 300) as usize;
             let n = rng.range(1, 40) as usize;
-            check_case(m, k, n, &mut rng);
+            check_case(kernels, m, k, n, &mut rng);
         }
     }
+    }
 
-    #[test]
-    fn int8_gemm_extreme_values_wrap_identically() {
+    per_isa! {
+    fn int8_gemm_extreme_values_wrap_identically(kernels) {
         // All -128: the largest products; k large enough to overflow i32.
         for &(m, k, n, x) in &[
             (5usize, 4096usize, 6usize, -128i8),
@@ -1606,7 +1865,7 @@ mod tests {
             let bias = vec![i32::MAX; n];
             let mut c = vec![0; m * n];
             let mut r = vec![1; m * n];
-            gemm_i8_i32(m, k, n, &a, &b, &bias, &mut c).unwrap();
+            gemm_i8_i32(kernels, m, k, n, &a, &b, &bias, &mut c).unwrap();
             gemm_i8_i32_reference(m, k, n, &a, &b, &bias, &mut r).unwrap();
             assert_eq!(c, r);
             let want = ((k as i64 * i64::from(x) * i64::from(x) + i64::from(i32::MAX)) as u64
@@ -1614,9 +1873,10 @@ mod tests {
             assert!(c.iter().all(|&v| v == want));
         }
     }
+    }
 
-    #[test]
-    fn int8_gemm_output_stage_by_hand() {
+    per_isa! {
+    fn int8_gemm_output_stage_by_hand(kernels) {
         // 1 x 2 x 2: acc = [bias0 + 1*2 + 3*4, bias1 + 1*-1 + 3*-2]
         let a = [1i8, 3];
         let b = [2i8, 4, -1, -2];
@@ -1630,11 +1890,11 @@ mod tests {
             max: 127,
         };
         let mut c = [0i8; 2];
-        gemm_i8(1, 2, 2, &a, &b, &stage, None, &mut c).unwrap();
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &stage, None, &mut c).unwrap();
         // 20 * 0.5 = 10 -> 20; -10 * 0.25 = -2.5 -> -3 -> 7.
         assert_eq!(c, [20, 7]);
         let relu = OutputStage { min: 10, ..stage };
-        gemm_i8(1, 2, 2, &a, &b, &relu, None, &mut c).unwrap();
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &relu, None, &mut c).unwrap();
         assert_eq!(c, [20, 10]);
         // Saturation at both ends.
         let big = [rq(i32::MAX, 10), rq(i32::MAX, 10)];
@@ -1642,7 +1902,7 @@ mod tests {
             requant: &big,
             ..stage
         };
-        gemm_i8(1, 2, 2, &a, &b, &sat, None, &mut c).unwrap();
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &sat, None, &mut c).unwrap();
         assert_eq!(c, [127, -128]);
         // Residual: 20 * 0.5 + (res - 3) * 0.5 = 10 + 2.5 -> 12.5 -> 13 (+10).
         let res_v = [8i8, -128];
@@ -1651,9 +1911,10 @@ mod tests {
             zero_point: 3,
             requant: rq(1 << 30, 0),
         };
-        gemm_i8(1, 2, 2, &a, &b, &stage, Some(res), &mut c).unwrap();
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &stage, Some(res), &mut c).unwrap();
         // Second: -10 * 0.25 + (-131) * 0.5 = -68 -> -58.
         assert_eq!(c, [23, -58]);
+    }
     }
 
     #[test]
@@ -1689,7 +1950,8 @@ mod tests {
             &mut [i8],
         ) -> Result<()>;
         type G = fn(usize, usize, usize, &[i8], &[i8], &[i32], &mut [i32]) -> Result<()>;
-        for f in [gemm_i8 as F, gemm_i8_reference as F] {
+        let fast: F = |m, k, n, a, b, s, r, c| gemm_i8(Kernels::detect(), m, k, n, a, b, s, r, c);
+        for f in [fast, gemm_i8_reference as F] {
             assert_eq!(f(3, 4, 5, &a, &b, &stage, Some(res), &mut c), Ok(()));
             assert_eq!(f(3, 4, 5, &a[..11], &b, &stage, None, &mut c), bad);
             assert_eq!(f(3, 4, 5, &a, &b[..19], &stage, None, &mut c), bad);
@@ -1751,7 +2013,9 @@ mod tests {
                 bad
             );
         }
-        for g in [gemm_i8_i32 as G, gemm_i8_i32_reference as G] {
+        let fast: G =
+            |m, k, n, a, b, bias, c| gemm_i8_i32(Kernels::detect(), m, k, n, a, b, bias, c);
+        for g in [fast, gemm_i8_i32_reference as G] {
             assert_eq!(g(3, 4, 5, &a, &b, &bias, &mut c32), Ok(()));
             assert_eq!(g(3, 4, 5, &a, &b, &bias[..4], &mut c32), bad);
             assert_eq!(g(3, 4, 5, &a[..11], &b, &bias, &mut c32), bad);
@@ -1763,8 +2027,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn int8_gemm_k_zero_is_bias_only() {
+    per_isa! {
+    fn int8_gemm_k_zero_is_bias_only(kernels) {
         let bias = [100i32, -7];
         let requant = [rq(1 << 30, 0); 2];
         let stage = OutputStage {
@@ -1775,11 +2039,12 @@ mod tests {
             max: 127,
         };
         let mut c = [9i8; 4];
-        gemm_i8(2, 0, 2, &[], &[], &stage, None, &mut c).unwrap();
+        gemm_i8(kernels, 2, 0, 2, &[], &[], &stage, None, &mut c).unwrap();
         assert_eq!(c, [45, -8, 45, -8]);
         let mut c32 = [0i32; 4];
-        gemm_i8_i32(2, 0, 2, &[], &[], &bias, &mut c32).unwrap();
+        gemm_i8_i32(kernels, 2, 0, 2, &[], &[], &bias, &mut c32).unwrap();
         assert_eq!(c32, [100, -7, 100, -7]);
+    }
     }
 
     #[test]

@@ -6,6 +6,7 @@ pub mod distance;
 pub mod gather;
 pub mod gemm;
 pub mod int8;
+pub mod isa;
 pub mod pool;
 pub mod rows;
 #[cfg(test)]

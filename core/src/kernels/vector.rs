@@ -21,6 +21,7 @@ pub fn softmax(v: &mut [f32]) {
 }
 
 /// The logistic function `1 / (1 + e^-x)`.
+#[inline]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + libm::expf(-x))
 }

@@ -2,6 +2,7 @@
 //! NetVLADLoupe (whose c-major flatten is folded into `hidden1` on the host).
 
 use super::gemm::{gemm, Act};
+use super::isa::Kernels;
 use super::vector::{l2_normalize, softmax};
 use crate::error::{Error, Result};
 use crate::kernels::rows::{nonzero, rows, rows_mut};
@@ -26,9 +27,11 @@ pub struct VladWeights<'a> {
 /// ```
 ///
 /// then each row of `V` L2-normalised, then all of it. `out` is `V`,
-/// `[k][c]`. `scratch` holds `2 * n * k + k` floats.
+/// `[k][c]`. `scratch` holds `2 * n * k + k` floats. Both products run
+/// [`gemm`] in the variant `kernels` names.
 #[allow(clippy::too_many_arguments)]
 pub fn netvlad(
+    kernels: Kernels,
     x: &mut [f32],
     n: usize,
     c: usize,
@@ -56,6 +59,7 @@ pub fn netvlad(
         rows_mut(x, c_nz).for_each(l2_normalize);
     }
     gemm(
+        kernels,
         n,
         c,
         k,
@@ -79,7 +83,7 @@ pub fn netvlad(
         }
     }
     let x: &[f32] = x;
-    gemm(k, n, c, soft_t, x, None, None, Act::None, out)?;
+    gemm(kernels, k, n, c, soft_t, x, None, None, Act::None, out)?;
     for ((row, centroid), &m) in rows_mut(out, c_nz)
         .zip(rows(weights.centroids, c_nz))
         .zip(mass.iter())

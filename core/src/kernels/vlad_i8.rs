@@ -56,6 +56,7 @@
 pub mod sums;
 
 use super::int8::round_half_away;
+use super::isa::Kernels;
 use super::vector::{l2_normalize, sigmoid};
 use crate::bytes::cast_mut;
 use crate::error::{Error, Result};
@@ -348,11 +349,13 @@ fn tree_sum(part: &mut [f32; LANES]) -> f32 {
 /// documentation; the result `V` (`[k][c]` f32) is written to `out` (its
 /// `k * c * 4` bytes, 4-byte aligned). `features` is `[c]`, `gates` `[c]`
 /// when given; `scratch` holds at least [`netvlad_i8_scratch_bytes`] bytes,
-/// 4-byte aligned. Bad lengths, `n` above [`VLAD_MAX_POINTS`] or bad
+/// 4-byte aligned. The integer sums run in the variant `kernels` names
+/// (every variant gives the same bits). Bad lengths, `n` above [`VLAD_MAX_POINTS`] or bad
 /// alignment are [`Error::BadGraph`] (or [`Error::Misaligned`]). Non-finite
 /// weights or gates never panic; they give non-finite descriptors.
 #[allow(clippy::too_many_arguments)]
 pub fn netvlad_i8(
+    kernels: Kernels,
     q: &[i8],
     n: usize,
     c: usize,
@@ -401,7 +404,7 @@ pub fn netvlad_i8(
     let (sums, rest) = rest
         .split_at_mut_checked(layout.sums)
         .ok_or(Error::BadGraph)?;
-    let kernels = rest.get_mut(..layout.kernels).ok_or(Error::BadGraph)?;
+    let sums_scratch = rest.get_mut(..layout.kernels).ok_or(Error::BadGraph)?;
     let wq: &mut [i16] = cast_mut::<i16>(wq)?.get_mut(..kc).ok_or(Error::BadGraph)?;
     let (mass, per_cluster) = clusters
         .split_at_mut_checked(8 * k)
@@ -456,7 +459,7 @@ pub fn netvlad_i8(
 
     // 2. Integer logits, then 3. the softmax (in the first k of each row);
     // `t` tracks each cluster's largest assignment.
-    logits(n, c, k, q, wq, kernels, cast_mut(soft)?)?;
+    logits(kernels, n, c, k, q, wq, sums_scratch, cast_mut(soft)?)?;
     let soft: &mut [f32] = cast_mut(soft)?;
     t.fill(0.0);
     for row in rows_mut(soft, k2) {
@@ -493,7 +496,7 @@ pub fn netvlad_i8(
     }
 
     // 5. Exact integer aggregation, then 6. the f32 result.
-    aggregate(n, c, k, aq, q, kernels, sums)?;
+    aggregate(kernels, n, c, k, aq, q, sums_scratch, sums)?;
     let v: &mut [f32] = cast_mut(out)?;
     for ((((row, centroid), srow), &tv), &m) in rows_mut(v, c_nz)
         .zip(rows(weights.centroids, c_nz))
@@ -604,7 +607,18 @@ mod tests {
             assign_bias: w.assign_bias,
             centroids: w.centroids,
         };
-        crate::kernels::vlad::netvlad(&mut x, n, c, k, false, fw, &mut scratch, &mut out).unwrap();
+        crate::kernels::vlad::netvlad(
+            crate::kernels::isa::Kernels::PORTABLE,
+            &mut x,
+            n,
+            c,
+            k,
+            false,
+            fw,
+            &mut scratch,
+            &mut out,
+        )
+        .unwrap();
         out
     }
 
@@ -636,7 +650,7 @@ mod tests {
                 core::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<u8>(), k * c * 4),
             )
         };
-        netvlad_i8(q, n, c, k, features, gates, w, s, o)?;
+        netvlad_i8(Kernels::detect(), q, n, c, k, features, gates, w, s, o)?;
         Ok(out)
     }
 
@@ -751,7 +765,20 @@ mod tests {
         let mut scratch = vec![0u8; 16];
         let mut out = vec![0u8; k * c * 4];
         let bad_unit = Err(Error::BadGraph);
-        let mut call = |q: &[i8], n| netvlad_i8(q, n, c, k, f, None, w, &mut scratch, &mut out);
+        let mut call = |q: &[i8], n| {
+            netvlad_i8(
+                Kernels::detect(),
+                q,
+                n,
+                c,
+                k,
+                f,
+                None,
+                w,
+                &mut scratch,
+                &mut out,
+            )
+        };
         assert_eq!(call(&t.q, n), bad_unit);
         assert_eq!(call(&[], 0), bad_unit);
         assert_eq!(call(&t.q, usize::MAX), bad_unit);

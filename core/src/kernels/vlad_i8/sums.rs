@@ -26,11 +26,10 @@
 
 use crate::error::{Error, Result};
 use crate::format::ALIGN;
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512vnni",
-    target_feature = "avx512bw"
-))]
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
+use crate::kernels::isa::Kernels;
+#[cfg(target_arch = "x86_64")]
 use crate::{bytes::cast_mut, kernels::int8::gemm_i8_i32};
 
 /// Largest value of the 15-bit soft assignment [`aggregate`] takes.
@@ -78,7 +77,9 @@ pub fn logits_scratch_bytes(n: usize, c: usize, k: usize) -> Option<usize> {
 /// [`crate::kernels::int8::gemm_i8_i32`].
 /// Bit-identical to [`logits_reference`]. Bad lengths or a weight beyond the
 /// limit are [`Error::BadGraph`].
+#[allow(clippy::too_many_arguments)]
 pub fn logits(
+    kernels: Kernels,
     n: usize,
     c: usize,
     k: usize,
@@ -90,72 +91,68 @@ pub fn logits(
     check_logits(n, c, k, q, w, out)?;
     let need = logits_scratch_bytes(n, c, k).ok_or(Error::BadGraph)?;
     let scratch = scratch.get_mut(..need).ok_or(Error::BadGraph)?;
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512vnni",
-        target_feature = "avx512bw"
-    ))]
-    if k % 16 == 0 {
-        vnni_logits::logits(n, c, k, q, w, scratch, out)?;
-    } else {
-        // Two int8 planes, `w = 256 * hi + lo` (`hi` rows first), through
-        // the int8 GEMM: out[i][j] = H, out[i][k + j] = L, then
-        // 256 * H + L, which cannot overflow (the weight limit).
-        let (planes, zeros) = scratch.split_at_mut(align_up(2 * k * c).ok_or(Error::BadGraph)?);
-        let planes: &mut [i8] = cast_mut::<i8>(planes)?
-            .get_mut(..2 * k * c)
-            .ok_or(Error::BadGraph)?;
-        let (hi, lo) = planes.split_at_mut(k * c);
-        for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(w) {
-            let high = (i32::from(v) + 128) >> 8;
-            *h = high as i8;
-            *l = (i32::from(v) - 256 * high) as i8;
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX-512 F, BW
+            // and VNNI.
+            unsafe { logits_vnni(kernels, n, c, k, q, w, scratch, out) }?
         }
-        let zeros: &mut [i32] = cast_mut(zeros.get_mut(..2 * k * 4).ok_or(Error::BadGraph)?)?;
-        zeros.fill(0);
-        gemm_i8_i32(n, c, 2 * k, q, planes, zeros, out)?;
-        for row in out.chunks_exact_mut(2 * k) {
-            let (h, l) = row.split_at_mut(k);
-            h.iter_mut()
-                .zip(l.iter())
-                .for_each(|(h, &l)| *h = h.wrapping_mul(256).wrapping_add(l));
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => sse2::logits(n, c, k, q, w, out),
+        _ => {
+            let _ = scratch;
+            logits_portable(c, k, q, w, out);
         }
     }
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "sse2",
-        not(all(target_feature = "avx512vnni", target_feature = "avx512bw"))
-    ))]
-    {
-        let _ = scratch;
-        sse2::logits(n, c, k, q, w, out);
+    Ok(())
+}
+
+/// The VNNI [`logits`] (shapes checked by the caller): tiled for `k` a
+/// multiple of 16, else two int8 planes through the int8 GEMM.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn logits_vnni(
+    kernels: Kernels,
+    n: usize,
+    c: usize,
+    k: usize,
+    q: &[i8],
+    w: &[i16],
+    scratch: &mut [u8],
+    out: &mut [i32],
+) -> Result<()> {
+    if k.is_multiple_of(16) {
+        return vnni_logits::logits(n, c, k, q, w, scratch, out);
     }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        any(
-            target_feature = "sse2",
-            all(target_feature = "avx512vnni", target_feature = "avx512bw")
-        )
-    )))]
-    {
-        let _ = scratch;
-        logits_portable(c, k, q, w, out);
+    // Two int8 planes, `w = 256 * hi + lo` (`hi` rows first), through
+    // the int8 GEMM: out[i][j] = H, out[i][k + j] = L, then
+    // 256 * H + L, which cannot overflow (the weight limit).
+    let (planes, zeros) = scratch.split_at_mut(align_up(2 * k * c).ok_or(Error::BadGraph)?);
+    let planes: &mut [i8] = cast_mut::<i8>(planes)?
+        .get_mut(..2 * k * c)
+        .ok_or(Error::BadGraph)?;
+    let (hi, lo) = planes.split_at_mut(k * c);
+    for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(w) {
+        let high = (i32::from(v) + 128) >> 8;
+        *h = high as i8;
+        *l = (i32::from(v) - 256 * high) as i8;
+    }
+    let zeros: &mut [i32] = cast_mut(zeros.get_mut(..2 * k * 4).ok_or(Error::BadGraph)?)?;
+    zeros.fill(0);
+    gemm_i8_i32(kernels, n, c, 2 * k, q, planes, zeros, out)?;
+    for row in out.chunks_exact_mut(2 * k) {
+        let (h, l) = row.split_at_mut(k);
+        h.iter_mut()
+            .zip(l.iter())
+            .for_each(|(h, &l)| *h = h.wrapping_mul(256).wrapping_add(l));
     }
     Ok(())
 }
 
 /// The portable [`logits`] (shapes checked by the caller): one `i32` dot
 /// product per output, which LLVM vectorises.
-#[cfg_attr(
-    all(
-        target_arch = "x86_64",
-        any(
-            target_feature = "sse2",
-            all(target_feature = "avx512vnni", target_feature = "avx512bw")
-        )
-    ),
-    allow(dead_code)
-)]
 fn logits_portable(c: usize, k: usize, q: &[i8], w: &[i16], out: &mut [i32]) {
     for (x, o) in q.chunks_exact(c).zip(out.chunks_exact_mut(2 * k)) {
         for (o, wr) in o.iter_mut().zip(w.chunks_exact(c)) {
@@ -176,11 +173,7 @@ fn logits_portable(c: usize, k: usize, q: &[i8], w: &[i16], out: &mut [i32]) {
 /// point against 2 vectors of the panel, so no horizontal sums are needed;
 /// the 12 rows stay in L1 while the 4 plane blocks of 32 pass. The offset of
 /// 128 adds `128 * sum_ch q[i][ch]` to every sum, subtracted per row.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512vnni",
-    target_feature = "avx512bw"
-))]
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod vnni_logits {
     use super::{align_up, Error, Result};
@@ -196,6 +189,7 @@ mod vnni_logits {
     const P: usize = 32;
 
     /// See the module documentation; shapes checked by the caller.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     pub fn logits(
         n: usize,
         c: usize,
@@ -251,6 +245,7 @@ mod vnni_logits {
     /// Rows `i0 .. i0 + RR` of `out`, every plane: `out[i][p] = sum_ch
     /// q[i][ch] * plane_p[ch]` (wrapping).
     #[inline(never)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     fn tiles<const RR: usize>(
         i0: usize,
         c: usize,
@@ -280,7 +275,7 @@ mod vnni_logits {
         });
         for p0 in (0..k2).step_by(P) {
             // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target
-            // features are enabled for the whole build (cfg on this module).
+            // features are enabled on this function (its callers prove them).
             // Rows `i0 .. i0 + RR` of `q` lie inside `q` (checked above);
             // the 4-byte unaligned reads at `(i0 + r) * c + 4 * g` for
             // `g < full` end at most at `(i0 + r) * c + c`. The two 64-byte
@@ -320,10 +315,10 @@ mod vnni_logits {
     }
 
     /// `a - b` lane-wise (wrapping).
-    #[inline(always)]
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     fn sub(a: __m512i, b: __m512i) -> __m512i {
-        // SAFETY: register-only AVX-512F, enabled for the build.
-        unsafe { core::arch::x86_64::_mm512_sub_epi32(a, b) }
+        core::arch::x86_64::_mm512_sub_epi32(a, b)
     }
 }
 
@@ -422,7 +417,9 @@ fn check_aggregate(n: usize, c: usize, k: usize, a: &[u16], q: &[i8], s: &[i64])
 /// targets, run the portable kernel. Bit-identical to
 /// [`aggregate_reference`]. Bad lengths, an assignment above [`A_MAX`] or
 /// `n > MAX_POINTS` are [`Error::BadGraph`].
+#[allow(clippy::too_many_arguments)]
 pub fn aggregate(
+    kernels: Kernels,
     n: usize,
     c: usize,
     k: usize,
@@ -435,35 +432,24 @@ pub fn aggregate(
     let need = aggregate_scratch_bytes(n, c, k).ok_or(Error::BadGraph)?;
     let scratch = scratch.get_mut(..need).ok_or(Error::BadGraph)?;
     s.fill(0);
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "avx512vnni",
-        target_feature = "avx512bw"
-    ))]
-    {
-        let full = vnni::aggregate(n, c, k, a, q, scratch, s)?;
-        portable(a, q, (n, c, k), (0, n), (full.0, c), (0, k), s);
-        portable(a, q, (n, c, k), (0, n), (0, full.0), (full.1, k), s);
-    }
-    #[cfg(all(
-        target_arch = "x86_64",
-        target_feature = "sse2",
-        not(all(target_feature = "avx512vnni", target_feature = "avx512bw"))
-    ))]
-    {
-        let full = sse2::aggregate(n, c, k, a, q, scratch, s)?;
-        portable(a, q, (n, c, k), (0, n), (full, c), (0, k), s);
-    }
-    #[cfg(not(all(
-        target_arch = "x86_64",
-        any(
-            target_feature = "sse2",
-            all(target_feature = "avx512vnni", target_feature = "avx512bw")
-        )
-    )))]
-    {
-        let _ = scratch;
-        portable(a, q, (n, c, k), (0, n), (0, c), (0, k), s);
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX-512 F, BW
+            // and VNNI.
+            let full = unsafe { vnni::aggregate(n, c, k, a, q, scratch, s) }?;
+            portable(a, q, (n, c, k), (0, n), (full.0, c), (0, k), s);
+            portable(a, q, (n, c, k), (0, n), (0, full.0), (full.1, k), s);
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => {
+            let full = sse2::aggregate(n, c, k, a, q, scratch, s)?;
+            portable(a, q, (n, c, k), (0, n), (full, c), (0, k), s);
+        }
+        _ => {
+            let _ = scratch;
+            portable(a, q, (n, c, k), (0, n), (0, c), (0, k), s);
+        }
     }
     Ok(())
 }
@@ -561,11 +547,7 @@ fn portable(
 }
 
 /// SSE2 kernels (every x86-64 without AVX-512 VNNI).
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "sse2",
-    not(all(target_feature = "avx512vnni", target_feature = "avx512bw"))
-))]
+#[cfg(target_arch = "x86_64")]
 mod sse2 {
     use super::{Error, Result, BLOCK_POINTS};
     use crate::bytes::cast_mut;
@@ -851,13 +833,8 @@ mod sse2 {
 }
 
 /// AVX-512 VNNI kernels of [`aggregate`].
-// The AVX-512 intrinsics are stable since Rust 1.89; this module only
-// exists in builds that enable AVX-512 VNNI, which need that toolchain.
-#[cfg(all(
-    target_arch = "x86_64",
-    target_feature = "avx512vnni",
-    target_feature = "avx512bw"
-))]
+// The AVX-512 intrinsics are stable since Rust 1.89, the MSRV.
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod vnni {
     use super::{align_up, Error, Result, BLOCK_POINTS, STRIP};
@@ -877,6 +854,7 @@ mod vnni {
     /// the high byte `a >> 8` of cluster `j`, plane `2j + 1` the low byte;
     /// each plane's sums over all points fit `i32` (`n <= MAX_POINTS`) and
     /// are combined as `256 * high + low` at the end.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     pub fn aggregate(
         n: usize,
         c: usize,
@@ -1055,6 +1033,7 @@ mod vnni {
     /// `c0 + STRIP > c`.
     #[inline(never)]
     #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     fn tile(
         nb: usize,
         k: usize,
@@ -1074,7 +1053,7 @@ mod vnni {
             return;
         }
         // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target features
-        // are enabled for the whole build (cfg on this module). Row `p0 + kk`
+        // are enabled on this function (its callers prove them). Row `p0 + kk`
         // of `s` has 32 `i32`s from `(p0 + kk) * c + c0`, inside `s`
         // (`p0 + kk < k`, `c0 + 32 <= c`, `s.len() >= k * c`): two 64-byte
         // unaligned loads and stores each. For `g < nb` the two 64-byte
@@ -1117,6 +1096,7 @@ mod tests {
     use std::vec;
     use std::vec::Vec;
 
+    use crate::kernels::isa::per_isa;
     use crate::kernels::test_rng::Rng;
 
     /// A 16-byte aligned byte buffer.
@@ -1130,7 +1110,14 @@ mod tests {
         unsafe { core::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), len) }
     }
 
-    fn check_logits_case(n: usize, c: usize, k: usize, rng: &mut Rng, extreme: bool) {
+    fn check_logits_case(
+        kernels: Kernels,
+        n: usize,
+        c: usize,
+        k: usize,
+        rng: &mut Rng,
+        extreme: bool,
+    ) {
         let limit = weight_limit(c);
         let q: Vec<i8> = (0..n * c)
             .map(|_| if extreme { -128 } else { rng.next() as i8 })
@@ -1148,16 +1135,16 @@ mod tests {
         let mut got = vec![0i32; n * 2 * k];
         let mut want = vec![0i32; n * 2 * k];
         let mut port = vec![0i32; n * 2 * k];
-        logits(n, c, k, &q, &w, bytes(&mut s), &mut got).unwrap();
+        logits(kernels, n, c, k, &q, &w, bytes(&mut s), &mut got).unwrap();
         logits_reference(n, c, k, &q, &w, &mut want).unwrap();
-        // The portable kernel too, whatever this build's kernel is.
+        // The portable kernel too, whatever the variant.
         logits_portable(c, k, &q, &w, &mut port);
         for ((g, r), p) in got
             .chunks_exact(2 * k)
             .zip(want.chunks_exact(2 * k))
             .zip(port.chunks_exact(2 * k))
         {
-            assert_eq!(g[..k], r[..k], "n={n} c={c} k={k}");
+            assert_eq!(g[..k], r[..k], "{kernels:?} n={n} c={c} k={k}");
             assert_eq!(p[..k], r[..k], "portable n={n} c={c} k={k}");
         }
         if extreme {
@@ -1166,8 +1153,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn logits_match_reference_exactly() {
+    per_isa! {
+    fn logits_match_reference_exactly(kernels) {
         let mut rng = Rng(0x1234_5679);
         for &(n, c, k) in &[
             (1, 1, 1),
@@ -1181,38 +1168,39 @@ mod tests {
             (13, 130, 32),
             (25, 3, 48),
         ] {
-            check_logits_case(n, c, k, &mut rng, false);
+            check_logits_case(kernels, n, c, k, &mut rng, false);
         }
         for _ in 0..40 {
             let (n, c, k) = (1 + rng.below(20), 1 + rng.below(300), 1 + rng.below(20));
-            check_logits_case(n, c, k, &mut rng, false);
+            check_logits_case(kernels, n, c, k, &mut rng, false);
         }
         // The largest sums the weight limit allows.
-        check_logits_case(4, 1024, 8, &mut rng, true);
-        check_logits_case(14, 1024, 16, &mut rng, true);
-        check_logits_case(3, 77, 5, &mut rng, true);
+        check_logits_case(kernels, 4, 1024, 8, &mut rng, true);
+        check_logits_case(kernels, 14, 1024, 16, &mut rng, true);
+        check_logits_case(kernels, 3, 77, 5, &mut rng, true);
+    }
     }
 
-    #[test]
-    fn logits_reject_bad_arguments() {
+    per_isa! {
+    fn logits_reject_bad_arguments(kernels) {
         let (n, c, k) = (3, 4, 2);
         let q = vec![1i8; n * c];
         let w = vec![2i16; k * c];
         let mut s = scratch(logits_scratch_bytes(n, c, k).unwrap());
         let mut out = vec![0i32; n * 2 * k];
         let bad = Err(Error::BadGraph);
-        assert_eq!(logits(n, c, k, &q, &w, bytes(&mut s), &mut out), Ok(()));
+        assert_eq!(logits(kernels, n, c, k, &q, &w, bytes(&mut s), &mut out), Ok(()));
         assert_eq!(out[..k], [8, 8]);
-        assert_eq!(logits(n, c, k, &q[1..], &w, bytes(&mut s), &mut out), bad);
-        assert_eq!(logits(n, c, k, &q, &w[1..], bytes(&mut s), &mut out), bad);
-        assert_eq!(logits(n, c, k, &q, &w, bytes(&mut s), &mut out[1..]), bad);
-        assert_eq!(logits(n, c, k, &q, &w, &mut [], &mut out), bad);
+        assert_eq!(logits(kernels, n, c, k, &q[1..], &w, bytes(&mut s), &mut out), bad);
+        assert_eq!(logits(kernels, n, c, k, &q, &w[1..], bytes(&mut s), &mut out), bad);
+        assert_eq!(logits(kernels, n, c, k, &q, &w, bytes(&mut s), &mut out[1..]), bad);
+        assert_eq!(logits(kernels, n, c, k, &q, &w, &mut [], &mut out), bad);
         let mut big = w.clone();
         big[3] = weight_limit(c).saturating_add(1);
-        assert_eq!(logits(n, c, k, &q, &big, bytes(&mut s), &mut out), bad);
+        assert_eq!(logits(kernels, n, c, k, &q, &big, bytes(&mut s), &mut out), bad);
         assert_eq!(logits_reference(n, c, k, &q, &big, &mut out), bad);
         assert_eq!(
-            logits(usize::MAX, c, k, &q, &w, bytes(&mut s), &mut out),
+            logits(kernels, usize::MAX, c, k, &q, &w, bytes(&mut s), &mut out),
             bad
         );
         assert_eq!(weight_limit(1024), 16383);
@@ -1220,8 +1208,16 @@ mod tests {
         assert_eq!(weight_limit(1 << 25), 0);
         assert_eq!(logits_scratch_bytes(4, usize::MAX, 2), None);
     }
+    }
 
-    fn check_aggregate_case(n: usize, c: usize, k: usize, rng: &mut Rng, fill: Option<(u16, i8)>) {
+    fn check_aggregate_case(
+        kernels: Kernels,
+        n: usize,
+        c: usize,
+        k: usize,
+        rng: &mut Rng,
+        fill: Option<(u16, i8)>,
+    ) {
         let (a, q): (Vec<u16>, Vec<i8>) = match fill {
             Some((w, x)) => (vec![w; n * k], vec![x; n * c]),
             None => (
@@ -1232,17 +1228,17 @@ mod tests {
         let mut s = scratch(aggregate_scratch_bytes(n, c, k).unwrap());
         let mut got = vec![0x1234i64; k * c];
         let mut want = vec![-7i64; k * c];
-        aggregate(n, c, k, &a, &q, bytes(&mut s), &mut got).unwrap();
+        aggregate(kernels, n, c, k, &a, &q, bytes(&mut s), &mut got).unwrap();
         aggregate_reference(n, c, k, &a, &q, &mut want).unwrap();
-        assert_eq!(got, want, "n={n} c={c} k={k}");
-        // The portable kernel alone, whatever this build's kernel is.
+        assert_eq!(got, want, "{kernels:?} n={n} c={c} k={k}");
+        // The portable kernel alone, whatever the variant.
         let mut port = vec![0i64; k * c];
         portable(&a, &q, (n, c, k), (0, n), (0, c), (0, k), &mut port);
         assert_eq!(port, want, "portable n={n} c={c} k={k}");
     }
 
-    #[test]
-    fn aggregate_matches_reference_exactly() {
+    per_isa! {
+    fn aggregate_matches_reference_exactly(kernels) {
         let mut rng = Rng(0x2545_f491);
         for &(n, c, k) in &[
             (1, 1, 1),
@@ -1257,48 +1253,49 @@ mod tests {
             (600, 64, 5),
             (513, 8, 64),
         ] {
-            check_aggregate_case(n, c, k, &mut rng, None);
+            check_aggregate_case(kernels, n, c, k, &mut rng, None);
         }
         for _ in 0..60 {
             let (n, c, k) = (1 + rng.below(300), 1 + rng.below(140), 1 + rng.below(20));
-            check_aggregate_case(n, c, k, &mut rng, None);
+            check_aggregate_case(kernels, n, c, k, &mut rng, None);
         }
         // Extremes: the largest products, and the largest sums at the point
         // limit.
-        check_aggregate_case(37, 70, 9, &mut rng, Some((A_MAX, -128)));
-        check_aggregate_case(MAX_POINTS, 32, 4, &mut rng, Some((A_MAX, -128)));
-        check_aggregate_case(MAX_POINTS - 3, 40, 1, &mut rng, Some((A_MAX, 127)));
+        check_aggregate_case(kernels, 37, 70, 9, &mut rng, Some((A_MAX, -128)));
+        check_aggregate_case(kernels, MAX_POINTS, 32, 4, &mut rng, Some((A_MAX, -128)));
+        check_aggregate_case(kernels, MAX_POINTS - 3, 40, 1, &mut rng, Some((A_MAX, 127)));
+    }
     }
 
-    #[test]
-    fn aggregate_rejects_bad_arguments() {
+    per_isa! {
+    fn aggregate_rejects_bad_arguments(kernels) {
         let (n, c, k) = (5, 3, 2);
         let a = vec![1u16; n * k];
         let q = vec![1i8; n * c];
         let mut s = scratch(aggregate_scratch_bytes(n, c, k).unwrap());
         let mut out = vec![0i64; k * c];
         let bad = Err(Error::BadGraph);
-        assert_eq!(aggregate(n, c, k, &a, &q, bytes(&mut s), &mut out), Ok(()));
+        assert_eq!(aggregate(kernels, n, c, k, &a, &q, bytes(&mut s), &mut out), Ok(()));
         assert_eq!(out, [5; 6]);
         assert_eq!(
-            aggregate(n, c, k, &a[1..], &q, bytes(&mut s), &mut out),
+            aggregate(kernels, n, c, k, &a[1..], &q, bytes(&mut s), &mut out),
             bad
         );
         assert_eq!(
-            aggregate(n, c, k, &a, &q[1..], bytes(&mut s), &mut out),
+            aggregate(kernels, n, c, k, &a, &q[1..], bytes(&mut s), &mut out),
             bad
         );
         assert_eq!(
-            aggregate(n, c, k, &a, &q, bytes(&mut s), &mut out[1..]),
+            aggregate(kernels, n, c, k, &a, &q, bytes(&mut s), &mut out[1..]),
             bad
         );
-        assert_eq!(aggregate(n, c, k, &a, &q, &mut [], &mut out), bad);
+        assert_eq!(aggregate(kernels, n, c, k, &a, &q, &mut [], &mut out), bad);
         let mut big = a.clone();
         big[0] = A_MAX + 1;
-        assert_eq!(aggregate(n, c, k, &big, &q, bytes(&mut s), &mut out), bad);
+        assert_eq!(aggregate(kernels, n, c, k, &big, &q, bytes(&mut s), &mut out), bad);
         assert_eq!(aggregate_reference(n, c, k, &big, &q, &mut out), bad);
         assert_eq!(
-            aggregate(usize::MAX, c, k, &a, &q, bytes(&mut s), &mut out),
+            aggregate(kernels, usize::MAX, c, k, &a, &q, bytes(&mut s), &mut out),
             bad
         );
         assert_eq!(
@@ -1306,5 +1303,6 @@ mod tests {
             bad
         );
         assert_eq!(aggregate_scratch_bytes(usize::MAX, usize::MAX, 2), None);
+    }
     }
 }
