@@ -1,4 +1,4 @@
-//! GMAC/s of `panoloc::kernels::int8::gemm_i8` (and `gemm_i8_i32`) on the
+//! GMAC/s of `panoloc::kernels::qgemm::gemm_i8` (and `gemm_i8_i32`) on the
 //! shapes of the int8 models.
 //!
 //! `cargo bench -p panoloc --bench int8` (the fastest kernel variant this
@@ -10,9 +10,8 @@ use std::hint::black_box;
 mod common;
 use common::time;
 
-use panoloc::kernels::int8::{
-    gemm_i8, gemm_i8_i32, gemm_kernel_name, OutputStage, Requant, Residual,
-};
+use panoloc::kernels::qgemm::{gemm_i8, gemm_i8_i32, gemm_kernel_name};
+use panoloc::kernels::requant::{OutputStage, Requant, Residual};
 
 fn fill(v: &mut [i8], seed: &mut u32) {
     for x in v {

@@ -9,13 +9,13 @@ use std::hint::black_box;
 mod common;
 use common::time;
 
-use panoloc::kernels::vlad::{netvlad, VladWeights};
-use panoloc::kernels::vlad_i8::sums::{
-    aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit,
-};
-use panoloc::kernels::vlad_i8::{
+use panoloc::kernels::vlad::int8::{
     netvlad_i8, netvlad_i8_scratch_bytes, ChannelAffine, VladI8Weights,
 };
+use panoloc::kernels::vlad::sums::{
+    aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit,
+};
+use panoloc::kernels::vlad::{netvlad, VladWeights};
 
 fn main() {
     let kernels = common::kernels();

@@ -38,7 +38,7 @@
 //! [`QPARAM_HEAD`] header words followed by one pair of words per output (or
 //! feature) channel: `(multiplier, shift)` for int8 outputs, `(f32 scale
 //! bits, 0)` for f32 outputs, and `(f32 scale bits, f32 offset bits)`
-//! ([`crate::kernels::vlad_i8::ChannelAffine`], scale finite and positive,
+//! ([`crate::kernels::vlad::int8::ChannelAffine`], scale finite and positive,
 //! offset finite) for the feature channels the point tail reads:
 //!
 //! | opcode | dims | sections | header words |
@@ -53,17 +53,17 @@
 //! | NETVLAD_I8 | n, c, k | assign f32 `[k][c]`, assign bias f32 `[k]` (optional), centroids f32 `[k][c]` | - (pairs: the features' channels) |
 //!
 //! SQUEEZE_EXCITE_I8 reads int8 features `[rows][c]` and writes the f32
-//! gates `[c]` ([`crate::kernels::vlad_i8::squeeze_excite_gates_i8`],
+//! gates `[c]` ([`crate::kernels::vlad::int8::squeeze_excite_gates_i8`],
 //! `rows <= SE_MAX_ROWS`). NETVLAD_I8 reads int8 features `[n][c]` and,
 //! when word 5 is not [`NONE`], the f32 gates `[c]` of a SQUEEZE_EXCITE_I8 as
 //! its extra input, and writes the f32 `[k][c]` of
-//! [`crate::kernels::vlad_i8::netvlad_i8`] (`n <= VLAD_MAX_POINTS`). Both
+//! [`crate::kernels::vlad::int8::netvlad_i8`] (`n <= VLAD_MAX_POINTS`). Both
 //! take no flags.
 
 use crate::arena::{carve, Region};
-use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::{Blob, DType, Precision, Section, ALIGN, OP_RECORD_BYTES};
+use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::{gather_patches, plain_row_indices};
 use crate::kernels::gemm::{gemm, Act};
 use crate::kernels::isa::Kernels;
@@ -494,7 +494,7 @@ impl<'a> Graph<'a> {
         self.f32s(index, elems).map(Some)
     }
 
-    fn typed<T: crate::bytes::Plain>(&self, index: u32, dtype: DType) -> Result<&'a [T]> {
+    fn typed<T: crate::kernels::bytes::Plain>(&self, index: u32, dtype: DType) -> Result<&'a [T]> {
         let s = self.section(index)?;
         if s.dtype != dtype {
             return Err(Error::BadGraph);

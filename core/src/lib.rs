@@ -10,7 +10,6 @@
 
 pub mod aligned;
 pub mod arena;
-mod bytes;
 pub mod error;
 pub mod format;
 pub mod graph;

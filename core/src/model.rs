@@ -1,9 +1,9 @@
 //! The public face of `panoloc`: load a blob, size the arena, embed an input.
 
 use crate::aligned::{is_aligned, ALIGN};
-use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::{Blob, Branch, Header};
+use crate::kernels::bytes::{cast, cast_mut};
 
 // The format's section and arena alignments divide the one alignment.
 const _: () =

@@ -60,8 +60,7 @@ use crate::error::{Error, Result};
 /// Fractional bits of the fixed-point column offsets `off_q`.
 pub const SPHERE_Q: u32 = 16;
 
-/// Index value meaning "this sample lies outside the map and reads zero".
-pub const OUTSIDE: u32 = u32::MAX;
+pub use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
 /// The `ix` value of a nearest-table exception record meaning "reads zero".
 pub const EXCEPTION_OUTSIDE: u16 = 0xFFFF;
@@ -403,17 +402,6 @@ impl<'a> NearestTable<'a> {
         }
         Ok(())
     }
-}
-
-/// One bilinear sample: four neighbour pixel indices and their weights.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct BilinearTap {
-    /// Flat pixel indices `y * w + x` of the neighbours `(x0, y0)`, `(x0 + 1, y0)`,
-    /// `(x0, y0 + 1)`, `(x0 + 1, y0 + 1)`, or [`OUTSIDE`] (then the weight is 0).
-    pub idx: [u32; 4],
-    /// Bilinear weights of the four neighbours.
-    pub weight: [f32; 4],
 }
 
 /// Bilinear sampling table of one spherical max-pool (module docs).

@@ -17,7 +17,7 @@ use panoloc::format::{
     OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
 };
 use panoloc::graph::{flag, opcode, MAX_DIM, NONE, QPARAM_HEAD};
-use panoloc::kernels::vlad_i8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
+use panoloc::kernels::vlad::int8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
 use panoloc::sphere::{EXCEPTION_OUTSIDE, OUTSIDE, SPHERE_Q};
 use panoloc::{Branch, Error, Model};
 use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};

@@ -11,7 +11,7 @@ use std::collections::{HashMap, HashSet};
 
 use anyhow::{ensure, Result};
 use panoloc::kernels::gemm::Act;
-use panoloc::kernels::vlad_i8::VLAD_MAX_POINTS;
+use panoloc::kernels::vlad::int8::VLAD_MAX_POINTS;
 
 use crate::calibrate::Calibration;
 use crate::features::{channel_quantization, FeatureRanges};

@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 /// Size of one section-table entry.
 pub const SECTION_ENTRY_BYTES: usize = 16;
 /// Alignment of every section (and of the blob in memory).
-pub const ALIGN: usize = 16;
+pub const ALIGN: usize = crate::kernels::align::ALIGN;
 /// Upper bound on sections, so that a corrupt count cannot make validation slow.
 pub const MAX_SECTIONS: usize = 4096;
 /// Size of one op record (the element of a [`DType::Ops`] section).

@@ -42,8 +42,8 @@
 use half::f16;
 
 use super::container::{self, check_prefix, read_u32, read_usize, DType, Kind, SectionTable};
-use crate::bytes::cast;
 use crate::error::{Error, Result};
+use crate::kernels::bytes::cast;
 
 /// The first eight bytes of every database blob.
 pub const MAGIC: [u8; 8] = *b"PANODB\0\0";

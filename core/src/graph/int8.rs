@@ -2,19 +2,20 @@
 //! records are documented in [`crate::graph`], section "Int8 ops").
 
 use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sampler, NONE};
-use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
+use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::gather_patches_filled;
+use crate::kernels::gather::gather_patches_i8;
 use crate::kernels::gemm::Act;
-use crate::kernels::int8::{
-    bilinear_max_pool_row_i8, dequantize, gather_patches_i8, gemm_i8, gemm_i8_i32, max_pool_row_i8,
-    quantize, OutputStage, Requant, Residual,
-};
 use crate::kernels::isa::Kernels;
+use crate::kernels::pool::{bilinear_max_pool_row_i8, max_pool_row_i8};
+use crate::kernels::qgemm::{gemm_i8, gemm_i8_i32};
+use crate::kernels::quantize::{dequantize, quantize};
+use crate::kernels::requant::{OutputStage, Requant, Residual};
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
-use crate::kernels::vlad_i8::{
+use crate::kernels::vlad::int8::{
     netvlad_i8, netvlad_i8_scratch_bytes, squeeze_excite_gates_i8, squeeze_excite_i8_scratch_bytes,
     ChannelAffine, VladI8Weights, SE_MAX_ROWS, VLAD_MAX_POINTS,
 };

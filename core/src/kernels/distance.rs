@@ -205,7 +205,7 @@ mod tests {
             assert_eq!(dot_norm_i8_portable(&q, &x), want, "{len}");
         }
         // Extremes: -128 * -128 at the largest length the format allows.
-        let len = crate::format::database::MAX_DIM;
+        let len = 1 << 16; // the database format's `MAX_DIM`
         let q = std::vec![-128i8; len];
         let (dot, norm) = dot_norm_i8(Kernels::detect(), &q, &q);
         assert_eq!((dot, norm), dot_norm_i8_reference(&q, &q));

@@ -1,10 +1,11 @@
-//! im2col: gathering the k x k patches of one output row into a matrix.
+//! im2col: gathering the k x k patches of one output row into a matrix
+//! (f32 and int8).
 
 use core::num::NonZeroUsize;
 
 use crate::error::{Error, Result};
 use crate::kernels::rows::rows_mut;
-use crate::sphere::OUTSIDE;
+use crate::kernels::taps::OUTSIDE;
 
 /// Fills the sample indices of output row `ho` of a plain (zero-padded)
 /// convolution or pooling: `out[t * out_w + wo]` = `iy * w + ix`, or
@@ -115,8 +116,52 @@ pub fn gather_patches_filled<T: Copy>(
     Ok(())
 }
 
+/// Builds the int8 patch matrix of one output row, like
+/// [`gather_patches`]: `patch[wo][t * c + ch]` =
+/// `src[idx[t * out_w + wo] * c + ch]`, or `fill` (the input zero point, real
+/// 0) where the index is [`OUTSIDE`]. `src` is `[pixels][c]`, `idx` is
+/// `[taps][out_w]`, `patch` is `[out_w][taps * c]`. Inconsistent lengths or an
+/// index past `src` are [`Error::BadGraph`].
+pub fn gather_patches_i8(
+    src: &[i8],
+    c: usize,
+    idx: &[u32],
+    taps: usize,
+    fill: i8,
+    patch: &mut [i8],
+) -> Result<()> {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) {
+        return Err(Error::BadGraph);
+    }
+    let out_w = idx.len() / taps;
+    let (width, c_nz) = patch_widths(taps, c)?;
+    if Some(patch.len()) != out_w.checked_mul(width.get()) {
+        return Err(Error::BadGraph);
+    }
+    for (wo, dst_row) in rows_mut(patch, width).enumerate() {
+        for (t, dst) in rows_mut(dst_row, c_nz).enumerate() {
+            let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
+            if index == OUTSIDE {
+                dst.fill(fill);
+            } else {
+                dst.copy_from_slice(pixel(src, index, c)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The `c` channels of pixel `index`, or [`Error::BadGraph`].
+#[inline(always)]
+pub(crate) fn pixel(src: &[i8], index: u32, c: usize) -> Result<&[i8]> {
+    let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
+    let end = start.checked_add(c).ok_or(Error::BadGraph)?;
+    src.get(start..end).ok_or(Error::BadGraph)
+}
+
 #[cfg(test)]
 mod tests {
+    extern crate std;
     use super::*;
 
     #[test]
@@ -146,5 +191,31 @@ mod tests {
         gather_patches_filled(&src, 2, &[OUTSIDE, 1], 1, &[-7, 9], &mut patch).unwrap();
         assert_eq!(patch, [-7, 9, 3, 4]);
         assert!(gather_patches_filled(&src, 2, &[0], 1, &[0], &mut patch[..2]).is_err());
+    }
+
+    #[test]
+    fn int8_gather_fills_outside_with_zero_point() {
+        let src = [1i8, 2, -128, 127]; // 2 pixels x 2 channels
+        let idx = [1, OUTSIDE, 0, 1]; // 2 taps x 2 columns
+        let mut patch = [9i8; 8];
+        gather_patches_i8(&src, 2, &idx, 2, -3, &mut patch).unwrap();
+        assert_eq!(patch, [-128, 127, 1, 2, -3, -3, -128, 127]);
+        let bad = Err(Error::BadGraph);
+        assert_eq!(
+            gather_patches_i8(&src, 2, &[7, 0], 1, 0, &mut patch[..4]),
+            bad
+        );
+        assert_eq!(gather_patches_i8(&src, 2, &idx, 2, 0, &mut patch[..7]), bad);
+        assert_eq!(gather_patches_i8(&src, 2, &idx, 3, 0, &mut patch), bad);
+        assert_eq!(gather_patches_i8(&src, 0, &idx, 2, 0, &mut patch), bad);
+        assert_eq!(gather_patches_i8(&src, 2, &idx, 0, 0, &mut patch), bad);
+        assert_eq!(
+            gather_patches_i8(&src, usize::MAX, &idx, 2, 0, &mut patch),
+            bad
+        );
+        assert_eq!(
+            gather_patches_i8(&src, 2, &[u32::MAX - 1, 0], 1, 0, &mut patch[..4]),
+            bad
+        );
     }
 }

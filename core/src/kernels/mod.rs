@@ -1,16 +1,30 @@
 //! Compute kernels: pure functions over slices, knowing nothing of blobs or
-//! models. Activations are row-major `[rows][channels]` matrices (an image is
+//! models (they import nothing from the rest of the crate but its error
+//! type). Activations are row-major `[rows][channels]` matrices (an image is
 //! `[H * W][C]`, HWC).
+//!
+//! One family per module, each with its API, its scalar reference and its
+//! run-time dispatch in `mod.rs` and one file per variant ([`isa`] names
+//! them): [`gemm`] (f32 GEMM), [`qgemm`] (int8 GEMM), [`vlad`] (NetVLAD, f32
+//! and int8, with its integer [`vlad::sums`]), [`distance`]; shared pieces
+//! ([`requant`], [`quantize`], [`vector`], [`align`], [`taps`]) are defined
+//! once.
 
+pub mod align;
+pub(crate) mod bytes;
 pub mod distance;
 pub mod gather;
 pub mod gemm;
-pub mod int8;
 pub mod isa;
 pub mod pool;
+pub mod qgemm;
+pub mod quantize;
+pub mod requant;
 pub mod rows;
+pub mod taps;
 #[cfg(test)]
 pub(crate) mod test_rng;
 pub mod vector;
 pub mod vlad;
-pub mod vlad_i8;
+#[cfg(target_arch = "x86_64")]
+mod x86_64;

@@ -1,4 +1,4 @@
-//! Typed views of byte slices: the one place where `panoloc` uses `unsafe`.
+//! Typed views of byte slices (the arena and the blob's sections).
 
 use crate::error::{Error, Result};
 
@@ -26,13 +26,13 @@ unsafe impl Plain for i16 {}
 // SAFETY: as above.
 unsafe impl Plain for i64 {}
 // SAFETY: `repr(C)` struct of two `i32`: no padding, any bits valid.
-unsafe impl Plain for crate::kernels::int8::Requant {}
+unsafe impl Plain for crate::kernels::requant::Requant {}
 // SAFETY: `repr(C)` struct of two `f32`: no padding, any bits valid.
-unsafe impl Plain for crate::kernels::vlad_i8::ChannelAffine {}
+unsafe impl Plain for crate::kernels::vlad::int8::ChannelAffine {}
 // SAFETY: `half::f16` is a `repr(transparent)` wrapper of `u16`.
 unsafe impl Plain for half::f16 {}
 // SAFETY: `repr(C)` struct of `[u32; 4]` and `[f32; 4]`: no padding, any bits valid.
-unsafe impl Plain for crate::sphere::BilinearTap {}
+unsafe impl Plain for crate::kernels::taps::BilinearTap {}
 
 /// Views `bytes` as `&[T]`. Fails with `Misaligned` unless `bytes` starts at an
 /// address aligned for `T` and its length is a multiple of `size_of::<T>()`.

@@ -17,20 +17,20 @@
 //!
 //! 1. The assignment weights `w[j][ch] = u[ch] * assign[j][ch]` are quantized
 //!    per cluster `j` to 15 bits, symmetric: `wq = round(w * W / M[j])` with
-//!    `M[j] = max_ch |w[j][ch]|` and `W` = [`sums::weight_limit`]`(c)` (16383
+//!    `M[j] = max_ch |w[j][ch]|` and `W` = [`super::sums::weight_limit`]`(c)` (16383
 //!    for 1024 channels), step `s[j] = M[j] / W`; the bias is
 //!    `b[j] = bias[j] + sum_ch o[ch] * assign[j][ch]`.
 //! 2. Logits `l[i][j] = s[j] * L[i][j] + b[j]`, with the exact integers
-//!    `L = q . wq` of [`sums::logits`].
+//!    `L = q . wq` of [`super::sums::logits`].
 //! 3. `a[i] = softmax(l[i])`, with [`exp_approx`].
 //! 4. The soft assignment is quantized per cluster to 15 bits: step
 //!    `t[j] = max_i a[i][j] / 32767`, `aq = round(a / t[j])`, so every weight
 //!    moves by at most `t[j] / 2`; the cluster mass is
 //!    `m[j] = t[j] * sum_i aq[i][j]`.
-//! 5. `S[j][ch] = sum_i aq[i][j] * q[i][ch]`, exact ([`sums::aggregate`]).
+//! 5. `S[j][ch] = sum_i aq[i][j] * q[i][ch]`, exact ([`super::sums::aggregate`]).
 //! 6. `V[j][ch] = t[j] * u[ch] * S[j][ch] + m[j] * (o[ch] - centroids[j][ch])`,
 //!    then each row of `V` L2-normalised, then all of it (as
-//!    [`super::vlad::netvlad`]).
+//!    [`super::netvlad`]).
 //!
 //! Steps 5 and 6 are exactly `V[j] = sum_i t[j] aq[i][j] (x[i] - centroids[j])`:
 //! the NetVLAD residuals of the real features, weighted by the quantized
@@ -44,7 +44,7 @@
 //!
 //! # Determinism
 //!
-//! The integer sums are exact on every path ([`sums`]: AVX-512 VNNI, SSE2 or
+//! The integer sums are exact on every path ([`super::sums`]: AVX-512 VNNI, SSE2 or
 //! portable, each tested against its scalar reference), and every f32 step
 //! is scalar code in a fixed order (no fused multiply-add, fixed partial
 //! sums), so [`netvlad_i8`] and [`squeeze_excite_gates_i8`] give the same
@@ -53,16 +53,16 @@
 //! No function here allocates or panics: lengths are checked up front and a
 //! mismatch is [`Error::BadGraph`].
 
-pub mod sums;
-
-use super::int8::round_half_away;
-use super::isa::Kernels;
-use super::vector::{l2_normalize, sigmoid};
-use crate::bytes::cast_mut;
+use super::sums::{
+    aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit, A_MAX,
+};
 use crate::error::{Error, Result};
-use crate::format::ALIGN;
+use crate::kernels::align::align_up;
+use crate::kernels::bytes::cast_mut;
+use crate::kernels::isa::Kernels;
+use crate::kernels::quantize::round_half_away;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
-use sums::{aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit, A_MAX};
+use crate::kernels::vector::{l2_normalize, sigmoid};
 
 const TWO: core::num::NonZeroUsize = core::num::NonZeroUsize::MIN.saturating_add(1);
 
@@ -99,16 +99,12 @@ pub struct VladI8Weights<'a> {
     pub centroids: &'a [f32],
 }
 
-/// Most points [`netvlad_i8`] accepts ([`sums::MAX_POINTS`]).
-pub const VLAD_MAX_POINTS: usize = sums::MAX_POINTS;
+/// Most points [`netvlad_i8`] accepts ([`super::sums::MAX_POINTS`]).
+pub const VLAD_MAX_POINTS: usize = super::sums::MAX_POINTS;
 
 /// Most rows [`squeeze_excite_gates_i8`] accepts: its per-channel sums of
 /// int8 values are exact in `i32` up to `2^23` rows.
 pub const SE_MAX_ROWS: usize = 1 << 23;
-
-fn align_up(bytes: usize) -> Option<usize> {
-    bytes.checked_add(ALIGN - 1).map(|b| b / ALIGN * ALIGN)
-}
 
 /// The pieces of [`netvlad_i8`]'s scratch, in bytes, in order.
 #[derive(Clone, Copy, Debug)]
@@ -126,7 +122,7 @@ struct Layout {
     assign: usize,
     /// i64 `S`, `[k][c]`.
     sums: usize,
-    /// Scratch of [`sums::logits`] and [`sums::aggregate`] (one at a time).
+    /// Scratch of [`super::sums::logits`] and [`super::sums::aggregate`] (one at a time).
     kernels: usize,
 }
 
@@ -602,12 +598,12 @@ mod tests {
         let mut out = vec![0.0f32; k * c];
         // The f32 kernel takes the assignment channel-major.
         let assign: Vec<f32> = (0..c * k).map(|i| w.assign[(i % k) * c + i / k]).collect();
-        let fw = crate::kernels::vlad::VladWeights {
+        let fw = super::super::VladWeights {
             assign: &assign,
             assign_bias: w.assign_bias,
             centroids: w.centroids,
         };
-        crate::kernels::vlad::netvlad(
+        super::super::netvlad(
             crate::kernels::isa::Kernels::PORTABLE,
             &mut x,
             n,

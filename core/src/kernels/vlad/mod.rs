@@ -1,11 +1,14 @@
 //! NetVLAD aggregation, shared by the image NetVLAD and the point branch's
 //! NetVLADLoupe (whose c-major flatten is folded into `hidden1` on the host).
 
-use super::gemm::{gemm, Act};
-use super::isa::Kernels;
-use super::vector::{l2_normalize, softmax};
+pub mod int8;
+pub mod sums;
+
 use crate::error::{Error, Result};
+use crate::kernels::gemm::{gemm, Act};
+use crate::kernels::isa::Kernels;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
+use crate::kernels::vector::{l2_normalize, softmax};
 
 /// The weights of one NetVLAD layer (always f32: the soft assignment is
 /// sensitive to them, and they are small).

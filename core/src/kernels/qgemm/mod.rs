@@ -1,0 +1,951 @@
+//! Int8 GEMM (TFLite-style quantization) with a requantizing epilogue
+//! ([`crate::kernels::requant`]).
+//!
+//! # Scheme
+//!
+//! * Activations: int8 per tensor, `x = s * (q - z)`, `q` and `z` in
+//!   `-128 ..= 127`.
+//! * Weights: int8, symmetric per output channel (zero point 0).
+//! * Biases: int32 with scale `s_in * s_w[o]`; the GEMM bias must already hold
+//!   `-z_in * sum_p w[o][p]`, so that `bias[o] + sum_p q_in[p] * w[o][p]` is the
+//!   exact accumulator of `sum_p (q_in[p] - z_in) * w[o][p]` plus the real bias.
+//! * Requantization: `z_out + MultiplyByQuantizedMultiplier(acc, M, shift)`,
+//!   exactly as TFLite / gemmlowp ([`crate::kernels::requant::multiply_by_quantized_multiplier`]).
+//!
+//! # Determinism
+//!
+//! Every accumulator is a sum of `i32` products taken modulo 2^32 (wrapping),
+//! so the result does not depend on the summation order: the optimised
+//! [`gemm_i8`] / [`gemm_i8_i32`] and their scalar references agree bit for
+//! bit on every target and input, overflow included (with `k <= 131071` and
+//! real accumulators, overflow cannot happen at all). The AVX-512 VNNI path
+//! (`vpdpbusd`, unsigned x signed bytes) adds 128 to every activation byte and
+//! subtracts `128 * sum_p b[j][p]` per column, which is the same value modulo
+//! 2^32.
+//!
+//! # Paths
+//!
+//! Both GEMMs share one blocked driver: columns of `c` in blocks of at most
+//! 128 (that block of `b`, `block * k` bytes, stays in L2), rows in groups of
+//! `MR`, and an `MR x NR` micro-kernel computing `MR * NR` dot products of
+//! contiguous `k`-long rows (no packing, so no large buffer). The kernel is
+//! the one of the variant the caller's [`Kernels`] value names (chosen at
+//! run time, see [`crate::kernels::isa`]):
+//!
+//! * [`Isa::Avx512Vnni`]: AVX-512 VNNI intrinsics; with `k <= 256` a
+//!   packed-panel broadcast kernel instead (no horizontal reductions, which
+//!   dominate at small `k`);
+//! * [`Isa::Sse2`], [`Isa::Avx2Fma`], [`Isa::Avx512`]: SSE2 intrinsics
+//!   (`pmaddwd` on sign-extended bytes, about 20-24 GMAC/s at large `k`),
+//!   the output stage's clamp done by saturating packs under SSE2 and by
+//!   LLVM-vectorised scalar code compiled for AVX2 above it;
+//! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
+//!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
+//!   (the build selects a DSP kernel there at compile time, if any).
+//!
+//! Every variant is bit-identical to the scalar references.
+//!
+//! No function here allocates or panics: lengths are checked up front and a
+//! mismatch is [`Error::BadGraph`].
+
+use crate::error::{Error, Result};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
+use crate::kernels::isa::Kernels;
+use crate::kernels::requant::{
+    requant_one, requant_residual, requant_residual_row, requant_row, OutputStage, Requant,
+    Residual,
+};
+
+/// Checks the shapes of a GEMM (overflow-safe).
+fn check_shapes(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    c_len: usize,
+) -> Result<()> {
+    let mk = m.checked_mul(k).ok_or(Error::BadGraph)?;
+    let nk = n.checked_mul(k).ok_or(Error::BadGraph)?;
+    let mn = m.checked_mul(n).ok_or(Error::BadGraph)?;
+    if a.len() == mk && b.len() == nk && c_len == mn && bias.len() == n {
+        Ok(())
+    } else {
+        Err(Error::BadGraph)
+    }
+}
+
+/// Checks an output stage and optional residual against `m x n`.
+fn check_stage(
+    m: usize,
+    n: usize,
+    stage: &OutputStage<'_>,
+    res: Option<&Residual<'_>>,
+) -> Result<()> {
+    let zp_ok = |z: i32| (-128..=127).contains(&z);
+    let ok = stage.requant.len() == n
+        && stage.requant.iter().all(|r| r.is_valid())
+        && zp_ok(stage.zero_point)
+        && stage.min <= stage.max
+        && res.is_none_or(|r| {
+            Some(r.values.len()) == m.checked_mul(n) && zp_ok(r.zero_point) && r.requant.is_valid()
+        });
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::BadGraph)
+    }
+}
+
+/// `c[i][j] = stage(bias[j] + sum_p a[i][p] * b[j][p])` for `i < m`, `j < n`,
+/// in the variant `kernels` names.
+///
+/// `a` is `[m][k]` int8 activations (row-major; an im2col patch matrix or a
+/// pixel-major feature map), `b` is `[n][k]` int8 weights (output-channel
+/// major, `k` contiguous), `c` is `[m][n]` int8. The accumulator is taken
+/// modulo 2^32 and requantized as documented on [`OutputStage`], or on
+/// [`Residual`] when `residual` is given. The result is bit-identical to
+/// [`gemm_i8_reference`] in every variant.
+///
+/// Returns [`Error::BadGraph`] (with `c` untouched) if a slice length does not
+/// match the shape, a product of dimensions overflows, a [`Requant`] is not
+/// valid, a zero point is outside `-128 ..= 127` or `stage.min > stage.max`.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_i8(
+    kernels: Kernels,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    stage: &OutputStage<'_>,
+    residual: Option<Residual<'_>>,
+    c: &mut [i8],
+) -> Result<()> {
+    check_shapes(m, k, n, a, b, stage.bias, c.len())?;
+    check_stage(m, n, stage, residual.as_ref())?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let out = Out::I8 { stage, residual, c };
+    dispatch(kernels, Gemm { m, k, n, a, b }, stage.bias, out);
+    Ok(())
+}
+
+/// `c[i][j] = bias[j] + sum_p a[i][p] * b[j][p]` (modulo 2^32), without
+/// requantization: for layers whose output goes to the float tail. Shapes as
+/// in [`gemm_i8`] (`bias` is `[n]`, `c` is `[m][n]`); bit-identical to
+/// [`gemm_i8_i32_reference`] in every variant. Bad lengths or overflowing
+/// products are [`Error::BadGraph`].
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_i8_i32(
+    kernels: Kernels,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    c: &mut [i32],
+) -> Result<()> {
+    check_shapes(m, k, n, a, b, bias, c.len())?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    dispatch(kernels, Gemm { m, k, n, a, b }, bias, Out::I32(c));
+    Ok(())
+}
+
+/// The checked operands of a GEMM (`m, n > 0`).
+#[derive(Clone, Copy)]
+struct Gemm<'a> {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &'a [i8],
+    b: &'a [i8],
+}
+
+/// What a GEMM writes: requantized int8 or raw `i32` sums.
+enum Out<'a, 'b> {
+    /// [`gemm_i8`]'s output stage.
+    I8 {
+        stage: &'b OutputStage<'a>,
+        residual: Option<Residual<'a>>,
+        c: &'b mut [i8],
+    },
+    /// [`gemm_i8_i32`]'s raw sums.
+    I32(&'b mut [i32]),
+}
+
+/// Runs the variant `kernels` names.
+fn dispatch(kernels: Kernels, g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 => run_sse2(g, bias, out),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 => {
+            // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA.
+            unsafe { run_avx2(g, bias, out) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX-512 F, BW
+            // and VNNI (and AVX2, FMA).
+            unsafe { run_vnni(g, bias, out) }
+        }
+        _ => run_portable(g, bias, out),
+    }
+}
+
+/// The portable variant (the build's base kernel: portable Rust, or the
+/// Cortex-M one the build selects).
+fn run_portable(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: the base kernel needs no target feature beyond the build's.
+    unsafe {
+        run::<Base, { base_kernel::MR }, { base_kernel::NR }, { base_kernel::NR1 }, false>(
+            g, bias, out,
+        )
+    }
+}
+
+/// The SSE2 variant (every x86-64): `pmaddwd` kernel, packs for the clamp.
+#[cfg(target_arch = "x86_64")]
+fn run_sse2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: SSE2 is part of x86-64.
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, true>(g, bias, out) }
+}
+
+/// The AVX2 variant: the `pmaddwd` kernel, the output stage compiled for
+/// AVX2 (LLVM vectorises its scalar clamp).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma")]
+fn run_avx2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: the SSE2 kernel needs nothing beyond x86-64.
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, false>(g, bias, out) }
+}
+
+/// The AVX-512 VNNI variant.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl,avx512vnni")]
+fn run_vnni(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: this function's features are the VNNI kernel's.
+    unsafe { run::<Vnni, { vnni::MR }, { vnni::NR }, { vnni::NR1 }, false>(g, bias, out) }
+}
+
+/// The shared body of both GEMMs for micro-kernel `K` (`MR`, `NR`, `NR1`
+/// its tile shape), the int8 clamp with SSE2 packs when `SSE2`: inlined
+/// into each variant's entry point, so it is compiled with its features.
+///
+/// # Safety
+/// The CPU must support `K`'s target features.
+#[inline(always)]
+unsafe fn run<
+    K: MicroKernel,
+    const MR: usize,
+    const NR: usize,
+    const NR1: usize,
+    const SSE2: bool,
+>(
+    g: Gemm<'_>,
+    bias: &[i32],
+    out: Out<'_, '_>,
+) {
+    let Gemm { m, k, n, a, b } = g;
+    match out {
+        Out::I32(c) => {
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    if let Some(out) = c.get_mut(at..at + acc.len()) {
+                        out.copy_from_slice(acc);
+                    }
+                })
+            }
+        }
+        Out::I8 {
+            stage,
+            residual: None,
+            c,
+        } => {
+            let (z, lo, hi) = (stage.zero_point, stage.min, stage.max);
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    let (Some(out), Some(rq)) = (
+                        c.get_mut(at..at + acc.len()),
+                        stage.requant.get(j0..j0 + acc.len()),
+                    ) else {
+                        return;
+                    };
+                    requant_row::<SSE2>(out, acc, rq, z, lo, hi);
+                })
+            }
+        }
+        Out::I8 {
+            stage,
+            residual: Some(res),
+            c,
+        } => {
+            // SAFETY: the caller guarantees `K`'s features.
+            unsafe {
+                drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                    let at = i * n + j0;
+                    let (Some(out), Some(rq), Some(rv)) = (
+                        c.get_mut(at..at + acc.len()),
+                        stage.requant.get(j0..j0 + acc.len()),
+                        res.values.get(at..at + acc.len()),
+                    ) else {
+                        return;
+                    };
+                    requant_residual_row::<SSE2>(out, acc, rq, rv, &res, stage);
+                })
+            }
+        }
+    }
+}
+
+/// Scalar reference of [`gemm_i8`]: a plain triple loop (wrapping `i32`
+/// sums in order of `p`), then the same per-element output stage. Same
+/// arguments, checks and errors; meant for tests.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_i8_reference(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    stage: &OutputStage<'_>,
+    residual: Option<Residual<'_>>,
+    c: &mut [i8],
+) -> Result<()> {
+    check_shapes(m, k, n, a, b, stage.bias, c.len())?;
+    check_stage(m, n, stage, residual.as_ref())?;
+    if n == 0 {
+        return Ok(());
+    }
+    for (i, row) in c.chunks_exact_mut(n).enumerate() {
+        for (j, out) in row.iter_mut().enumerate() {
+            let acc = dot_reference(a, b, k, i, j, stage.bias);
+            let r = stage.requant.get(j).copied().unwrap_or(Requant {
+                multiplier: 0,
+                shift: 0,
+            });
+            *out = match &residual {
+                None => requant_one(acc, r, stage.zero_point, stage.min, stage.max),
+                Some(res) => {
+                    let v = res.values.get(i * n + j).copied().unwrap_or(0);
+                    requant_residual(acc, r, v, res.zero_point, res.requant, stage)
+                }
+            };
+        }
+    }
+    Ok(())
+}
+
+/// Scalar reference of [`gemm_i8_i32`]: a plain triple loop. Same arguments,
+/// checks and errors; meant for tests.
+pub fn gemm_i8_i32_reference(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    c: &mut [i32],
+) -> Result<()> {
+    check_shapes(m, k, n, a, b, bias, c.len())?;
+    if n == 0 {
+        return Ok(());
+    }
+    for (i, row) in c.chunks_exact_mut(n).enumerate() {
+        for (j, out) in row.iter_mut().enumerate() {
+            *out = dot_reference(a, b, k, i, j, bias);
+        }
+    }
+    Ok(())
+}
+
+/// `bias[j] + sum_p a[i][p] * b[j][p]`, wrapping, in order.
+fn dot_reference(a: &[i8], b: &[i8], k: usize, i: usize, j: usize, bias: &[i32]) -> i32 {
+    let ar = a.get(i * k..(i + 1) * k).unwrap_or(&[]);
+    let br = b.get(j * k..(j + 1) * k).unwrap_or(&[]);
+    let mut acc = bias.get(j).copied().unwrap_or(0);
+    for (&x, &w) in ar.iter().zip(br) {
+        acc = acc.wrapping_add(i32::from(x) * i32::from(w));
+    }
+    acc
+}
+
+// ---------------------------------------------------------------------------
+// Blocked driver and micro-kernels.
+
+/// Most columns of `c` per block (the driver's buffers are `MR x NB_MAX`).
+const NB_MAX: usize = 128;
+/// Bytes of `b` per column block, at most (kept in L2).
+const B_BLOCK_BYTES: usize = 384 * 1024;
+
+/// The interface of an int8 GEMM micro-kernel, as a type. Each variant is a
+/// module defining `MR`, `NR` (the tile: `MR` rows of `a` x `NR` columns of
+/// `c`), `NR1` (columns of a one-row tile), `NAME`, `column_offset(b_row)`
+/// (the per-column term the kernel's sums must be corrected by) and
+/// `tile::<R, C>(a_rows, b_rows, k)` (`out[r][c] = sum_p a[r][p] *
+/// b[c][p] + column_offset(b[c])`, wrapping; rows shorter than `k` give
+/// zeros); [`micro_kernel!`] wraps such a module in a type implementing this
+/// trait, and the tile shape is passed to the driver as const parameters.
+trait MicroKernel {
+    /// The kernel's name, for benchmarks and logs.
+    const NAME: &'static str;
+    /// Largest `k` of the kernel's own small-`k` driver (0: none).
+    const SMALL_K_MAX: usize = 0;
+
+    /// The module's `column_offset`.
+    fn column_offset(b_row: &[i8]) -> i32;
+
+    /// The module's `tile`.
+    ///
+    /// # Safety
+    /// The CPU must support the kernel's target features.
+    unsafe fn tile<const R: usize, const C: usize>(
+        a: &[&[i8]; R],
+        b: &[&[i8]; C],
+        k: usize,
+    ) -> [[i32; C]; R];
+
+    /// The small-`k` driver (`k <= SMALL_K_MAX`), same contract as
+    /// [`drive`]; the default does nothing.
+    ///
+    /// # Safety
+    /// The CPU must support the kernel's target features.
+    #[inline(always)]
+    unsafe fn drive_small_k(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[i8],
+        b: &[i8],
+        bias: &[i32],
+        emit: impl FnMut(usize, usize, &[i32]),
+    ) {
+        let _ = (m, k, n, a, b, bias, emit);
+    }
+}
+
+/// `micro_kernel!(Type = module)`: the type `Type` implementing
+/// [`MicroKernel`] with `module`'s items.
+macro_rules! micro_kernel {
+    ($(#[$meta:meta])* $ty:ident = $module:ident) => {
+        $(#[$meta])*
+        struct $ty;
+
+        impl MicroKernel for $ty {
+            const NAME: &'static str = $module::NAME;
+
+            #[inline(always)]
+            fn column_offset(b_row: &[i8]) -> i32 {
+                $module::column_offset(b_row)
+            }
+
+            #[inline(always)]
+            unsafe fn tile<const R: usize, const C: usize>(
+                a: &[&[i8]; R],
+                b: &[&[i8]; C],
+                k: usize,
+            ) -> [[i32; C]; R] {
+                $module::tile::<R, C>(a, b, k)
+            }
+        }
+    };
+}
+
+// The base kernel, the portable variant's: portable Rust. (A Cortex-M DSP
+// kernel slots in here, selected with
+// `#[cfg(all(target_arch = "arm", target_feature = "dsp"))]`.)
+use portable as base_kernel;
+micro_kernel!(
+    /// The base kernel (see `base_kernel`).
+    Base = base_kernel
+);
+#[cfg(target_arch = "x86_64")]
+micro_kernel!(
+    /// The SSE2 `pmaddwd` kernel.
+    Sse2 = sse2
+);
+
+/// The AVX-512 VNNI kernel, with its small-`k` driver.
+#[cfg(target_arch = "x86_64")]
+struct Vnni;
+
+#[cfg(target_arch = "x86_64")]
+impl MicroKernel for Vnni {
+    const NAME: &'static str = vnni::NAME;
+    const SMALL_K_MAX: usize = vnni::SMALL_K_MAX;
+
+    #[inline(always)]
+    fn column_offset(b_row: &[i8]) -> i32 {
+        vnni::column_offset(b_row)
+    }
+
+    #[inline(always)]
+    unsafe fn tile<const R: usize, const C: usize>(
+        a: &[&[i8]; R],
+        b: &[&[i8]; C],
+        k: usize,
+    ) -> [[i32; C]; R] {
+        // SAFETY: the caller guarantees the VNNI kernel's features.
+        unsafe { vnni::tile::<R, C>(a, b, k) }
+    }
+
+    #[inline(always)]
+    unsafe fn drive_small_k(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[i8],
+        b: &[i8],
+        bias: &[i32],
+        emit: impl FnMut(usize, usize, &[i32]),
+    ) {
+        // SAFETY: the caller guarantees the VNNI kernel's features.
+        unsafe { vnni::drive_small_k(m, k, n, a, b, bias, emit) }
+    }
+}
+
+/// Name of the GEMM micro-kernel the variant `kernels` runs (`"portable"`,
+/// `"sse2"` or `"avx512vnni"`), for benchmarks and logs.
+pub fn gemm_kernel_name(kernels: Kernels) -> &'static str {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => Sse2::NAME,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Vnni => Vnni::NAME,
+        _ => Base::NAME,
+    }
+}
+
+/// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
+#[inline(always)]
+fn row(x: &[i8], i: usize, len: usize) -> &[i8] {
+    x.get(i * len..(i + 1) * len).unwrap_or(&[])
+}
+
+/// The shared blocked loop over micro-kernel `K` (tile shape `MR x NR`,
+/// one-row tiles `1 x NR1`): calls `emit(i, j0, acc)` with `acc[jj]` =
+/// `bias[j0 + jj] + sum_p a[i][p] * b[j0 + jj][p]` (wrapping) for every row
+/// `i` and every column block starting at `j0`. Shapes already checked,
+/// `m, n > 0`.
+///
+/// # Safety
+/// The CPU must support `K`'s target features.
+#[inline(always)]
+unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usize>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    mut emit: impl FnMut(usize, usize, &[i32]),
+) {
+    if K::SMALL_K_MAX > 0 && k <= K::SMALL_K_MAX {
+        // SAFETY: the caller guarantees `K`'s features.
+        unsafe { K::drive_small_k(m, k, n, a, b, bias, emit) };
+        return;
+    }
+    let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;
+    let mut col_add = [0i32; NB_MAX];
+    let mut buf = [[0i32; NB_MAX]; MR];
+    let mut j0 = 0;
+    while j0 < n {
+        let nb = nb_max.min(n - j0);
+        // Per-column additive term: the bias, minus the kernel's offset
+        // correction (`128 * sum_p b[j][p]` for VNNI).
+        for (jj, d) in col_add.iter_mut().enumerate().take(nb) {
+            let j = j0 + jj;
+            let bj = bias.get(j).copied().unwrap_or(0);
+            *d = bj.wrapping_sub(K::column_offset(row(b, j, k)));
+        }
+        let col_add = col_add.get(..nb).unwrap_or(&[]);
+        let b_rows = |jj: usize, cols: usize, c: usize| row(b, j0 + jj + c.min(cols - 1), k);
+        let mut i0 = 0;
+        while i0 + MR <= m {
+            let a_rows: [&[i8]; MR] = core::array::from_fn(|r| row(a, i0 + r, k));
+            let mut jj = 0;
+            while jj < nb {
+                let cols = NR.min(nb - jj);
+                let br: [&[i8]; NR] = core::array::from_fn(|c| b_rows(jj, cols, c));
+                // SAFETY: the caller guarantees `K`'s features.
+                let t = unsafe { K::tile::<MR, NR>(&a_rows, &br, k) };
+                for (dst, t) in buf.iter_mut().zip(&t) {
+                    let dst = dst.get_mut(jj..jj + cols).unwrap_or(&mut []);
+                    let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
+                    for ((d, &s), &o) in dst.iter_mut().zip(t).zip(add) {
+                        *d = s.wrapping_add(o);
+                    }
+                }
+                jj += cols;
+            }
+            for (r, acc) in buf.iter().enumerate() {
+                emit(i0 + r, j0, acc.get(..nb).unwrap_or(&[]));
+            }
+            i0 += MR;
+        }
+        // Leftover rows, one at a time.
+        while i0 < m {
+            let a_rows = [row(a, i0, k)];
+            let mut jj = 0;
+            while jj < nb {
+                let cols = NR1.min(nb - jj);
+                let br: [&[i8]; NR1] = core::array::from_fn(|c| b_rows(jj, cols, c));
+                // SAFETY: the caller guarantees `K`'s features.
+                let [t] = unsafe { K::tile::<1, NR1>(&a_rows, &br, k) };
+                let dst = buf[0].get_mut(jj..jj + cols).unwrap_or(&mut []);
+                let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
+                for ((d, &s), &o) in dst.iter_mut().zip(&t).zip(add) {
+                    *d = s.wrapping_add(o);
+                }
+                jj += cols;
+            }
+            emit(i0, j0, buf[0].get(..nb).unwrap_or(&[]));
+            i0 += 1;
+        }
+        j0 += nb;
+    }
+}
+
+mod portable;
+
+#[cfg(target_arch = "x86_64")]
+mod sse2;
+
+#[cfg(target_arch = "x86_64")]
+mod vnni;
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use crate::kernels::isa::per_isa;
+    use crate::kernels::requant::tests::rq;
+    use std::vec;
+    use std::vec::Vec;
+
+    use crate::kernels::test_rng::Rng;
+
+    /// Random stage (requants, biases, zero points, clamps) and residual for
+    /// `m x n`, then `gemm_i8` vs the reference and `gemm_i8_i32` vs its
+    /// reference: identical results.
+    fn check_case(kernels: Kernels, m: usize, k: usize, n: usize, rng: &mut Rng) {
+        let a = rng.i8s(m * k);
+        let mut b = rng.i8s(n * k);
+        if rng.next().is_multiple_of(2) {
+            // Symmetric weights as the scheme produces.
+            b.iter_mut().for_each(|w| *w = (*w).max(-127));
+        }
+        let bias: Vec<i32> = (0..n)
+            .map(|_| match rng.next() % 4 {
+                0 => 0,
+                1 => rng.next() as i32,
+                _ => rng.range(-1 << 20, 1 << 20),
+            })
+            .collect();
+        // Real-ish multipliers around 1 / (sqrt(k) * 128) plus extremes.
+        let requant: Vec<Requant> = (0..n)
+            .map(|_| {
+                let shift = match rng.next() % 8 {
+                    0 => rng.range(-31, 30),
+                    1 => 0,
+                    _ => rng.range(-14, -4),
+                };
+                let mult = if rng.next().is_multiple_of(16) {
+                    0
+                } else {
+                    rng.range(1 << 30, i32::MAX)
+                };
+                rq(mult, shift)
+            })
+            .collect();
+        let mut i32_out = vec![0x5a5a_5a5ai32; m * n];
+        let mut i32_ref = vec![0x1234_5678i32; m * n];
+        gemm_i8_i32(kernels, m, k, n, &a, &b, &bias, &mut i32_out).unwrap();
+        gemm_i8_i32_reference(m, k, n, &a, &b, &bias, &mut i32_ref).unwrap();
+        assert_eq!(i32_out, i32_ref, "i32 m={m} k={k} n={n}");
+        let res_values = rng.i8s(m * n);
+        for round in 0..3 {
+            let zero_point = rng.range(-128, 127);
+            let (min, max) = match round {
+                0 => (i8::MIN, i8::MAX),
+                1 => (zero_point as i8, i8::MAX),
+                _ => {
+                    let x = rng.range(-128, 127) as i8;
+                    let y = rng.range(-128, 127) as i8;
+                    (x.min(y), x.max(y))
+                }
+            };
+            let stage = OutputStage {
+                bias: &bias,
+                requant: &requant,
+                zero_point,
+                min,
+                max,
+            };
+            for with_res in [false, true] {
+                let residual = with_res.then(|| Residual {
+                    values: &res_values,
+                    zero_point: rng.range(-128, 127),
+                    requant: rq(
+                        rng.range(1 << 30, i32::MAX),
+                        if round == 2 {
+                            rng.range(-31, 30)
+                        } else {
+                            rng.range(-2, 1)
+                        },
+                    ),
+                });
+                let mut c = vec![0x55i8; m * n];
+                let mut r = vec![-0x33i8; m * n];
+                gemm_i8(kernels, m, k, n, &a, &b, &stage, residual, &mut c).unwrap();
+                gemm_i8_reference(m, k, n, &a, &b, &stage, residual, &mut r).unwrap();
+                assert_eq!(c, r, "i8 m={m} k={k} n={n} round={round} res={with_res}");
+            }
+        }
+    }
+
+    per_isa! {
+    fn int8_gemm_matches_reference_exactly(kernels) {
+        let mut rng = Rng(0x9e37_79b9);
+        let shapes: &[(usize, usize, usize)] = &[
+            (1, 1, 1),
+            (3, 5, 7),
+            (17, 33, 65),
+            (1, 5000, 3),
+            (1, 4608, 17),
+            (2, 3, 4),
+            (4, 64, 16),
+            (5, 63, 17),
+            (8, 65, 33),
+            (7, 127, 129),
+            (13, 147, 64),
+            (9, 576, 20),
+            (6, 1151, 5),
+            (33, 200, 130),
+            (300, 27, 24),
+            (40, 3, 1),
+            (4, 1, 300),
+            (3, 4608, 150),
+            (0, 3, 4),
+            (3, 0, 4),
+            (3, 4, 0),
+            (0, 0, 0),
+        ];
+        for &(m, k, n) in shapes {
+            check_case(kernels, m, k, n, &mut rng);
+        }
+        for _ in 0..150 {
+            let m = rng.range(1, 24) as usize;
+            let k = rng.range(1, 300) as usize;
+            let n = rng.range(1, 40) as usize;
+            check_case(kernels, m, k, n, &mut rng);
+        }
+    }
+    }
+
+    per_isa! {
+    fn int8_gemm_extreme_values_wrap_identically(kernels) {
+        // All -128: the largest products; k large enough to overflow i32.
+        for &(m, k, n, x) in &[
+            (5usize, 4096usize, 6usize, -128i8),
+            (4, 140_000, 4, -128),
+            (3, 99, 5, 127),
+        ] {
+            let a = vec![x; m * k];
+            let b = vec![x; n * k];
+            let bias = vec![i32::MAX; n];
+            let mut c = vec![0; m * n];
+            let mut r = vec![1; m * n];
+            gemm_i8_i32(kernels, m, k, n, &a, &b, &bias, &mut c).unwrap();
+            gemm_i8_i32_reference(m, k, n, &a, &b, &bias, &mut r).unwrap();
+            assert_eq!(c, r);
+            let want = ((k as i64 * i64::from(x) * i64::from(x) + i64::from(i32::MAX)) as u64
+                as u32) as i32;
+            assert!(c.iter().all(|&v| v == want));
+        }
+    }
+    }
+
+    per_isa! {
+    fn int8_gemm_output_stage_by_hand(kernels) {
+        // 1 x 2 x 2: acc = [bias0 + 1*2 + 3*4, bias1 + 1*-1 + 3*-2]
+        let a = [1i8, 3];
+        let b = [2i8, 4, -1, -2];
+        let bias = [6i32, -3];
+        let requant = [rq(1 << 30, 0), rq(1 << 30, -1)]; // x 0.5, x 0.25
+        let stage = OutputStage {
+            bias: &bias,
+            requant: &requant,
+            zero_point: 10,
+            min: -128,
+            max: 127,
+        };
+        let mut c = [0i8; 2];
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &stage, None, &mut c).unwrap();
+        // 20 * 0.5 = 10 -> 20; -10 * 0.25 = -2.5 -> -3 -> 7.
+        assert_eq!(c, [20, 7]);
+        let relu = OutputStage { min: 10, ..stage };
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &relu, None, &mut c).unwrap();
+        assert_eq!(c, [20, 10]);
+        // Saturation at both ends.
+        let big = [rq(i32::MAX, 10), rq(i32::MAX, 10)];
+        let sat = OutputStage {
+            requant: &big,
+            ..stage
+        };
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &sat, None, &mut c).unwrap();
+        assert_eq!(c, [127, -128]);
+        // Residual: 20 * 0.5 + (res - 3) * 0.5 = 10 + 2.5 -> 12.5 -> 13 (+10).
+        let res_v = [8i8, -128];
+        let res = Residual {
+            values: &res_v,
+            zero_point: 3,
+            requant: rq(1 << 30, 0),
+        };
+        gemm_i8(kernels, 1, 2, 2, &a, &b, &stage, Some(res), &mut c).unwrap();
+        // Second: -10 * 0.25 + (-131) * 0.5 = -68 -> -58.
+        assert_eq!(c, [23, -58]);
+    }
+    }
+
+    #[test]
+    fn int8_gemm_rejects_bad_arguments() {
+        let a = [1i8; 12];
+        let b = [1i8; 20];
+        let bias = [0i32; 5];
+        let requant = [rq(1 << 30, -3); 5];
+        let res_v = [0i8; 15];
+        let stage = OutputStage {
+            bias: &bias,
+            requant: &requant,
+            zero_point: 0,
+            min: -128,
+            max: 127,
+        };
+        let res = Residual {
+            values: &res_v,
+            zero_point: 0,
+            requant: rq(1 << 30, 0),
+        };
+        let mut c = [0i8; 15];
+        let mut c32 = [0i32; 15];
+        let bad = Err(Error::BadGraph);
+        type F = fn(
+            usize,
+            usize,
+            usize,
+            &[i8],
+            &[i8],
+            &OutputStage<'_>,
+            Option<Residual<'_>>,
+            &mut [i8],
+        ) -> Result<()>;
+        type G = fn(usize, usize, usize, &[i8], &[i8], &[i32], &mut [i32]) -> Result<()>;
+        let fast: F = |m, k, n, a, b, s, r, c| gemm_i8(Kernels::detect(), m, k, n, a, b, s, r, c);
+        for f in [fast, gemm_i8_reference as F] {
+            assert_eq!(f(3, 4, 5, &a, &b, &stage, Some(res), &mut c), Ok(()));
+            assert_eq!(f(3, 4, 5, &a[..11], &b, &stage, None, &mut c), bad);
+            assert_eq!(f(3, 4, 5, &a, &b[..19], &stage, None, &mut c), bad);
+            assert_eq!(f(3, 4, 5, &a, &b, &stage, None, &mut c[..14]), bad);
+            assert_eq!(f(4, 3, 5, &a, &b, &stage, None, &mut c), bad);
+            let s = OutputStage {
+                bias: &bias[..4],
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let s = OutputStage {
+                requant: &requant[..4],
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let s = OutputStage {
+                zero_point: 128,
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let s = OutputStage {
+                min: 5,
+                max: 4,
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let bad_rq = [rq(1 << 30, 31); 5];
+            let s = OutputStage {
+                requant: &bad_rq,
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let neg_rq = [rq(-1, 0); 5];
+            let s = OutputStage {
+                requant: &neg_rq,
+                ..stage
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &s, None, &mut c), bad);
+            let r = Residual {
+                values: &res_v[..14],
+                ..res
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &stage, Some(r), &mut c), bad);
+            let r = Residual {
+                zero_point: -129,
+                ..res
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &stage, Some(r), &mut c), bad);
+            let r = Residual {
+                requant: rq(1 << 30, -32),
+                ..res
+            };
+            assert_eq!(f(3, 4, 5, &a, &b, &stage, Some(r), &mut c), bad);
+            // Overflowing products.
+            assert_eq!(f(usize::MAX, 2, 5, &a, &b, &stage, None, &mut c), bad);
+            assert_eq!(f(1, usize::MAX, 5, &a, &b, &stage, None, &mut c), bad);
+            assert_eq!(
+                f(usize::MAX / 2 + 1, 0, 5, &[], &[], &stage, None, &mut []),
+                bad
+            );
+        }
+        let fast: G =
+            |m, k, n, a, b, bias, c| gemm_i8_i32(Kernels::detect(), m, k, n, a, b, bias, c);
+        for g in [fast, gemm_i8_i32_reference as G] {
+            assert_eq!(g(3, 4, 5, &a, &b, &bias, &mut c32), Ok(()));
+            assert_eq!(g(3, 4, 5, &a, &b, &bias[..4], &mut c32), bad);
+            assert_eq!(g(3, 4, 5, &a[..11], &b, &bias, &mut c32), bad);
+            assert_eq!(g(3, 4, 5, &a, &b, &bias, &mut c32[..14]), bad);
+            assert_eq!(g(usize::MAX, 2, 5, &a, &b, &bias, &mut c32), bad);
+            assert_eq!(g(2, usize::MAX, 5, &a, &b, &bias, &mut c32), bad);
+            assert_eq!(g(usize::MAX / 2 + 1, 0, 5, &[], &[], &bias, &mut []), bad);
+            assert_eq!(g(0, 0, 0, &[], &[], &[], &mut []), Ok(()));
+        }
+    }
+
+    per_isa! {
+    fn int8_gemm_k_zero_is_bias_only(kernels) {
+        let bias = [100i32, -7];
+        let requant = [rq(1 << 30, 0); 2];
+        let stage = OutputStage {
+            bias: &bias,
+            requant: &requant,
+            zero_point: -5,
+            min: -128,
+            max: 127,
+        };
+        let mut c = [9i8; 4];
+        gemm_i8(kernels, 2, 0, 2, &[], &[], &stage, None, &mut c).unwrap();
+        assert_eq!(c, [45, -8, 45, -8]);
+        let mut c32 = [0i32; 4];
+        gemm_i8_i32(kernels, 2, 0, 2, &[], &[], &bias, &mut c32).unwrap();
+        assert_eq!(c32, [100, -7, 100, -7]);
+    }
+    }
+}

@@ -1,0 +1,272 @@
+//! AVX-512 VNNI micro-kernels: each dot product is a 16-lane `vpdpbusd`
+//! accumulator over 64-byte chunks of the two rows (the last chunk a masked
+//! load), and the `R * C = 16` accumulators are reduced together by a
+//! shuffle tree into one vector.
+#![allow(clippy::incompatible_msrv)]
+
+use core::arch::x86_64::{
+    __m512i, _mm512_add_epi32, _mm512_castps_si512, _mm512_castsi512_ps, _mm512_dpbusd_epi32,
+    _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_set1_epi32, _mm512_set1_epi8,
+    _mm512_setzero_si512, _mm512_shuffle_i32x4, _mm512_shuffle_ps, _mm512_storeu_si512,
+    _mm512_sub_epi32, _mm512_unpackhi_epi64, _mm512_unpacklo_epi64, _mm512_xor_si512,
+};
+
+/// Rows of `a` per tile.
+pub const MR: usize = 4;
+/// Columns of `c` per tile (`MR * NR == 16`).
+pub const NR: usize = 4;
+/// Columns per single-row tile.
+pub const NR1: usize = 16;
+
+/// Kernel name.
+pub const NAME: &str = "avx512vnni";
+
+/// Largest `k` of the packed small-`k` path.
+pub const SMALL_K_MAX: usize = 256;
+/// Columns per packed panel (two vectors).
+const PW: usize = 32;
+/// Rows per small-`k` tile.
+const PR: usize = 8;
+
+/// The small-`k` driver (`k <= SMALL_K_MAX`): a `[k / 4][32][4]` panel of
+/// `b + 128` (as `u8`, zero padded: 8 KB) is packed per 32 columns, and
+/// an `8 x 32` kernel broadcasts 4 bytes of each row of `a` against it,
+/// so no horizontal reduction is needed. The offset correction is
+/// `128 * sum_p a[i][p]` per row. Same contract as `super::drive`.
+///
+/// # Safety
+/// The CPU must support AVX-512 F, BW and VNNI.
+#[inline(always)]
+pub unsafe fn drive_small_k(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    mut emit: impl FnMut(usize, usize, &[i32]),
+) {
+    if k > SMALL_K_MAX {
+        return;
+    }
+    let quads = k.div_ceil(4);
+    let mut panel = [[[0u8; 4]; PW]; SMALL_K_MAX / 4];
+    let mut out = [[0i32; PW]; PR];
+    let mut j0 = 0;
+    while j0 < n {
+        let cols = PW.min(n - j0);
+        for (q, pq) in panel.iter_mut().enumerate().take(quads) {
+            for (c, pc) in pq.iter_mut().enumerate() {
+                *pc = [0; 4];
+                if c < cols {
+                    let br = super::row(b, j0 + c, k);
+                    for (e, d) in pc.iter_mut().enumerate() {
+                        if let Some(&x) = br.get(4 * q + e) {
+                            *d = (x as u8) ^ 0x80;
+                        }
+                    }
+                }
+            }
+        }
+        let mut add = [0i32; PW];
+        for (c, d) in add.iter_mut().enumerate().take(cols) {
+            *d = bias.get(j0 + c).copied().unwrap_or(0);
+        }
+        let panel = panel.get(..quads).unwrap_or(&[]);
+        let mut i0 = 0;
+        while i0 < m {
+            if i0 + PR <= m {
+                let rows: [&[i8]; PR] = core::array::from_fn(|r| super::row(a, i0 + r, k));
+                // SAFETY: the caller guarantees the features.
+                unsafe { panel_tile::<PR>(&rows, k, panel, &add, &mut out) };
+                for (r, o) in out.iter().enumerate() {
+                    emit(i0 + r, j0, o.get(..cols).unwrap_or(&[]));
+                }
+                i0 += PR;
+            } else {
+                let rows = [super::row(a, i0, k)];
+                let (o, _) = out.split_at_mut(1);
+                let Ok(o) = <&mut [[i32; PW]; 1]>::try_from(o) else {
+                    return;
+                };
+                // SAFETY: the caller guarantees the features.
+                unsafe { panel_tile::<1>(&rows, k, panel, &add, o) };
+                emit(i0, j0, o[0].get(..cols).unwrap_or(&[]));
+                i0 += 1;
+            }
+        }
+        j0 += cols;
+    }
+}
+
+/// `out[r][c] = add[c] + sum_p a[r][p] * b[c][p]` (wrapping) for the
+/// packed panel (`panel.len() == ceil(k / 4)`); rows shorter than `k`
+/// give nothing.
+#[inline(never)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn panel_tile<const R: usize>(
+    a: &[&[i8]; R],
+    k: usize,
+    panel: &[[[u8; 4]; PW]],
+    add: &[i32; PW],
+    out: &mut [[i32; PW]; R],
+) {
+    if a.iter().any(|x| x.len() < k) || panel.len() != k.div_ceil(4) {
+        return;
+    }
+    let full = k / 4;
+    // The last partial quad of each row, zero padded.
+    let tail: [i32; R] = core::array::from_fn(|r| {
+        let mut t = [0u8; 4];
+        for (d, s) in t.iter_mut().zip(a[r].iter().take(k).skip(4 * full)) {
+            *d = *s as u8;
+        }
+        i32::from_le_bytes(t)
+    });
+    // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target features
+    // are enabled on this function (its callers prove them). Each
+    // `panel[q]` is 128 bytes (two unaligned 64-byte loads at offsets 0
+    // and 64); the 4-byte unaligned reads of row `r` at `4 * q` have
+    // `4 * q + 4 <= 4 * full <= k <= a[r].len()` (checked above); the
+    // stores write 16 `i32`s at offsets 0 and 16 of a `[i32; 32]`.
+    unsafe {
+        let mut acc = [[_mm512_setzero_si512(); 2]; R];
+        for (q, pq) in panel.iter().enumerate() {
+            let b0 = _mm512_loadu_si512(pq.as_ptr().cast());
+            let b1 = _mm512_loadu_si512(pq.as_ptr().add(16).cast());
+            for (acc_r, (ar, t)) in acc.iter_mut().zip(a.iter().zip(&tail)) {
+                let x = if q < full {
+                    ar.as_ptr().add(4 * q).cast::<i32>().read_unaligned()
+                } else {
+                    *t
+                };
+                let x = _mm512_set1_epi32(x);
+                acc_r[0] = _mm512_dpbusd_epi32(acc_r[0], b0, x);
+                acc_r[1] = _mm512_dpbusd_epi32(acc_r[1], b1, x);
+            }
+        }
+        let add0 = _mm512_loadu_si512(add.as_ptr().cast());
+        let add1 = _mm512_loadu_si512(add.as_ptr().add(16).cast());
+        for ((o, acc_r), ar) in out.iter_mut().zip(&acc).zip(a) {
+            let sum = ar
+                .iter()
+                .take(k)
+                .fold(0i32, |s, &x| s.wrapping_add(i32::from(x)));
+            let corr = _mm512_set1_epi32(sum.wrapping_mul(128));
+            let v0 = _mm512_sub_epi32(_mm512_add_epi32(acc_r[0], add0), corr);
+            let v1 = _mm512_sub_epi32(_mm512_add_epi32(acc_r[1], add1), corr);
+            _mm512_storeu_si512(o.as_mut_ptr().cast(), v0);
+            _mm512_storeu_si512(o.as_mut_ptr().add(16).cast(), v1);
+        }
+    }
+}
+
+/// `128 * sum_p b[p]` (wrapping): the kernel computes
+/// `sum_p (a[p] + 128) * b[p]`.
+#[inline(always)]
+pub fn column_offset(b_row: &[i8]) -> i32 {
+    b_row
+        .iter()
+        .fold(0i32, |s, &x| s.wrapping_add(i32::from(x)))
+        .wrapping_mul(128)
+}
+
+/// `out[r][c] = sum_p (a[r][p] + 128) * b[c][p]` (wrapping) over `p < k`
+/// for `R * C == 16` (otherwise, or if a row is shorter than `k`, zeros).
+#[inline(never)]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub fn tile<const R: usize, const C: usize>(
+    a: &[&[i8]; R],
+    b: &[&[i8]; C],
+    k: usize,
+) -> [[i32; C]; R] {
+    let mut out = [[0i32; C]; R];
+    if R * C != 16 || a.iter().chain(b.iter()).any(|x| x.len() < k) {
+        return out;
+    }
+    let mut lanes = [0i32; 16];
+    // SAFETY: the `avx512f`, `avx512bw` and `avx512vnni` target features
+    // are enabled on this function (its callers prove them), so every
+    // intrinsic is supported. Every row holds at least `k` bytes (checked
+    // above); full loads read bytes `p .. p + 64` with `p + 64 <= k`, the
+    // masked load reads (and may fault on) only the `k - p < 64` bytes
+    // its mask selects, all in bounds; unaligned loads and the store to
+    // the 64-byte `lanes` array have no alignment requirement.
+    unsafe {
+        let flip = _mm512_set1_epi8(-128);
+        let mut acc = [_mm512_setzero_si512(); 16];
+        let mut p = 0;
+        while p + 64 <= k {
+            let av: [__m512i; R] = core::array::from_fn(|r| {
+                _mm512_xor_si512(_mm512_loadu_si512(a[r].as_ptr().add(p).cast()), flip)
+            });
+            for c in 0..C {
+                let bv = _mm512_loadu_si512(b[c].as_ptr().add(p).cast());
+                for r in 0..R {
+                    acc[r * C + c] = _mm512_dpbusd_epi32(acc[r * C + c], av[r], bv);
+                }
+            }
+            p += 64;
+        }
+        if p < k {
+            let mask = u64::MAX >> (64 - (k - p));
+            // Masked-off bytes load as 0: `0 ^ 0x80` times a zero weight
+            // byte adds nothing.
+            let av: [__m512i; R] = core::array::from_fn(|r| {
+                _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, a[r].as_ptr().add(p)), flip)
+            });
+            for c in 0..C {
+                let bv = _mm512_maskz_loadu_epi8(mask, b[c].as_ptr().add(p));
+                for r in 0..R {
+                    acc[r * C + c] = _mm512_dpbusd_epi32(acc[r * C + c], av[r], bv);
+                }
+            }
+        }
+        _mm512_storeu_si512(lanes.as_mut_ptr().cast(), reduce16(&acc));
+    }
+    // reduce16 puts the sum of accumulator s in lane 4 * (s % 4) + s / 4.
+    for (r, out_r) in out.iter_mut().enumerate() {
+        for (c, o) in out_r.iter_mut().enumerate() {
+            let s = r * C + c;
+            *o = lanes.get(4 * (s % 4) + s / 4).copied().unwrap_or(0);
+        }
+    }
+    out
+}
+
+/// Horizontal sums of 16 vectors at once: lane `4 * (s % 4) + s / 4` of
+/// the result is the (wrapping) sum of the 16 lanes of `v[s]`.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+fn reduce16(v: &[__m512i; 16]) -> __m512i {
+    {
+        // Level 1: pair (x, y) -> 128-bit quarters [x0+x2, x1+x3, y0+y2, y1+y3].
+        let l1: [__m512i; 8] = core::array::from_fn(|i| {
+            let (x, y) = (v[2 * i], v[2 * i + 1]);
+            _mm512_add_epi32(
+                _mm512_shuffle_i32x4::<0x44>(x, y),
+                _mm512_shuffle_i32x4::<0xEE>(x, y),
+            )
+        });
+        // Level 2: quarter q of l2[i] holds 4 partial sums of v[4i + q].
+        let l2: [__m512i; 4] = core::array::from_fn(|i| {
+            let (s, t) = (l1[2 * i], l1[2 * i + 1]);
+            _mm512_add_epi32(
+                _mm512_shuffle_i32x4::<0x88>(s, t),
+                _mm512_shuffle_i32x4::<0xDD>(s, t),
+            )
+        });
+        // Level 3: quarter q of l3[i] = [2 partials of v[8i + q],
+        // 2 partials of v[8i + 4 + q]].
+        let l3: [__m512i; 2] = core::array::from_fn(|i| {
+            let (u, w) = (l2[2 * i], l2[2 * i + 1]);
+            _mm512_add_epi32(_mm512_unpacklo_epi64(u, w), _mm512_unpackhi_epi64(u, w))
+        });
+        // Level 4: quarter q = [v[q], v[4 + q], v[8 + q], v[12 + q]].
+        let (x, y) = (_mm512_castsi512_ps(l3[0]), _mm512_castsi512_ps(l3[1]));
+        _mm512_add_epi32(
+            _mm512_castps_si512(_mm512_shuffle_ps::<0x88>(x, y)),
+            _mm512_castps_si512(_mm512_shuffle_ps::<0xDD>(x, y)),
+        )
+    }
+}
