@@ -66,6 +66,8 @@ use crate::format::{Blob, DType, Precision, Section, ALIGN, OP_RECORD_BYTES};
 use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::{gather_patches, plain_row_indices};
 use crate::kernels::gemm::{gemm, Act};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
 use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row};
 use crate::kernels::rows::{nonzero, rows_mut};
@@ -229,6 +231,7 @@ impl Sampler<'_> {
 
     /// The input pixel of every tap of output row `ho` of a conv
     /// (`idx[t * out_w + wo]`).
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     fn conv_row(&self, geom: SphereGeom, ho: usize, out_w: usize, idx: &mut [u32]) -> Result<()> {
         match *self {
             Sampler::Plain { pad } => {
@@ -242,6 +245,7 @@ impl Sampler<'_> {
     /// One output row of a max-pool: `plain` gets the tap indices, `bilinear`
     /// the tap samples, both decoded into `scratch`.
     #[allow(clippy::too_many_arguments)]
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     fn pool_row<T>(
         &self,
         geom: SphereGeom,
@@ -838,7 +842,35 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
     Ok(())
 }
 
+/// Runs `op` with `kernels`: on x86-64 with AVX2 or AVX-512 the whole op
+/// (im2col gathers, pools, (de)quantization, vector steps and the loops
+/// around the GEMMs, all inlined here) is compiled for AVX2 + FMA, as a
+/// `-C target-cpu` build would compile it, while its GEMMs still run the
+/// variant's own kernels (`kernels` goes with them). AVX2 rather than
+/// AVX-512 for this code: LLVM's 512-bit autovectorisation of the pool
+/// loops (without a CPU's tuning) measured 2.8x slower than its 256-bit one.
+/// The results do not change (no float contraction; integer code exact).
 fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA
+            // (every one of these variants includes them).
+            unsafe { run_op_avx2(op, kernels, arena) }
+        }
+        _ => run_op_body(op, kernels, arena),
+    }
+}
+
+/// [`run_op_body`] compiled for AVX2 + FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma")]
+fn run_op_avx2(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+    run_op_body(op, kernels, arena)
+}
+
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+fn run_op_body(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
     match op {
         Op::Int8(q) => q.run(kernels, arena),
         Op::Conv {

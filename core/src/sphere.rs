@@ -325,6 +325,7 @@ impl<'a> NearestTable<'a> {
     /// (HWC layout: pixel `p`'s channels start at `p * C`) or [`OUTSIDE`], for
     /// every tap `t` and output column `wo` of output row `ho`. `out.len()` must
     /// be `taps * out_w`; otherwise, or for `ho >= out_h`, [`Error::BadTable`].
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub fn fill_row(&self, ho: usize, out: &mut [u32]) -> Result<()> {
         let g = &self.geom;
         let (out_w, taps) = (g.out_w(), g.taps());
@@ -448,6 +449,7 @@ impl<'a> BilinearTable<'a> {
     /// Fills `out[t * out_w + wo]` for every tap `t` and output column `wo` of
     /// output row `ho`. `out.len()` must be `taps * out_w`; otherwise, or for
     /// `ho >= out_h`, [`Error::BadTable`].
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub fn fill_row(&self, ho: usize, out: &mut [BilinearTap]) -> Result<()> {
         let g = &self.geom;
         let (out_w, taps) = (g.out_w(), g.taps());

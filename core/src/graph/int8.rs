@@ -515,6 +515,7 @@ impl QOp<'_> {
     }
 
     /// Runs the op on `arena`.
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         match self {
             QOp::Conv {

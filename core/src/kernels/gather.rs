@@ -11,6 +11,7 @@ use crate::kernels::taps::OUTSIDE;
 /// convolution or pooling: `out[t * out_w + wo]` = `iy * w + ix`, or
 /// [`OUTSIDE`] where the tap falls in the padding.
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn plain_row_indices(
     h: usize,
     w: usize,
@@ -43,6 +44,7 @@ pub fn plain_row_indices(
 /// `src[idx[t * out_w + wo] * c + ch]`, zero where the index is [`OUTSIDE`].
 /// `src` is `[pixels][c]`, `idx` is `[taps][out_w]`, `patch` is
 /// `[out_w][taps * c]`.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn gather_patches(
     src: &[f32],
     c: usize,
@@ -86,6 +88,7 @@ pub fn patch_widths(taps: usize, c: usize) -> Result<(NonZeroUsize, NonZeroUsize
 /// [`gather_patches`] for any element type, where a tap at [`OUTSIDE`] reads
 /// `fill[ch]` (one value per channel): for a first layer whose input's real
 /// zero differs per channel (u8 RGB with the normalisation folded in).
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn gather_patches_filled<T: Copy>(
     src: &[T],
     c: usize,
@@ -122,6 +125,7 @@ pub fn gather_patches_filled<T: Copy>(
 /// 0) where the index is [`OUTSIDE`]. `src` is `[pixels][c]`, `idx` is
 /// `[taps][out_w]`, `patch` is `[out_w][taps * c]`. Inconsistent lengths or an
 /// index past `src` are [`Error::BadGraph`].
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn gather_patches_i8(
     src: &[i8],
     c: usize,
@@ -152,7 +156,7 @@ pub fn gather_patches_i8(
 }
 
 /// The `c` channels of pixel `index`, or [`Error::BadGraph`].
-#[inline(always)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub(crate) fn pixel(src: &[i8], index: u32, c: usize) -> Result<&[i8]> {
     let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
     let end = start.checked_add(c).ok_or(Error::BadGraph)?;

@@ -9,6 +9,7 @@ use crate::kernels::taps::{BilinearTap, OUTSIDE};
 /// One output row of a plain max-pool: `idx` from
 /// [`super::gather::plain_row_indices`] (`[taps][out_w]`), `src` `[pixels][c]`,
 /// `out` `[out_w][c]`. Padding taps are skipped (PyTorch pads with -inf).
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn max_pool_row(
     src: &[f32],
     c: usize,
@@ -38,6 +39,7 @@ pub fn max_pool_row(
 /// One output row of the spherical max-pool: `taps_row` from
 /// [`crate::sphere::BilinearTable::fill_row`] (`[taps][out_w]`), `src`
 /// `[pixels][c]`, `out` `[out_w][c]`.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn bilinear_max_pool_row(
     src: &[f32],
     c: usize,
@@ -87,6 +89,7 @@ pub fn bilinear_max_pool_row(
 /// `out` `[out_w][c]`; padding taps are skipped (an output whose taps are all
 /// padding is -128). Max-pooling commutes with the (monotone) quantization,
 /// so input and output share scale and zero point.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn max_pool_row_i8(
     src: &[i8],
     c: usize,
@@ -118,7 +121,7 @@ pub fn max_pool_row_i8(
 /// A bilinear weight in Q15: `floor(w * 2^15 + 1/2)` (nearest, ties up),
 /// clamped to `-2^15 ..= 2^15`; NaN gives 0. `w * 2^15` and the `+ 1/2` are
 /// exact in `f32` for `|w| <= 128`, so this is identical on every target.
-#[inline]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn q15_weight(w: f32) -> i32 {
     let x = libm::floorf(w * 32768.0 + 0.5);
     // `as` saturates and maps NaN to 0.
@@ -135,6 +138,7 @@ pub fn q15_weight(w: f32) -> i32 {
 /// contribute 0 (real zero); the output is the max over the taps. `zero_point`
 /// must be in `-128 ..= 127`; bad lengths or indices are
 /// [`Error::BadGraph`].
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn bilinear_max_pool_row_i8(
     src: &[i8],
     c: usize,

@@ -7,6 +7,7 @@ use crate::error::{Error, Result};
 /// `zero_point`, infinities saturate. `scale` must be finite and positive and
 /// `zero_point` in `-128 ..= 127`; lengths must match, else
 /// [`Error::BadGraph`].
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn quantize(x: &[f32], scale: f32, zero_point: i32, out: &mut [i8]) -> Result<()> {
     if x.len() != out.len()
         || !(scale.is_finite() && scale > 0.0)
@@ -25,6 +26,7 @@ pub fn quantize(x: &[f32], scale: f32, zero_point: i32, out: &mut [i8]) -> Resul
 /// without a call, so that loops over it vectorise: `as` truncates toward
 /// zero, the remainder `y - t` is exact, and a remainder of at least one half
 /// moves one step away from zero.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn round_half_away(y: f32) -> i32 {
     let t = y as i32;
     let frac = y - t as f32;
@@ -33,6 +35,7 @@ pub fn round_half_away(y: f32) -> i32 {
 
 /// Dequantizes `out[i] = scale * (q[i] - zero_point)` (one `f32` rounding).
 /// Lengths must match, else [`Error::BadGraph`].
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn dequantize(q: &[i8], scale: f32, zero_point: i32, out: &mut [f32]) -> Result<()> {
     if q.len() != out.len() {
         return Err(Error::BadGraph);

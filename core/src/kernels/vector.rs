@@ -3,6 +3,7 @@
 use crate::error::{Error, Result};
 
 /// `F.normalize`: `v / max(||v||_2, 1e-12)`, in place.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn l2_normalize(v: &mut [f32]) {
     let norm = libm::sqrtf(v.iter().map(|x| x * x).sum::<f32>());
     let scale = 1.0 / norm.max(1e-12);
@@ -10,6 +11,7 @@ pub fn l2_normalize(v: &mut [f32]) {
 }
 
 /// Numerically stable softmax of `v`, in place.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn softmax(v: &mut [f32]) {
     let max = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0;
@@ -27,6 +29,7 @@ pub fn sigmoid(x: f32) -> f32 {
 }
 
 /// `out[c]` = maximum over rows of `src[row][c]`; `src` is `[rows][c]`.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn max_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
     if c == 0 || out.len() != c || !src.len().is_multiple_of(c) || src.is_empty() {
         return Err(Error::BadGraph);
@@ -39,6 +42,7 @@ pub fn max_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
 }
 
 /// `out[c]` = mean over rows of `src[row][c]`; `src` is `[rows][c]`.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn mean_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
     if c == 0 || out.len() != c || !src.len().is_multiple_of(c) || src.is_empty() {
         return Err(Error::BadGraph);
@@ -53,6 +57,7 @@ pub fn mean_rows(src: &[f32], c: usize, out: &mut [f32]) -> Result<()> {
 }
 
 /// Scales every row of `x` (`[rows][c]`) channel-wise by `s` (`[c]`).
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn scale_rows(x: &mut [f32], s: &[f32]) -> Result<()> {
     if s.is_empty() || !x.len().is_multiple_of(s.len()) {
         return Err(Error::BadGraph);

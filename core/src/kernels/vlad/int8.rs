@@ -256,6 +256,7 @@ fn softmax_row(row: &mut [f32]) {
 /// `scratch` holds [`squeeze_excite_i8_scratch_bytes`] bytes. Bad lengths,
 /// `rows` of 0 or above [`SE_MAX_ROWS`] are [`Error::BadGraph`].
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn squeeze_excite_gates_i8(
     q: &[i8],
     rows: usize,
@@ -350,6 +351,7 @@ fn tree_sum(part: &mut [f32; LANES]) -> f32 {
 /// alignment are [`Error::BadGraph`] (or [`Error::Misaligned`]). Non-finite
 /// weights or gates never panic; they give non-finite descriptors.
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn netvlad_i8(
     kernels: Kernels,
     q: &[i8],

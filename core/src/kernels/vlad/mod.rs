@@ -33,6 +33,7 @@ pub struct VladWeights<'a> {
 /// `[k][c]`. `scratch` holds `2 * n * k + k` floats. Both products run
 /// [`gemm`] in the variant `kernels` names.
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn netvlad(
     kernels: Kernels,
     x: &mut [f32],
