@@ -55,6 +55,9 @@ pub enum Error {
     /// A parameter (radius, temperature, motion) is NaN, infinite or out of
     /// range.
     InvalidArgument,
+    /// The requested kernel variant ([`crate::Isa`]) is not supported by
+    /// this CPU.
+    UnsupportedIsa,
 }
 
 impl Error {
@@ -81,6 +84,7 @@ impl Error {
             Error::BadValue => "stored value is NaN, infinite or out of range",
             Error::BufferTooSmall => "buffer smaller than the operation needs",
             Error::InvalidArgument => "parameter is NaN, infinite or out of range",
+            Error::UnsupportedIsa => "kernel variant not supported by this CPU",
         }
     }
 }

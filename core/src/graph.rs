@@ -38,7 +38,7 @@
 //! [`QPARAM_HEAD`] header words followed by one pair of words per output (or
 //! feature) channel: `(multiplier, shift)` for int8 outputs, `(f32 scale
 //! bits, 0)` for f32 outputs, and `(f32 scale bits, f32 offset bits)`
-//! ([`crate::kernels::vlad_i8::ChannelAffine`], scale finite and positive,
+//! ([`crate::kernels::vlad::int8::ChannelAffine`], scale finite and positive,
 //! offset finite) for the feature channels the point tail reads:
 //!
 //! | opcode | dims | sections | header words |
@@ -53,19 +53,22 @@
 //! | NETVLAD_I8 | n, c, k | assign f32 `[k][c]`, assign bias f32 `[k]` (optional), centroids f32 `[k][c]` | - (pairs: the features' channels) |
 //!
 //! SQUEEZE_EXCITE_I8 reads int8 features `[rows][c]` and writes the f32
-//! gates `[c]` ([`crate::kernels::vlad_i8::squeeze_excite_gates_i8`],
+//! gates `[c]` ([`crate::kernels::vlad::int8::squeeze_excite_gates_i8`],
 //! `rows <= SE_MAX_ROWS`). NETVLAD_I8 reads int8 features `[n][c]` and,
 //! when word 5 is not [`NONE`], the f32 gates `[c]` of a SQUEEZE_EXCITE_I8 as
 //! its extra input, and writes the f32 `[k][c]` of
-//! [`crate::kernels::vlad_i8::netvlad_i8`] (`n <= VLAD_MAX_POINTS`). Both
+//! [`crate::kernels::vlad::int8::netvlad_i8`] (`n <= VLAD_MAX_POINTS`). Both
 //! take no flags.
 
 use crate::arena::{carve, Region};
-use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
-use crate::format::{Blob, DType, Section, ALIGN, OP_RECORD_BYTES};
+use crate::format::{Blob, DType, Precision, Section, ALIGN, OP_RECORD_BYTES};
+use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::{gather_patches, plain_row_indices};
 use crate::kernels::gemm::{gemm, Act};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::isa::Isa;
+use crate::kernels::isa::Kernels;
 use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row};
 use crate::kernels::rows::{nonzero, rows_mut};
 use crate::kernels::vector::{max_rows, mean_rows, scale_rows};
@@ -242,6 +245,7 @@ impl Sampler<'_> {
 
     /// The input pixel of every tap of output row `ho` of a conv
     /// (`idx[t * out_w + wo]`).
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     fn conv_row(&self, geom: SphereGeom, ho: usize, out_w: usize, idx: &mut [u32]) -> Result<()> {
         match *self {
             Sampler::Plain { pad } => {
@@ -255,6 +259,7 @@ impl Sampler<'_> {
     /// One output row of a max-pool: `plain` gets the tap indices, `bilinear`
     /// the tap samples, both decoded into `scratch`.
     #[allow(clippy::too_many_arguments)]
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     fn pool_row<T>(
         &self,
         geom: SphereGeom,
@@ -366,6 +371,7 @@ enum Op<'a> {
 pub struct Graph<'a> {
     blob: Blob<'a>,
     ops: Section<'a>,
+    kernels: Kernels,
 }
 
 fn f32_bytes(elems: usize) -> Result<usize> {
@@ -385,13 +391,22 @@ fn align_up(bytes: usize) -> usize {
 }
 
 impl<'a> Graph<'a> {
-    /// Reads and validates every op of `blob` against its arena size.
+    /// Reads and validates every op of `blob` against its arena size; the
+    /// ops will run the fastest kernels of this CPU ([`Kernels::detect`]).
     pub fn new(blob: Blob<'a>) -> Result<Self> {
+        Self::with_kernels(blob, Kernels::detect())
+    }
+
+    /// [`Graph::new`], running the given kernel variant (an int8 blob runs
+    /// its float ops [reproducibly](Kernels::reproducible), so that its
+    /// descriptors are the same bits in every variant).
+    pub fn with_kernels(blob: Blob<'a>, kernels: Kernels) -> Result<Self> {
+        let kernels = Self::kernels_for(blob, kernels);
         let ops = blob.section(0)?;
         if ops.dtype != DType::Ops || ops.elems == 0 {
             return Err(Error::BadGraph);
         }
-        let graph = Graph { blob, ops };
+        let graph = Graph { blob, ops, kernels };
         let mut first_src = None;
         let mut last_dst = None;
         for i in 0..ops.elems {
@@ -408,6 +423,28 @@ impl<'a> Graph<'a> {
             return Err(Error::BadHeader);
         }
         Ok(graph)
+    }
+
+    /// The kernel variant the ops run.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
+    /// This graph, running kernel variant `kernels` (as
+    /// [`Graph::with_kernels`]).
+    pub fn set_kernels(self, kernels: Kernels) -> Self {
+        Graph {
+            kernels: Self::kernels_for(self.blob, kernels),
+            ..self
+        }
+    }
+
+    fn kernels_for(blob: Blob<'a>, kernels: Kernels) -> Kernels {
+        if blob.header().precision == Precision::Int8 {
+            kernels.reproducible()
+        } else {
+            kernels
+        }
     }
 
     /// Number of ops.
@@ -435,7 +472,7 @@ impl<'a> Graph<'a> {
 
     /// Runs op `index` alone (for calibration and per-layer checks on the host).
     pub fn run_op(&self, index: usize, arena: &mut [u8]) -> Result<()> {
-        run_op(self.op(index)?, arena)
+        run_op(self.op(index)?, self.kernels, arena)
     }
 
     fn region(&self, offset: u32, bytes: usize) -> Result<Region> {
@@ -480,7 +517,7 @@ impl<'a> Graph<'a> {
         self.f32s(index, elems).map(Some)
     }
 
-    fn typed<T: crate::bytes::Plain>(&self, index: u32, dtype: DType) -> Result<&'a [T]> {
+    fn typed<T: crate::kernels::bytes::Plain>(&self, index: u32, dtype: DType) -> Result<&'a [T]> {
         let s = self.section(index)?;
         if s.dtype != dtype {
             return Err(Error::BadGraph);
@@ -827,10 +864,38 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
     Ok(())
 }
 
-fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
+/// Runs `op` with `kernels`: on x86-64 with AVX2 or AVX-512 the whole op
+/// (im2col gathers, pools, (de)quantization, vector steps and the loops
+/// around the GEMMs, all inlined here) is compiled for AVX2 + FMA, as a
+/// `-C target-cpu` build would compile it, while its GEMMs still run the
+/// variant's own kernels (`kernels` goes with them). AVX2 rather than
+/// AVX-512 for this code: LLVM's 512-bit autovectorisation of the pool
+/// loops (without a CPU's tuning) measured 2.8x slower than its 256-bit one.
+/// The results do not change (no float contraction; integer code exact).
+fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+    match kernels.isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni => {
+            // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA
+            // (every one of these variants includes them).
+            unsafe { run_op_avx2(op, kernels, arena) }
+        }
+        _ => run_op_body(op, kernels, arena),
+    }
+}
+
+/// [`run_op_body`] compiled for AVX2 + FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,fma")]
+fn run_op_avx2(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+    run_op_body(op, kernels, arena)
+}
+
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+fn run_op_body(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
     match op {
         #[cfg(feature = "int8")]
-        Op::Int8(q) => q.run(arena),
+        Op::Int8(q) => q.run(kernels, arena),
         #[cfg(feature = "f32")]
         Op::Conv {
             src,
@@ -865,7 +930,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
                     ),
                     None => None,
                 };
-                with_weights!(weight, w => gemm(out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
+                with_weights!(weight, w => gemm(kernels, out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
             }
             Ok(())
         }
@@ -908,7 +973,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
         } => {
             let [src, dst] = carve(arena, [src, dst])?;
             let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
-            with_weights!(weight, w => gemm(rows, inp, out, src, w, bias, None, act, dst))
+            with_weights!(weight, w => gemm(kernels, rows, inp, out, src, w, bias, None, act, dst))
         }
         #[cfg(feature = "points")]
         Op::Transform {
@@ -921,7 +986,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, matrix, dst] = carve(arena, [src, matrix, dst])?;
             let (src, matrix, dst): (&[f32], &[f32], &mut [f32]) =
                 (cast(src)?, cast(matrix)?, cast_mut(dst)?);
-            gemm(rows, d, d, src, matrix, None, None, Act::None, dst)
+            gemm(kernels, rows, d, d, src, matrix, None, None, Act::None, dst)
         }
         #[cfg(feature = "points")]
         Op::MaxRows { src, dst, c } => {
@@ -942,8 +1007,8 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
                 .split_at_mut_checked(c)
                 .ok_or(Error::BadGraph)?;
             mean_rows(x, c, z)?;
-            with_weights!(fc1, w => gemm(1, c, hidden, z, w, None, None, Act::Relu, h))?;
-            with_weights!(fc2, w => gemm(1, hidden, c, h, w, None, None, Act::Sigmoid, z))?;
+            with_weights!(fc1, w => gemm(kernels, 1, c, hidden, z, w, None, None, Act::Relu, h))?;
+            with_weights!(fc2, w => gemm(kernels, 1, hidden, c, h, w, None, None, Act::Sigmoid, z))?;
             scale_rows(x, z)
         }
         Op::NetVlad {
@@ -958,6 +1023,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
         } => {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             netvlad(
+                kernels,
                 cast_mut(src)?,
                 n,
                 c,
@@ -979,7 +1045,7 @@ fn run_op(op: Op<'_>, arena: &mut [u8]) -> Result<()> {
             let [src, dst, scratch] = carve(arena, [src, dst, scratch])?;
             let (y, out, g): (&[f32], &mut [f32], &mut [f32]) =
                 (cast(src)?, cast_mut(dst)?, cast_mut(scratch)?);
-            with_weights!(weight, w => gemm(1, d, d, y, w, Some(bias), None, Act::Sigmoid, g))?;
+            with_weights!(weight, w => gemm(kernels, 1, d, d, y, w, Some(bias), None, Act::Sigmoid, g))?;
             for ((o, &v), &gate) in out.iter_mut().zip(y).zip(g.iter()) {
                 *o = v * gate;
             }

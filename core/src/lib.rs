@@ -16,7 +16,6 @@
 
 pub mod aligned;
 pub mod arena;
-mod bytes;
 pub mod error;
 pub mod format;
 pub mod graph;
@@ -29,5 +28,6 @@ pub mod sphere;
 pub use aligned::Aligned;
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
+pub use kernels::isa::{Isa, Kernels};
 pub use matcher::{Database, Match};
 pub use model::Model;

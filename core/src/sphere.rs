@@ -60,8 +60,7 @@ use crate::error::{Error, Result};
 /// Fractional bits of the fixed-point column offsets `off_q`.
 pub const SPHERE_Q: u32 = 16;
 
-/// Index value meaning "this sample lies outside the map and reads zero".
-pub const OUTSIDE: u32 = u32::MAX;
+pub use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
 /// The `ix` value of a nearest-table exception record meaning "reads zero".
 pub const EXCEPTION_OUTSIDE: u16 = 0xFFFF;
@@ -326,6 +325,7 @@ impl<'a> NearestTable<'a> {
     /// (HWC layout: pixel `p`'s channels start at `p * C`) or [`OUTSIDE`], for
     /// every tap `t` and output column `wo` of output row `ho`. `out.len()` must
     /// be `taps * out_w`; otherwise, or for `ho >= out_h`, [`Error::BadTable`].
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub fn fill_row(&self, ho: usize, out: &mut [u32]) -> Result<()> {
         let g = &self.geom;
         let (out_w, taps) = (g.out_w(), g.taps());
@@ -425,17 +425,6 @@ impl<'a> NearestTable<'a> {
     }
 }
 
-/// One bilinear sample: four neighbour pixel indices and their weights.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct BilinearTap {
-    /// Flat pixel indices `y * w + x` of the neighbours `(x0, y0)`, `(x0 + 1, y0)`,
-    /// `(x0, y0 + 1)`, `(x0 + 1, y0 + 1)`, or [`OUTSIDE`] (then the weight is 0).
-    pub idx: [u32; 4],
-    /// Bilinear weights of the four neighbours.
-    pub weight: [f32; 4],
-}
-
 /// Bilinear sampling table of one spherical max-pool (module docs).
 #[derive(Clone, Copy, Debug)]
 pub struct BilinearTable<'a> {
@@ -480,6 +469,7 @@ impl<'a> BilinearTable<'a> {
     /// Fills `out[t * out_w + wo]` for every tap `t` and output column `wo` of
     /// output row `ho`. `out.len()` must be `taps * out_w`; otherwise, or for
     /// `ho >= out_h`, [`Error::BadTable`].
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub fn fill_row(&self, ho: usize, out: &mut [BilinearTap]) -> Result<()> {
         let g = &self.geom;
         let (out_w, taps) = (g.out_w(), g.taps());

@@ -9,7 +9,9 @@
 //! `PANOLOC_BENCH=point_ae:Int8` runs only the cases whose `name:Precision`
 //! label contains that string (several filters separated by commas);
 //! `PANOLOC_BENCH_OPS=1` also prints the best time of every op,
-//! `PANOLOC_BENCH_REPS` sets the number of timed runs (5).
+//! `PANOLOC_BENCH_REPS` sets the number of timed runs (5), `PANOLOC_ISA`
+//! forces a kernel variant (an `Isa::name`, e.g. `portable`; default the
+//! fastest this CPU has).
 
 use host_tests::{image_inputs, paper_dir, point_inputs};
 use panoloc::format::Precision;
@@ -45,6 +47,9 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(5);
+    let isa = std::env::var("PANOLOC_ISA")
+        .ok()
+        .map(|name| panoloc::Isa::from_name(&name).expect("PANOLOC_ISA: a variant name"));
     let image = image_inputs(&dir.join("images.npy")).unwrap().remove(0);
     let points = point_inputs(&dir.join("points.npy")).unwrap().remove(0);
     let cases = [
@@ -85,6 +90,7 @@ fn main() {
             let options = bench::Options {
                 iters: reps,
                 per_op: ops,
+                isa,
                 ..bench::Options::default()
             };
             let r = bench::run(&blob, Some(&Input::for_blob(&model, tensor)), &options).unwrap();

@@ -78,10 +78,13 @@ pub struct Options {
     pub per_op: bool,
     /// Limits on the blob's arena and work.
     pub limits: RunLimits,
+    /// The kernel variant to run (`None`: the fastest this CPU has).
+    pub isa: Option<panoloc::Isa>,
 }
 
 impl Default for Options {
-    /// 10 timed runs after 1 warm-up, one thread, no per-op times, default limits.
+    /// 10 timed runs after 1 warm-up, one thread, no per-op times, default
+    /// limits, the fastest kernel variant.
     fn default() -> Self {
         Options {
             iters: 10,
@@ -89,6 +92,7 @@ impl Default for Options {
             threads: 1,
             per_op: false,
             limits: RunLimits::default(),
+            isa: None,
         }
     }
 }
@@ -151,33 +155,23 @@ pub struct Report {
     pub ops: Option<Vec<OpTime>>,
 }
 
-/// The kernel variants this build runs for a blob of `precision`: the f32
-/// GEMM (the whole of a float blob, the tail of an int8 one) and, for int8
-/// blobs, the int8 GEMM. The one place that names them, to follow the core's
-/// kernel selection.
-pub fn kernel_variant(precision: Precision) -> String {
-    let f32_gemm = if cfg!(all(target_arch = "x86_64", target_feature = "avx512f")) {
-        "avx512f"
-    } else if cfg!(all(target_arch = "x86_64", target_feature = "avx2")) {
-        "avx2"
-    } else if cfg!(target_arch = "x86_64") {
-        "sse2"
-    } else if cfg!(target_arch = "aarch64") {
-        "neon"
-    } else {
-        "scalar"
-    };
-    let fma = if cfg!(all(target_arch = "x86_64", target_feature = "fma")) {
-        "+fma"
-    } else {
-        ""
-    };
-    match precision {
+/// The kernel variants this CPU can run, by name, comma-separated.
+pub fn supported_isas() -> String {
+    let names: Vec<&str> = panoloc::Isa::supported().map(panoloc::Isa::name).collect();
+    names.join(", ")
+}
+
+/// The kernel variant `model` runs (its [`panoloc::Isa`], chosen at run
+/// time) and, for int8 blobs, the int8 GEMM micro-kernel it uses.
+pub fn kernel_variant(model: &Model) -> String {
+    let kernels = model.graph().kernels();
+    match model.header().precision {
         Precision::Int8 => format!(
-            "int8 gemm {}, f32 gemm {f32_gemm}{fma}",
-            panoloc::kernels::int8::GEMM_KERNEL
+            "{} (int8 gemm {})",
+            kernels.isa().name(),
+            panoloc::kernels::qgemm::gemm_kernel_name(kernels)
         ),
-        Precision::F32 | Precision::F16 => format!("f32 gemm {f32_gemm}{fma}"),
+        Precision::F32 | Precision::F16 => kernels.isa().name().to_owned(),
     }
 }
 
@@ -187,10 +181,18 @@ pub fn run(blob: &AlignedBytes, input: Option<&Input>, options: &Options) -> Res
     let synthetic_input = input.is_none();
     ensure!(options.iters >= 1, "--iters must be at least 1");
     ensure!(options.threads >= 1, "--threads must be at least 1");
-    let model = Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let mut model = Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    if let Some(isa) = options.isa {
+        model = model.with_isa(isa).map_err(|e| {
+            anyhow!(
+                "kernel variant {}: {e} (this CPU has: {})",
+                isa.name(),
+                supported_isas()
+            )
+        })?;
+    }
     let info = inspect::inspect(blob.bytes())?;
     crate::check_limits(&model, info.macs, &options.limits)?;
-    let header = *model.header();
     let synthesised;
     let input = match input {
         Some(given) => given,
@@ -240,7 +242,7 @@ pub fn run(blob: &AlignedBytes, input: Option<&Input>, options: &Options) -> Res
         input_shape: info.input_shape,
         u8_input: info.u8_input,
         synthetic_input,
-        kernel: kernel_variant(header.precision),
+        kernel: kernel_variant(&model),
         threads: options.threads,
         warmup: options.warmup,
         iters: options.iters,
@@ -444,12 +446,5 @@ mod tests {
         assert_eq!(median_of_sorted(&[1.0]), 1.0);
         assert_eq!(median_of_sorted(&[1.0, 2.0, 7.0]), 2.0);
         assert_eq!(median_of_sorted(&[1.0, 2.0, 4.0, 9.0]), 3.0);
-    }
-
-    #[test]
-    fn kernel_variant_names_the_int8_gemm_only_for_int8() {
-        assert!(kernel_variant(Precision::Int8).contains(panoloc::kernels::int8::GEMM_KERNEL));
-        assert!(kernel_variant(Precision::Int8).contains("f32 gemm"));
-        assert!(!kernel_variant(Precision::F32).contains("int8"));
     }
 }

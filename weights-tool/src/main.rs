@@ -173,6 +173,10 @@ enum Command {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+        /// Kernel variant to run (portable, sse2, avx2-fma, avx512,
+        /// avx512-vnni; default the fastest this CPU has).
+        #[arg(long, value_parser = parse_isa)]
+        isa: Option<panoloc::Isa>,
         /// Refuse a blob whose arena is larger than this many bytes.
         #[arg(long, default_value_t = RunLimits::default().max_arena_bytes)]
         max_arena: usize,
@@ -701,6 +705,7 @@ fn run(cli: Cli) -> Result<()> {
             threads,
             ops,
             json,
+            isa,
             max_arena,
             max_macs,
         } => {
@@ -714,6 +719,7 @@ fn run(cli: Cli) -> Result<()> {
                     max_arena_bytes: max_arena,
                     max_macs,
                 },
+                isa,
             };
             let report = bench::run(&bytes, None, &options)
                 .with_context(|| format!("benchmarking {}", blob.display()))?;
@@ -848,6 +854,14 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `--isa`: a kernel variant by its name (`panoloc::Isa::name`).
+fn parse_isa(name: &str) -> std::result::Result<panoloc::Isa, String> {
+    panoloc::Isa::from_name(name).ok_or_else(|| {
+        let names: Vec<&str> = panoloc::Isa::ALL.iter().map(|i| i.name()).collect();
+        format!("no kernel variant {name:?} (one of {})", names.join(", "))
+    })
 }
 
 #[cfg(test)]

@@ -1031,7 +1031,6 @@ fn bench_reports_consistent_times_and_inspect_figures() {
             assert_eq!(b["warmup"], 1);
             assert_eq!(b["threads"].to_string(), threads);
             let kernel = b["kernel"].as_str().unwrap();
-            assert!(kernel.contains("f32 gemm"), "{kernel}");
             assert_eq!(
                 kernel.contains("int8 gemm"),
                 precision == "int8",
@@ -1090,4 +1089,21 @@ fn bench_reports_consistent_times_and_inspect_figures() {
     assert!(err.contains("not a panoloc blob"), "{err}");
     let err = run_err(&["bench", s(&points), "--max-macs", "1000"]);
     assert!(err.contains("--max-macs"), "{err}");
+
+    // A forced kernel variant is the one reported; every machine has the
+    // portable one, and an unknown name is refused with the list.
+    let o = run_ok(&[
+        "bench",
+        s(&image8),
+        "--iters",
+        "1",
+        "--isa",
+        "portable",
+        "--json",
+    ]);
+    let b: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let kernel = b["kernel"].as_str().unwrap();
+    assert!(kernel.starts_with("portable (int8 gemm "), "{kernel}");
+    let err = run_err(&["bench", s(&points), "--isa", "mmx"]);
+    assert!(err.contains("avx512-vnni"), "{err}");
 }

@@ -2,16 +2,18 @@
 //! records are documented in [`crate::graph`], section "Int8 ops").
 
 use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sampler, NONE};
-use crate::bytes::{cast, cast_mut};
 use crate::error::{Error, Result};
 use crate::format::DType;
+use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gemm::Act;
-use crate::kernels::int8::{
-    dequantize, gemm_i8, gemm_i8_i32, max_pool_row_i8, quantize, OutputStage, Requant, Residual,
-};
+use crate::kernels::isa::Kernels;
+use crate::kernels::pool::max_pool_row_i8;
+use crate::kernels::qgemm::{gemm_i8, gemm_i8_i32};
+use crate::kernels::quantize::{dequantize, quantize};
+use crate::kernels::requant::{OutputStage, Requant, Residual};
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::sigmoid;
-use crate::kernels::vlad_i8::{
+use crate::kernels::vlad::int8::{
     netvlad_i8, netvlad_i8_scratch_bytes, squeeze_excite_gates_i8, squeeze_excite_i8_scratch_bytes,
     ChannelAffine, VladI8Weights, SE_MAX_ROWS, VLAD_MAX_POINTS,
 };
@@ -512,7 +514,8 @@ impl QOp<'_> {
     }
 
     /// Runs the op on `arena`.
-    pub(super) fn run(self, arena: &mut [u8]) -> Result<()> {
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
+    pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         match self {
             QOp::Conv {
                 src,
@@ -567,7 +570,7 @@ impl QOp<'_> {
                         Some(f) => crate::kernels::gather::gather_patches_filled(
                             src, cin, idx, taps, f, patch,
                         )?,
-                        None => crate::kernels::int8::gather_patches_i8(
+                        None => crate::kernels::gather::gather_patches_i8(
                             src, cin, idx, taps, fill, patch,
                         )?,
                     }
@@ -582,6 +585,7 @@ impl QOp<'_> {
                         None => None,
                     };
                     gemm_i8(
+                        kernels,
                         out_w,
                         taps * cin,
                         cout,
@@ -620,7 +624,7 @@ impl QOp<'_> {
                             let pool =
                                 crate::kernels::bilinear_pool_i8::bilinear_max_pool_row_i8_flat;
                             #[cfg(not(target_arch = "arm"))]
-                            let pool = crate::kernels::int8::bilinear_max_pool_row_i8;
+                            let pool = crate::kernels::pool::bilinear_max_pool_row_i8;
                             pool(src, c, zero_point, samples, taps, out)
                         },
                     )?;
@@ -650,9 +654,19 @@ impl QOp<'_> {
                         min,
                         max,
                     };
-                    return gemm_i8(rows, inp, out, src, weight, &stage, None, cast_mut(dst)?);
+                    return gemm_i8(
+                        kernels,
+                        rows,
+                        inp,
+                        out,
+                        src,
+                        weight,
+                        &stage,
+                        None,
+                        cast_mut(dst)?,
+                    );
                 }
-                gemm_i8_i32(rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
+                gemm_i8_i32(kernels, rows, inp, out, src, weight, bias, cast_mut(dst)?)?;
                 let dst: &mut [f32] = cast_mut(dst)?;
                 for row in rows_mut(dst, nonzero(out, Error::BadGraph)?) {
                     for (v, s) in row.iter_mut().zip(params.scales()) {
@@ -709,7 +723,7 @@ impl QOp<'_> {
                 let yq: &mut [i8] = cast_mut::<i8>(yq)?.get_mut(..d).ok_or(Error::BadGraph)?;
                 let acc: &mut [i32] = cast_mut(acc)?;
                 quantize(y, params.scale(1)?, params.zp(0)?, yq)?;
-                gemm_i8_i32(1, d, d, yq, weight, bias, acc)?;
+                gemm_i8_i32(kernels, 1, d, d, yq, weight, bias, acc)?;
                 for (((o, &v), &a), s) in out.iter_mut().zip(y).zip(acc.iter()).zip(params.scales())
                 {
                     *o = v * sigmoid(a as f32 * s);
@@ -757,7 +771,18 @@ impl QOp<'_> {
                     Some(_) => Some(cast(g)?),
                     None => None,
                 };
-                netvlad_i8(cast(src)?, n, c, k, features, gates, weights, scratch, dst)
+                netvlad_i8(
+                    kernels,
+                    cast(src)?,
+                    n,
+                    c,
+                    k,
+                    features,
+                    gates,
+                    weights,
+                    scratch,
+                    dst,
+                )
             }
             // Ops this build leaves out (never decoded: `graph::op_set`).
             #[allow(unreachable_patterns)]

@@ -1,15 +1,15 @@
 //! The spherical bilinear max-pool on int8 in a form with a straight channel
 //! loop (no per-channel bounds checks or branches), for cores where those
 //! dominate (Cortex-M). Bit-identical to
-//! [`super::int8::bilinear_max_pool_row_i8`]; the graph uses it on
+//! [`super::pool::bilinear_max_pool_row_i8`]; the graph uses it on
 //! `target_arch = "arm"`.
 
 use crate::error::{Error, Result};
-use crate::kernels::int8::q15_weight;
+use crate::kernels::pool::q15_weight;
 use crate::sphere::{BilinearTap, OUTSIDE};
 
 /// One output row of the spherical bilinear max-pool on int8, same contract
-/// and results as [`super::int8::bilinear_max_pool_row_i8`]: tap value
+/// and results as [`super::pool::bilinear_max_pool_row_i8`]: tap value
 /// `clamp(z + floor((sum_n w_n * (q_n - z) + 2^14) / 2^15), -128, 127)` with
 /// the Q15 weights of [`q15_weight`] and [`OUTSIDE`] neighbours contributing
 /// 0; the output is the max over the taps.
@@ -88,7 +88,7 @@ pub fn bilinear_max_pool_row_i8_flat(
 mod tests {
     extern crate std;
     use super::*;
-    use crate::kernels::int8::bilinear_max_pool_row_i8;
+    use crate::kernels::pool::bilinear_max_pool_row_i8;
     use crate::kernels::test_rng::Rng;
     use std::vec;
     use std::vec::Vec;

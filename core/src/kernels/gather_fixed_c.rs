@@ -1,7 +1,7 @@
 //! The int8 im2col gather with the channel count fixed at compile time, for
 //! cores where a `memcpy` call per tap costs more than the copy (Cortex-M:
 //! a 7x7 stem over RGB copies 3 bytes per tap). Same results as
-//! [`super::int8::gather_patches_i8`] and
+//! [`super::gather::gather_patches_i8`] and
 //! [`super::gather::gather_patches_filled`]; the graph uses it on
 //! `target_arch = "arm"`.
 
@@ -33,7 +33,7 @@ pub fn gather_patches_i8_fixed(
         32 => gather::<32>(src, idx, taps, channel_fill, fill, patch),
         _ => match channel_fill {
             Some(f) => super::gather::gather_patches_filled(src, c, idx, taps, f, patch),
-            None => super::int8::gather_patches_i8(src, c, idx, taps, fill, patch),
+            None => super::gather::gather_patches_i8(src, c, idx, taps, fill, patch),
         },
     }
 }
@@ -103,7 +103,7 @@ mod tests {
                         Some(f) => super::super::gather::gather_patches_filled(
                             &src, c, &idx, taps, f, &mut want,
                         ),
-                        None => super::super::int8::gather_patches_i8(
+                        None => super::super::gather::gather_patches_i8(
                             &src, c, &idx, taps, -3, &mut want,
                         ),
                     }

@@ -17,20 +17,20 @@
 //!
 //! 1. The assignment weights `w[j][ch] = u[ch] * assign[j][ch]` are quantized
 //!    per cluster `j` to 15 bits, symmetric: `wq = round(w * W / M[j])` with
-//!    `M[j] = max_ch |w[j][ch]|` and `W` = [`sums::weight_limit`]`(c)` (16383
+//!    `M[j] = max_ch |w[j][ch]|` and `W` = [`super::sums::weight_limit`]`(c)` (16383
 //!    for 1024 channels), step `s[j] = M[j] / W`; the bias is
 //!    `b[j] = bias[j] + sum_ch o[ch] * assign[j][ch]`.
 //! 2. Logits `l[i][j] = s[j] * L[i][j] + b[j]`, with the exact integers
-//!    `L = q . wq` of [`sums::logits`].
+//!    `L = q . wq` of [`super::sums::logits`].
 //! 3. `a[i] = softmax(l[i])`, with [`exp_approx`].
 //! 4. The soft assignment is quantized per cluster to 15 bits: step
 //!    `t[j] = max_i a[i][j] / 32767`, `aq = round(a / t[j])`, so every weight
 //!    moves by at most `t[j] / 2`; the cluster mass is
 //!    `m[j] = t[j] * sum_i aq[i][j]`.
-//! 5. `S[j][ch] = sum_i aq[i][j] * q[i][ch]`, exact ([`sums::aggregate`]).
+//! 5. `S[j][ch] = sum_i aq[i][j] * q[i][ch]`, exact ([`super::sums::aggregate`]).
 //! 6. `V[j][ch] = t[j] * u[ch] * S[j][ch] + m[j] * (o[ch] - centroids[j][ch])`,
 //!    then each row of `V` L2-normalised, then all of it (as
-//!    [`super::vlad::netvlad`]).
+//!    [`super::netvlad`]).
 //!
 //! Steps 5 and 6 are exactly `V[j] = sum_i t[j] aq[i][j] (x[i] - centroids[j])`:
 //! the NetVLAD residuals of the real features, weighted by the quantized
@@ -44,7 +44,7 @@
 //!
 //! # Determinism
 //!
-//! The integer sums are exact on every path ([`sums`]: AVX-512 VNNI, SSE2 or
+//! The integer sums are exact on every path ([`super::sums`]: AVX-512 VNNI, SSE2 or
 //! portable, each tested against its scalar reference), and every f32 step
 //! is scalar code in a fixed order (no fused multiply-add, fixed partial
 //! sums), so [`netvlad_i8`] and [`squeeze_excite_gates_i8`] give the same
@@ -53,15 +53,16 @@
 //! No function here allocates or panics: lengths are checked up front and a
 //! mismatch is [`Error::BadGraph`].
 
-pub mod sums;
-
-use super::int8::round_half_away;
-use super::vector::{l2_normalize, sigmoid};
-use crate::bytes::cast_mut;
+use super::sums::{
+    aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit, A_MAX,
+};
 use crate::error::{Error, Result};
-use crate::format::ALIGN;
+use crate::kernels::align::align_up;
+use crate::kernels::bytes::cast_mut;
+use crate::kernels::isa::Kernels;
+use crate::kernels::quantize::round_half_away;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
-use sums::{aggregate, aggregate_scratch_bytes, logits, logits_scratch_bytes, weight_limit, A_MAX};
+use crate::kernels::vector::{l2_normalize, sigmoid};
 
 const TWO: core::num::NonZeroUsize = core::num::NonZeroUsize::MIN.saturating_add(1);
 
@@ -98,16 +99,12 @@ pub struct VladI8Weights<'a> {
     pub centroids: &'a [f32],
 }
 
-/// Most points [`netvlad_i8`] accepts ([`sums::MAX_POINTS`]).
-pub const VLAD_MAX_POINTS: usize = sums::MAX_POINTS;
+/// Most points [`netvlad_i8`] accepts ([`super::sums::MAX_POINTS`]).
+pub const VLAD_MAX_POINTS: usize = super::sums::MAX_POINTS;
 
 /// Most rows [`squeeze_excite_gates_i8`] accepts: its per-channel sums of
 /// int8 values are exact in `i32` up to `2^23` rows.
 pub const SE_MAX_ROWS: usize = 1 << 23;
-
-fn align_up(bytes: usize) -> Option<usize> {
-    bytes.checked_add(ALIGN - 1).map(|b| b / ALIGN * ALIGN)
-}
 
 /// The pieces of [`netvlad_i8`]'s scratch, in bytes, in order.
 #[derive(Clone, Copy, Debug)]
@@ -125,7 +122,7 @@ struct Layout {
     assign: usize,
     /// i64 `S`, `[k][c]`.
     sums: usize,
-    /// Scratch of [`sums::logits`] and [`sums::aggregate`] (one at a time).
+    /// Scratch of [`super::sums::logits`] and [`super::sums::aggregate`] (one at a time).
     kernels: usize,
 }
 
@@ -259,6 +256,7 @@ fn softmax_row(row: &mut [f32]) {
 /// `scratch` holds [`squeeze_excite_i8_scratch_bytes`] bytes. Bad lengths,
 /// `rows` of 0 or above [`SE_MAX_ROWS`] are [`Error::BadGraph`].
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn squeeze_excite_gates_i8(
     q: &[i8],
     rows: usize,
@@ -348,11 +346,14 @@ fn tree_sum(part: &mut [f32; LANES]) -> f32 {
 /// documentation; the result `V` (`[k][c]` f32) is written to `out` (its
 /// `k * c * 4` bytes, 4-byte aligned). `features` is `[c]`, `gates` `[c]`
 /// when given; `scratch` holds at least [`netvlad_i8_scratch_bytes`] bytes,
-/// 4-byte aligned. Bad lengths, `n` above [`VLAD_MAX_POINTS`] or bad
+/// 4-byte aligned. The integer sums run in the variant `kernels` names
+/// (every variant gives the same bits). Bad lengths, `n` above [`VLAD_MAX_POINTS`] or bad
 /// alignment are [`Error::BadGraph`] (or [`Error::Misaligned`]). Non-finite
 /// weights or gates never panic; they give non-finite descriptors.
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn netvlad_i8(
+    kernels: Kernels,
     q: &[i8],
     n: usize,
     c: usize,
@@ -401,7 +402,7 @@ pub fn netvlad_i8(
     let (sums, rest) = rest
         .split_at_mut_checked(layout.sums)
         .ok_or(Error::BadGraph)?;
-    let kernels = rest.get_mut(..layout.kernels).ok_or(Error::BadGraph)?;
+    let sums_scratch = rest.get_mut(..layout.kernels).ok_or(Error::BadGraph)?;
     let wq: &mut [i16] = cast_mut::<i16>(wq)?.get_mut(..kc).ok_or(Error::BadGraph)?;
     let (mass, per_cluster) = clusters
         .split_at_mut_checked(8 * k)
@@ -456,7 +457,7 @@ pub fn netvlad_i8(
 
     // 2. Integer logits, then 3. the softmax (in the first k of each row);
     // `t` tracks each cluster's largest assignment.
-    logits(n, c, k, q, wq, kernels, cast_mut(soft)?)?;
+    logits(kernels, n, c, k, q, wq, sums_scratch, cast_mut(soft)?)?;
     let soft: &mut [f32] = cast_mut(soft)?;
     t.fill(0.0);
     for row in rows_mut(soft, k2) {
@@ -493,7 +494,7 @@ pub fn netvlad_i8(
     }
 
     // 5. Exact integer aggregation, then 6. the f32 result.
-    aggregate(n, c, k, aq, q, kernels, sums)?;
+    aggregate(kernels, n, c, k, aq, q, sums_scratch, sums)?;
     let v: &mut [f32] = cast_mut(out)?;
     for ((((row, centroid), srow), &tv), &m) in rows_mut(v, c_nz)
         .zip(rows(weights.centroids, c_nz))
@@ -599,12 +600,23 @@ mod tests {
         let mut out = vec![0.0f32; k * c];
         // The f32 kernel takes the assignment channel-major.
         let assign: Vec<f32> = (0..c * k).map(|i| w.assign[(i % k) * c + i / k]).collect();
-        let fw = crate::kernels::vlad::VladWeights {
+        let fw = super::super::VladWeights {
             assign: &assign,
             assign_bias: w.assign_bias,
             centroids: w.centroids,
         };
-        crate::kernels::vlad::netvlad(&mut x, n, c, k, false, fw, &mut scratch, &mut out).unwrap();
+        super::super::netvlad(
+            crate::kernels::isa::Kernels::PORTABLE,
+            &mut x,
+            n,
+            c,
+            k,
+            false,
+            fw,
+            &mut scratch,
+            &mut out,
+        )
+        .unwrap();
         out
     }
 
@@ -636,7 +648,7 @@ mod tests {
                 core::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<u8>(), k * c * 4),
             )
         };
-        netvlad_i8(q, n, c, k, features, gates, w, s, o)?;
+        netvlad_i8(Kernels::detect(), q, n, c, k, features, gates, w, s, o)?;
         Ok(out)
     }
 
@@ -751,7 +763,20 @@ mod tests {
         let mut scratch = vec![0u8; 16];
         let mut out = vec![0u8; k * c * 4];
         let bad_unit = Err(Error::BadGraph);
-        let mut call = |q: &[i8], n| netvlad_i8(q, n, c, k, f, None, w, &mut scratch, &mut out);
+        let mut call = |q: &[i8], n| {
+            netvlad_i8(
+                Kernels::detect(),
+                q,
+                n,
+                c,
+                k,
+                f,
+                None,
+                w,
+                &mut scratch,
+                &mut out,
+            )
+        };
         assert_eq!(call(&t.q, n), bad_unit);
         assert_eq!(call(&[], 0), bad_unit);
         assert_eq!(call(&t.q, usize::MAX), bad_unit);

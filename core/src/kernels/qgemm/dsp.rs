@@ -1,5 +1,5 @@
 //! Int8 GEMM micro-kernels for Cortex-M cores with the DSP extension
-//! (ARMv7E-M: Cortex-M4, M7), the `kernel` of [`super::int8`]'s blocked
+//! (ARMv7E-M: Cortex-M4, M7), the base kernel of [`super`]'s blocked
 //! driver on those targets. Same interface as its portable kernel
 //! (`MR`, `NR`, `NR1`, `NAME`, `column_offset`, `tile`).
 //!
@@ -40,7 +40,7 @@
 // Host test builds compile the module only for its unit tests.
 #![cfg_attr(not(panoloc_arm_dsp), allow(dead_code))]
 
-use super::int8::Requant;
+use crate::kernels::requant::Requant;
 
 /// Rows of `a` per tile.
 pub const MR: usize = 2;
@@ -60,7 +60,7 @@ pub fn column_offset(_b_row: &[i8]) -> i32 {
 
 /// The output stage without residual over a row, `out[j] =
 /// clamp(zero_point + MultiplyByQuantizedMultiplier(acc[j], rq[j]), min,
-/// max)`, bit-identical to `super::int8`'s (TFLite's) for valid
+/// max)`, bit-identical to [`crate::kernels::requant`]'s (TFLite's) for valid
 /// requantizations (`multiplier >= 0`, `shift` in `-31 ..= 30`, as the GEMMs
 /// check) in 32-bit arithmetic: `SaturatingRoundingDoublingHighMul` is one
 /// `SMULL` with a constant 64-bit shift (it cannot saturate for
@@ -96,7 +96,7 @@ const KC: usize = 512;
 const NB: usize = 128;
 
 /// The driver of this kernel for `m >= 2` (same contract as the generic
-/// `super::int8` driver: calls `emit(i, j0, acc)` with `acc[jj]` =
+/// [`super`] driver: calls `emit(i, j0, acc)` with `acc[jj]` =
 /// `bias[j0 + jj] + sum_p a[i][p] * b[j0 + jj][p]`, wrapping, for every row
 /// `i` and column block `j0`; shapes already checked).
 ///
@@ -583,7 +583,7 @@ mod tests {
     /// (`multiply_by_quantized_multiplier`, saturating zero point, clamp).
     #[test]
     fn requant32_equals_tflite_form() {
-        use crate::kernels::int8::multiply_by_quantized_multiplier;
+        use crate::kernels::requant::multiply_by_quantized_multiplier;
         let mut rng = Rng(0x2468_ace1);
         for i in 0..300_000u32 {
             let x = match i % 5 {

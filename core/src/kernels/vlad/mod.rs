@@ -1,10 +1,14 @@
 //! NetVLAD aggregation, shared by the image NetVLAD and the point branch's
 //! NetVLADLoupe (whose c-major flatten is folded into `hidden1` on the host).
 
-use super::gemm::{gemm, Act};
-use super::vector::{l2_normalize, softmax};
+pub mod int8;
+pub mod sums;
+
 use crate::error::{Error, Result};
+use crate::kernels::gemm::{gemm, Act};
+use crate::kernels::isa::Kernels;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
+use crate::kernels::vector::{l2_normalize, softmax};
 
 /// The weights of one NetVLAD layer (always f32: the soft assignment is
 /// sensitive to them, and they are small).
@@ -26,9 +30,12 @@ pub struct VladWeights<'a> {
 /// ```
 ///
 /// then each row of `V` L2-normalised, then all of it. `out` is `V`,
-/// `[k][c]`. `scratch` holds `2 * n * k + k` floats.
+/// `[k][c]`. `scratch` holds `2 * n * k + k` floats. Both products run
+/// [`gemm`] in the variant `kernels` names.
 #[allow(clippy::too_many_arguments)]
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn netvlad(
+    kernels: Kernels,
     x: &mut [f32],
     n: usize,
     c: usize,
@@ -56,6 +63,7 @@ pub fn netvlad(
         rows_mut(x, c_nz).for_each(l2_normalize);
     }
     gemm(
+        kernels,
         n,
         c,
         k,
@@ -79,7 +87,7 @@ pub fn netvlad(
         }
     }
     let x: &[f32] = x;
-    gemm(k, n, c, soft_t, x, None, None, Act::None, out)?;
+    gemm(kernels, k, n, c, soft_t, x, None, None, Act::None, out)?;
     for ((row, centroid), &m) in rows_mut(out, c_nz)
         .zip(rows(weights.centroids, c_nz))
         .zip(mass.iter())
