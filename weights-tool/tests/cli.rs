@@ -1106,4 +1106,16 @@ fn bench_reports_consistent_times_and_inspect_figures() {
     assert!(kernel.starts_with("portable (int8 gemm "), "{kernel}");
     let err = run_err(&["bench", s(&points), "--isa", "mmx"]);
     assert!(err.contains("avx512-vnni"), "{err}");
+    // Every variant runs where the CPU has it and is refused with
+    // `Error::UnsupportedIsa` where it lacks it (the x86 ones on AArch64).
+    for isa in panoloc::Isa::ALL {
+        let args = ["bench", s(&points), "--iters", "1", "--isa", isa.name()];
+        if isa.is_supported() {
+            run_ok(&args);
+        } else {
+            let err = run_err(&args);
+            let want = panoloc::Error::UnsupportedIsa.as_str();
+            assert!(err.contains(want), "{}: {err}", isa.name());
+        }
+    }
 }
