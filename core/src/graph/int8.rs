@@ -5,9 +5,10 @@ use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sam
 use crate::error::{Error, Result};
 use crate::format::DType;
 use crate::kernels::bytes::{cast, cast_mut};
+use crate::kernels::gather::gather_int8_patches;
 use crate::kernels::gemm::Act;
 use crate::kernels::isa::Kernels;
-use crate::kernels::pool::max_pool_row_i8;
+use crate::kernels::pool::{bilinear_max_pool_row_int8, max_pool_row_i8};
 use crate::kernels::qgemm::{gemm_i8, gemm_i8_i32};
 use crate::kernels::quantize::{dequantize, quantize};
 use crate::kernels::requant::{OutputStage, Requant, Residual};
@@ -555,25 +556,7 @@ impl QOp<'_> {
                 };
                 for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
                     sampler.conv_row(geom, ho, out_w, idx)?;
-                    #[cfg(target_arch = "arm")]
-                    crate::kernels::gather_fixed_c::gather_patches_i8_fixed(
-                        src,
-                        cin,
-                        idx,
-                        taps,
-                        channel_fill,
-                        fill,
-                        patch,
-                    )?;
-                    #[cfg(not(target_arch = "arm"))]
-                    match channel_fill {
-                        Some(f) => crate::kernels::gather::gather_patches_filled(
-                            src, cin, idx, taps, f, patch,
-                        )?,
-                        None => crate::kernels::gather::gather_patches_i8(
-                            src, cin, idx, taps, fill, patch,
-                        )?,
-                    }
+                    gather_int8_patches(src, cin, idx, taps, channel_fill, fill, patch)?;
                     let residual = match residual {
                         Some(_) => Some(Residual {
                             values: res
@@ -620,12 +603,7 @@ impl QOp<'_> {
                         out_row,
                         |idx, out| max_pool_row_i8(src, c, idx, taps, out),
                         |samples, out| {
-                            #[cfg(target_arch = "arm")]
-                            let pool =
-                                crate::kernels::bilinear_pool_i8::bilinear_max_pool_row_i8_flat;
-                            #[cfg(not(target_arch = "arm"))]
-                            let pool = crate::kernels::pool::bilinear_max_pool_row_i8;
-                            pool(src, c, zero_point, samples, taps, out)
+                            bilinear_max_pool_row_int8(src, c, zero_point, samples, taps, out)
                         },
                     )?;
                 }

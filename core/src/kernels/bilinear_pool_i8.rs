@@ -1,12 +1,12 @@
 //! The spherical bilinear max-pool on int8 in a form with a straight channel
 //! loop (no per-channel bounds checks or branches), for cores where those
 //! dominate (Cortex-M). Bit-identical to
-//! [`super::pool::bilinear_max_pool_row_i8`]; the graph uses it on
-//! `target_arch = "arm"`.
+//! [`super::pool::bilinear_max_pool_row_i8`];
+//! [`super::pool::bilinear_max_pool_row_int8`] uses it on `target_arch = "arm"`.
 
 use crate::error::{Error, Result};
 use crate::kernels::pool::q15_weight;
-use crate::sphere::{BilinearTap, OUTSIDE};
+use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
 /// One output row of the spherical bilinear max-pool on int8, same contract
 /// and results as [`super::pool::bilinear_max_pool_row_i8`]: tap value

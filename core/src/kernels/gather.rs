@@ -155,6 +155,38 @@ pub fn gather_patches_i8(
     Ok(())
 }
 
+/// The int8 patch matrix of one output row as the int8 convolution builds
+/// it: [`gather_patches_filled`] with `channel_fill` (`c` values) where the
+/// index is [`OUTSIDE`], else [`gather_patches_i8`] with `fill`. On Cortex-M
+/// (`target_arch = "arm"`) the same results come from the fixed-channel
+/// copies of `kernels::gather_fixed_c`, which make no `memcpy` call per tap.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+pub fn gather_int8_patches(
+    src: &[i8],
+    c: usize,
+    idx: &[u32],
+    taps: usize,
+    channel_fill: Option<&[i8]>,
+    fill: i8,
+    patch: &mut [i8],
+) -> Result<()> {
+    #[cfg(target_arch = "arm")]
+    return super::gather_fixed_c::gather_patches_i8_fixed(
+        src,
+        c,
+        idx,
+        taps,
+        channel_fill,
+        fill,
+        patch,
+    );
+    #[cfg(not(target_arch = "arm"))]
+    match channel_fill {
+        Some(f) => gather_patches_filled(src, c, idx, taps, f, patch),
+        None => gather_patches_i8(src, c, idx, taps, fill, patch),
+    }
+}
+
 /// The `c` channels of pixel `index`, or [`Error::BadGraph`].
 #[cfg_attr(target_arch = "x86_64", inline(always))]
 pub(crate) fn pixel(src: &[i8], index: u32, c: usize) -> Result<&[i8]> {

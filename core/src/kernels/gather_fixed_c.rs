@@ -2,11 +2,11 @@
 //! cores where a `memcpy` call per tap costs more than the copy (Cortex-M:
 //! a 7x7 stem over RGB copies 3 bytes per tap). Same results as
 //! [`super::gather::gather_patches_i8`] and
-//! [`super::gather::gather_patches_filled`]; the graph uses it on
-//! `target_arch = "arm"`.
+//! [`super::gather::gather_patches_filled`];
+//! [`super::gather::gather_int8_patches`] uses it on `target_arch = "arm"`.
 
 use crate::error::{Error, Result};
-use crate::sphere::OUTSIDE;
+use crate::kernels::taps::OUTSIDE;
 
 /// The patch matrix of one output row: `patch[wo][t * c + ch]` =
 /// `src[idx[t * out_w + wo] * c + ch]`, or the fill where the index is
