@@ -256,34 +256,40 @@ impl Sampler<'_> {
         }
     }
 
-    /// One output row of a max-pool: `plain` gets the tap indices, `bilinear`
-    /// the tap samples, both decoded into `scratch`.
-    #[allow(clippy::too_many_arguments)]
+    /// The taps of output row `ho` of a max-pool, decoded into `scratch`.
+    /// The caller runs the pool itself: a closure passed in here would be
+    /// compiled apart from [`run_op`]'s per-CPU code (closures do not inherit
+    /// `target_feature`), which cost the int8 bilinear pool 5x on x86-64.
     #[cfg_attr(target_arch = "x86_64", inline(always))]
-    fn pool_row<T>(
+    fn pool_row<'s>(
         &self,
         geom: SphereGeom,
         ho: usize,
         out_w: usize,
-        scratch: &mut [u8],
-        out_row: &mut [T],
-        plain: impl FnOnce(&[u32], &mut [T]) -> Result<()>,
-        bilinear: impl FnOnce(&[BilinearTap], &mut [T]) -> Result<()>,
-    ) -> Result<()> {
+        scratch: &'s mut [u8],
+    ) -> Result<PoolTaps<'s>> {
         match *self {
             Sampler::Plain { pad } => {
                 let idx: &mut [u32] = cast_mut(scratch)?;
                 plain_row_indices(geom.h, geom.w, geom.k, geom.stride, pad, ho, out_w, idx)?;
-                plain(idx, out_row)
+                Ok(PoolTaps::Plain(idx))
             }
             Sampler::Bilinear(table) => {
                 let samples: &mut [BilinearTap] = cast_mut(scratch)?;
                 table.fill_row(ho, samples)?;
-                bilinear(samples, out_row)
+                Ok(PoolTaps::Bilinear(samples))
             }
             Sampler::Nearest(_) => Err(Error::BadGraph),
         }
     }
+}
+
+/// The decoded taps of one max-pool output row ([`Sampler::pool_row`]).
+enum PoolTaps<'s> {
+    /// The input pixel of every tap (`idx[t * out_w + wo]`).
+    Plain(&'s [u32]),
+    /// The bilinear samples of every tap, in the same order.
+    Bilinear(&'s [BilinearTap]),
 }
 
 /// A decoded, validated op.
@@ -948,15 +954,12 @@ fn run_op_body(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
             let taps = geom.taps();
             let (out_w, row_width) = output_rows(dst.len(), c, sampler.out_size(geom)?.0)?;
             for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
-                sampler.pool_row(
-                    geom,
-                    ho,
-                    out_w,
-                    scratch,
-                    out_row,
-                    |idx, out| max_pool_row(src, c, idx, taps, out),
-                    |samples, out| bilinear_max_pool_row(src, c, samples, taps, out),
-                )?;
+                match sampler.pool_row(geom, ho, out_w, scratch)? {
+                    PoolTaps::Plain(idx) => max_pool_row(src, c, idx, taps, out_row)?,
+                    PoolTaps::Bilinear(samples) => {
+                        bilinear_max_pool_row(src, c, samples, taps, out_row)?
+                    }
+                }
             }
             Ok(())
         }

@@ -1,14 +1,17 @@
 //! The int8 ops of the op list: decoding, validation and execution (the
 //! records are documented in [`crate::graph`], section "Int8 ops").
 
-use super::{align_up, carve, flag, opcode, output_rows, prod, Graph, Region, Sampler, NONE};
+use super::{
+    align_up, carve, flag, opcode, output_rows, prod, Graph, PoolTaps, Region, Sampler, NONE,
+};
 use crate::error::{Error, Result};
 use crate::format::DType;
+use crate::kernels::bilinear_pool_i8::bilinear_max_pool_row_i8_flat;
 use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::gather_int8_patches;
 use crate::kernels::gemm::Act;
 use crate::kernels::isa::Kernels;
-use crate::kernels::pool::{bilinear_max_pool_row_int8, max_pool_row_i8};
+use crate::kernels::pool::max_pool_row_i8;
 use crate::kernels::qgemm::{gemm_i8, gemm_i8_i32};
 use crate::kernels::quantize::{dequantize, quantize};
 use crate::kernels::requant::{OutputStage, Requant, Residual};
@@ -595,17 +598,12 @@ impl QOp<'_> {
                 let taps = geom.taps();
                 let (out_w, row_width) = output_rows(dst.len(), c, sampler.out_size(geom)?.0)?;
                 for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
-                    sampler.pool_row(
-                        geom,
-                        ho,
-                        out_w,
-                        scratch,
-                        out_row,
-                        |idx, out| max_pool_row_i8(src, c, idx, taps, out),
-                        |samples, out| {
-                            bilinear_max_pool_row_int8(src, c, zero_point, samples, taps, out)
-                        },
-                    )?;
+                    match sampler.pool_row(geom, ho, out_w, scratch)? {
+                        PoolTaps::Plain(idx) => max_pool_row_i8(src, c, idx, taps, out_row)?,
+                        PoolTaps::Bilinear(samples) => bilinear_max_pool_row_i8_flat(
+                            src, c, zero_point, samples, taps, out_row,
+                        )?,
+                    }
                 }
                 Ok(())
             }

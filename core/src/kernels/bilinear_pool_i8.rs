@@ -1,8 +1,9 @@
 //! The spherical bilinear max-pool on int8 in a form with a straight channel
-//! loop (no per-channel bounds checks or branches), for cores where those
-//! dominate (Cortex-M). Bit-identical to
-//! [`super::pool::bilinear_max_pool_row_i8`];
-//! [`super::pool::bilinear_max_pool_row_int8`] uses it on `target_arch = "arm"`.
+//! loop (no per-channel bounds checks or branches), the form the int8 graph
+//! runs on every target: Cortex-M has no branches per channel, and LLVM
+//! vectorises the loop (on x86-64 the AVX2 build runs it about 5x faster
+//! than the reference form). Bit-identical to the reference
+//! [`super::pool::bilinear_max_pool_row_i8`].
 
 use crate::error::{Error, Result};
 use crate::kernels::pool::q15_weight;
@@ -17,6 +18,7 @@ use crate::kernels::taps::{BilinearTap, OUTSIDE};
 /// Computed as `sum_n w_n * q_n - z * sum_n w_n` (exact in `i32`: `|w_n| <=
 /// 2^15`), with an outside neighbour read from an inside one at weight 0 (or,
 /// when all four are outside, the tap value is the constant `clamp(z)`).
+#[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn bilinear_max_pool_row_i8_flat(
     src: &[i8],
     c: usize,

@@ -11,7 +11,6 @@
 //! once.
 
 pub mod align;
-#[cfg(any(target_arch = "arm", test))]
 pub mod bilinear_pool_i8;
 pub(crate) mod bytes;
 pub mod distance;

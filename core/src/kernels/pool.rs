@@ -186,26 +186,6 @@ pub fn bilinear_max_pool_row_i8(
     Ok(())
 }
 
-/// [`bilinear_max_pool_row_i8`] as the int8 graph runs it: on Cortex-M
-/// (`target_arch = "arm"`) the bit-identical straight-loop form of
-/// `kernels::bilinear_pool_i8`, elsewhere that function itself.
-#[cfg_attr(target_arch = "x86_64", inline(always))]
-pub fn bilinear_max_pool_row_int8(
-    src: &[i8],
-    c: usize,
-    zero_point: i32,
-    taps_row: &[BilinearTap],
-    taps: usize,
-    out: &mut [i8],
-) -> Result<()> {
-    #[cfg(target_arch = "arm")]
-    return super::bilinear_pool_i8::bilinear_max_pool_row_i8_flat(
-        src, c, zero_point, taps_row, taps, out,
-    );
-    #[cfg(not(target_arch = "arm"))]
-    bilinear_max_pool_row_i8(src, c, zero_point, taps_row, taps, out)
-}
-
 #[cfg(test)]
 mod tests {
     extern crate std;

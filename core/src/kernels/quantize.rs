@@ -16,8 +16,8 @@ pub fn quantize(x: &[f32], scale: f32, zero_point: i32, out: &mut [i8]) -> Resul
         return Err(Error::BadGraph);
     }
     for (o, &v) in out.iter_mut().zip(x) {
-        let q = round_half_away(v / scale).saturating_add(zero_point);
-        *o = q.clamp(-128, 127) as i8;
+        let q = round_half_away_clamped(v / scale, -128 - zero_point, 127 - zero_point);
+        *o = (q + zero_point) as i8;
     }
     Ok(())
 }
@@ -31,6 +31,31 @@ pub fn round_half_away(y: f32) -> i32 {
     let t = y as i32;
     let frac = y - t as f32;
     t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5))
+}
+
+/// `round_half_away(y).max(lo).min(hi)`, exact for `|lo|, |hi| <= 2^24`,
+/// with a plain float-to-integer conversion, which vectorises where the
+/// saturating `as` of [`round_half_away`] does not (x86-64 converts that
+/// lane by lane): `y` is first limited to `[lo - 1, hi + 1]` (NaN to 0),
+/// which leaves the result unchanged since rounding is monotonic.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+pub fn round_half_away_clamped(y: f32, lo: i32, hi: i32) -> i32 {
+    // Within +-2^30 whatever the bounds, so the conversion below is sound.
+    const LIMIT: f32 = 1_073_741_824.0;
+    let below = (lo as f32 - 1.0).max(-LIMIT);
+    let above = (hi as f32 + 1.0).min(LIMIT);
+    let y = if y.is_nan() {
+        0.0
+    } else {
+        y.max(below).min(above)
+    };
+    // SAFETY: `y` is finite and within +-2^30, so it is representable in
+    // `i32` (the condition of `to_int_unchecked`).
+    let t: i32 = unsafe { y.to_int_unchecked() };
+    let frac = y - t as f32;
+    (t + i32::from(frac >= 0.5) - i32::from(frac <= -0.5))
+        .max(lo)
+        .min(hi)
 }
 
 /// Dequantizes `out[i] = scale * (q[i] - zero_point)` (one `f32` rounding).
@@ -131,5 +156,54 @@ mod tests {
         for y in specials {
             assert_eq!(round_half_away(y), libm::roundf(y) as i32, "{y}");
         }
+    }
+
+    #[test]
+    fn round_half_away_clamped_equals_round_then_clamp() {
+        let mut seed = 0x9e37_79b9u32;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            seed
+        };
+        let bounds = [
+            (-128, 127),
+            (-255, 0),
+            (0, 255),
+            (-32767, 32767),
+            (0, 65535),
+            (-(1 << 24), 1 << 24),
+            (5, 5),
+        ];
+        for (lo, hi) in bounds {
+            for i in 0..100_000 {
+                let y = match i % 3 {
+                    0 => f32::from_bits(next()),
+                    1 => (next() as i32 >> 12) as f32 * 0.25,
+                    _ => (next() as i32 >> 20) as f32 + 0.5,
+                };
+                let want = round_half_away(y).clamp(lo, hi);
+                assert_eq!(
+                    round_half_away_clamped(y, lo, hi),
+                    want,
+                    "{y} in {lo}..={hi}"
+                );
+            }
+            for y in [
+                f32::NAN,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                lo as f32 - 0.5,
+                hi as f32 + 0.5,
+            ] {
+                assert_eq!(
+                    round_half_away_clamped(y, lo, hi),
+                    round_half_away(y).clamp(lo, hi)
+                );
+            }
+        }
+        // Bounds beyond the exact range never make it unsound.
+        assert_eq!(round_half_away_clamped(3e9, i32::MIN, i32::MAX), 1 << 30);
     }
 }

@@ -407,6 +407,10 @@ trait MicroKernel {
     const NAME: &'static str;
     /// Largest `k` of the kernel's own small-`k` driver (0: none).
     const SMALL_K_MAX: usize = 0;
+    /// Fewest rows of `a` for which the small-`k` driver runs: it packs all
+    /// of `b` first, which costs as much as the product itself when `a` has
+    /// a row or two (a transform net's `1 x 256 x 4096` layer took 0.8 ms).
+    const SMALL_K_MIN_ROWS: usize = 0;
 
     /// The module's `column_offset`.
     fn column_offset(b_row: &[i8]) -> i32;
@@ -492,6 +496,7 @@ struct Vnni;
 impl MicroKernel for Vnni {
     const NAME: &'static str = vnni::NAME;
     const SMALL_K_MAX: usize = vnni::SMALL_K_MAX;
+    const SMALL_K_MIN_ROWS: usize = vnni::SMALL_K_MIN_ROWS;
 
     #[inline(always)]
     fn column_offset(b_row: &[i8]) -> i32 {
@@ -559,7 +564,7 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
     bias: &[i32],
     mut emit: impl FnMut(usize, usize, &[i32]),
 ) {
-    if K::SMALL_K_MAX > 0 && k <= K::SMALL_K_MAX {
+    if K::SMALL_K_MAX > 0 && k <= K::SMALL_K_MAX && m >= K::SMALL_K_MIN_ROWS {
         // SAFETY: the caller guarantees `K`'s features.
         unsafe { K::drive_small_k(m, k, n, a, b, bias, emit) };
         return;

@@ -23,6 +23,9 @@ pub const NAME: &str = "avx512vnni";
 
 /// Largest `k` of the packed small-`k` path.
 pub const SMALL_K_MAX: usize = 256;
+/// Fewest rows of `a` for the small-`k` path: one full `PR`-row tile
+/// (packing `b` is not repaid by fewer).
+pub const SMALL_K_MIN_ROWS: usize = PR;
 /// Columns per packed panel (two vectors).
 const PW: usize = 32;
 /// Rows per small-`k` tile.

@@ -60,7 +60,7 @@ use crate::error::{Error, Result};
 use crate::kernels::align::align_up;
 use crate::kernels::bytes::cast_mut;
 use crate::kernels::isa::Kernels;
-use crate::kernels::quantize::round_half_away;
+use crate::kernels::quantize::round_half_away_clamped;
 use crate::kernels::rows::{nonzero, rows, rows_mut};
 use crate::kernels::vector::{l2_normalize, sigmoid};
 
@@ -449,7 +449,7 @@ pub fn netvlad_i8(
         *st = if ok { max / f32::from(limit) } else { 0.0 };
         let lim = i32::from(limit);
         for ((d, &w), &uv) in dst.iter_mut().zip(row).zip(u.iter()) {
-            *d = round_half_away(uv * w * inv).clamp(-lim, lim) as i16;
+            *d = round_half_away_clamped(uv * w * inv, -lim, lim) as i16;
         }
         let b0 = weights.assign_bias.and_then(|b| b.get(j)).copied();
         *b = b0.unwrap_or(0.0) + dot(o, row);
@@ -487,7 +487,7 @@ pub fn netvlad_i8(
             .zip(step.iter())
             .zip(mass.iter_mut())
         {
-            let w = round_half_away(a * r).clamp(0, i32::from(A_MAX));
+            let w = round_half_away_clamped(a * r, 0, i32::from(A_MAX));
             *d = w as u16;
             *m += i64::from(w);
         }
