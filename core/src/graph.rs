@@ -84,6 +84,39 @@ pub const NONE: u32 = u32::MAX;
 /// Largest dimension accepted in an op record (products are checked too).
 pub const MAX_DIM: usize = 1 << 26;
 
+/// The words of an op record, by index (the table above): the loader and
+/// the writer name them only through these.
+pub mod word {
+    /// Opcode ([`super::opcode`]).
+    pub const OPCODE: usize = 0;
+    /// Flags ([`super::flag`]).
+    pub const FLAGS: usize = 1;
+    /// Arena byte offset of the source tensor.
+    pub const SRC: usize = 2;
+    /// Arena byte offset of the destination tensor.
+    pub const DST: usize = 3;
+    /// Arena byte offset of the op's scratch, or [`super::NONE`].
+    pub const SCRATCH: usize = 4;
+    /// Arena byte offset of the extra input (residual, transform matrix), or [`super::NONE`].
+    pub const AUX: usize = 5;
+    /// The first of the four dims `d0..d3` (`DIMS + i` is `d_i`).
+    pub const DIMS: usize = 6;
+    /// The number of dims words.
+    pub const DIM_COUNT: usize = 4;
+    /// Geometry: `k | stride << 8 | pad << 16` (conv, pool).
+    pub const GEOMETRY: usize = 10;
+    /// Section index `s0` (the weights, mostly).
+    pub const S0: usize = 11;
+    /// Section index `s1` (the bias, mostly).
+    pub const S1: usize = 12;
+    /// Section index `s2` (a rows table, centroids or a fill).
+    pub const S2: usize = 13;
+    /// Section index `s3` (exceptions table).
+    pub const S3: usize = 14;
+    /// Int8 ops: the parameter section; float ops: reserved, 0.
+    pub const QPARAMS: usize = 15;
+}
+
 /// Op codes (word 0).
 pub mod opcode {
     /// Convolution.
@@ -177,7 +210,7 @@ impl OpRecord {
     }
 
     fn dim(&self, i: usize) -> Result<usize> {
-        let d = self.0[6 + i] as usize;
+        let d = self.0[word::DIMS + i] as usize;
         if d == 0 || d > MAX_DIM {
             return Err(Error::BadGraph);
         }
@@ -532,7 +565,7 @@ impl<'a> Graph<'a> {
     }
 
     fn geom(&self, r: &OpRecord) -> Result<SphereGeom> {
-        let g = r.0[10];
+        let g = r.0[word::GEOMETRY];
         let geom = SphereGeom {
             h: r.dim(0)?,
             w: r.dim(1)?,
@@ -546,9 +579,9 @@ impl<'a> Graph<'a> {
     }
 
     fn sampler(&self, r: &OpRecord, geom: SphereGeom, nearest: bool) -> Result<Sampler<'a>> {
-        let pad = ((r.0[10] >> 16) & 0xFF) as usize;
-        if r.0[1] & flag::SPHERICAL == 0 {
-            if pad >= geom.k || r.0[13] != NONE || r.0[14] != NONE {
+        let pad = ((r.0[word::GEOMETRY] >> 16) & 0xFF) as usize;
+        if r.0[word::FLAGS] & flag::SPHERICAL == 0 {
+            if pad >= geom.k || r.0[word::S2] != NONE || r.0[word::S3] != NONE {
                 return Err(Error::BadGraph);
             }
             return Ok(Sampler::Plain { pad });
@@ -556,12 +589,12 @@ impl<'a> Graph<'a> {
         if pad != 0 {
             return Err(Error::BadGraph);
         }
-        let rows = self.typed::<u32>(r.0[13], DType::U32)?;
+        let rows = self.typed::<u32>(r.0[word::S2], DType::U32)?;
         if nearest {
-            let exceptions = self.typed::<u16>(r.0[14], DType::U16)?;
+            let exceptions = self.typed::<u16>(r.0[word::S3], DType::U16)?;
             Ok(Sampler::Nearest(NearestTable::new(geom, rows, exceptions)?))
         } else {
-            if r.0[14] != NONE {
+            if r.0[word::S3] != NONE {
                 return Err(Error::BadGraph);
             }
             Ok(Sampler::Bilinear(BilinearTable::new(geom, rows)?))
@@ -575,7 +608,7 @@ impl<'a> Graph<'a> {
         if opcode::since(code) > self.blob.header().version {
             return Err(Error::BadGraph);
         }
-        if code <= opcode::GATING && r.0[15] != 0 {
+        if code <= opcode::GATING && r.0[word::QPARAMS] != 0 {
             return Err(Error::BadGraph);
         }
         let act = match flags & (flag::RELU | flag::SIGMOID) {
@@ -617,8 +650,8 @@ impl<'a> Graph<'a> {
                     cin,
                     cout,
                     sampler,
-                    weight: self.weights(r.0[11], prod(&[taps, cin, cout])?)?,
-                    bias: self.f32s(r.0[12], cout)?,
+                    weight: self.weights(r.0[word::S0], prod(&[taps, cin, cout])?)?,
+                    bias: self.f32s(r.0[word::S1], cout)?,
                     act,
                 }
             }
@@ -647,8 +680,8 @@ impl<'a> Graph<'a> {
                     rows,
                     inp,
                     out,
-                    weight: self.weights(r.0[11], prod(&[inp, out])?)?,
-                    bias: self.opt_f32s(r.0[12], out)?,
+                    weight: self.weights(r.0[word::S0], prod(&[inp, out])?)?,
+                    bias: self.opt_f32s(r.0[word::S1], out)?,
                     act,
                 }
             }
@@ -680,8 +713,8 @@ impl<'a> Graph<'a> {
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     c,
                     hidden,
-                    fc1: self.weights(r.0[11], prod(&[c, hidden])?)?,
-                    fc2: self.weights(r.0[12], prod(&[hidden, c])?)?,
+                    fc1: self.weights(r.0[word::S0], prod(&[c, hidden])?)?,
+                    fc2: self.weights(r.0[word::S1], prod(&[hidden, c])?)?,
                 }
             }
             opcode::NETVLAD => {
@@ -695,9 +728,9 @@ impl<'a> Graph<'a> {
                     k,
                     normalize: flags & flag::NORMALIZE_INPUT != 0,
                     weights: VladWeights {
-                        assign: self.f32s(r.0[11], prod(&[c, k])?)?,
-                        assign_bias: self.opt_f32s(r.0[12], k)?,
-                        centroids: self.f32s(r.0[13], prod(&[k, c])?)?,
+                        assign: self.f32s(r.0[word::S0], prod(&[c, k])?)?,
+                        assign_bias: self.opt_f32s(r.0[word::S1], k)?,
+                        centroids: self.f32s(r.0[word::S2], prod(&[k, c])?)?,
                     },
                 }
             }
@@ -708,8 +741,8 @@ impl<'a> Graph<'a> {
                     dst: self.region(dst, f32_bytes(d)?)?,
                     scratch: self.region(scratch, scratch_bytes(&r)?)?,
                     d,
-                    weight: self.weights(r.0[11], prod(&[d, d])?)?,
-                    bias: self.f32s(r.0[12], d)?,
+                    weight: self.weights(r.0[word::S0], prod(&[d, d])?)?,
+                    bias: self.f32s(r.0[word::S1], d)?,
                 }
             }
             _ => Op::Int8(self.int8_op(&r, act)?),
@@ -724,7 +757,7 @@ impl<'a> Graph<'a> {
 pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
     let words = &r.0;
     let geom = || -> Result<(usize, usize)> {
-        let g = words[10];
+        let g = words[word::GEOMETRY];
         let (w, k, stride, pad) = (
             r.dim(1)?,
             (g & 0xFF) as usize,
@@ -734,14 +767,14 @@ pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
         if k == 0 || stride == 0 {
             return Err(Error::BadGraph);
         }
-        let out_w = if words[1] & flag::SPHERICAL != 0 {
+        let out_w = if words[word::FLAGS] & flag::SPHERICAL != 0 {
             w.div_ceil(stride)
         } else {
             (w + 2 * pad).checked_sub(k).ok_or(Error::BadGraph)? / stride + 1
         };
         Ok((k * k, out_w))
     };
-    match words[0] {
+    match words[word::OPCODE] {
         opcode::CONV => {
             let (taps, out_w) = geom()?;
             Ok(align_up(f32_bytes(prod(&[taps, out_w])?)?)
@@ -749,7 +782,7 @@ pub fn scratch_bytes(r: &OpRecord) -> Result<usize> {
         }
         opcode::MAX_POOL => {
             let (taps, out_w) = geom()?;
-            let per_tap = if words[1] & flag::SPHERICAL != 0 {
+            let per_tap = if words[word::FLAGS] & flag::SPHERICAL != 0 {
                 core::mem::size_of::<BilinearTap>()
             } else {
                 4

@@ -10,7 +10,7 @@ use panoloc::format::{self, field, DType, Precision, ALIGN, HEADER_BYTES, SECTIO
 /// `ALIGN`).
 const SECTION_ALIGN: usize = panoloc::aligned::ALIGN;
 const _: () = assert!(SECTION_ALIGN.is_multiple_of(ALIGN));
-use panoloc::graph::{flag, opcode, scratch_bytes, OpRecord, NONE, QPARAM_HEAD};
+use panoloc::graph::{flag, opcode, scratch_bytes, word, OpRecord, NONE, QPARAM_HEAD};
 use panoloc::kernels::gemm::Act;
 
 use crate::network::{DenseOutput, Layer, Network, QParams, QWeights, Sampling, Window};
@@ -200,9 +200,13 @@ fn spherical(win: &Window) -> bool {
 /// Sets the dims words 6..=9 of an op record (unused ones 0).
 fn dims(w: &mut [u32; 16], d: &[usize]) -> Result<()> {
     for (i, &v) in d.iter().enumerate() {
-        w[6 + i] = u32_field(v, "an op dimension")?;
+        w[word::DIMS + i] = u32_field(v, "an op dimension")?;
     }
-    for slot in w.iter_mut().take(10).skip(6 + d.len()) {
+    for slot in w
+        .iter_mut()
+        .take(word::DIMS + word::DIM_COUNT)
+        .skip(word::DIMS + d.len())
+    {
         *slot = 0;
     }
     Ok(())
@@ -211,8 +215,8 @@ fn dims(w: &mut [u32; 16], d: &[usize]) -> Result<()> {
 /// One op record without arena offsets (words 2..=5 are filled by the planner).
 fn record(layer: &Layer, s: &mut Sections) -> Result<OpRecord> {
     let mut w = [NONE; 16];
-    w[15] = 0;
-    w[10] = 0;
+    w[word::QPARAMS] = 0;
+    w[word::GEOMETRY] = 0;
     let int8 = matches!(
         layer,
         Layer::ConvI8 { .. }
@@ -244,30 +248,30 @@ fn float_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()>
             residual,
             ..
         } => {
-            w[0] = opcode::CONV;
-            w[1] = if *relu { flag::RELU } else { 0 }
+            w[word::OPCODE] = opcode::CONV;
+            w[word::FLAGS] = if *relu { flag::RELU } else { 0 }
                 | if residual.is_some() {
                     flag::RESIDUAL
                 } else {
                     0
                 };
             dims(w, &[win.h, win.w, *cin, *cout])?;
-            w[10] = geometry(win)?;
-            w[11] = s.weights(weight);
-            w[12] = s.f32s(bias);
+            w[word::GEOMETRY] = geometry(win)?;
+            w[word::S0] = s.weights(weight);
+            w[word::S1] = s.f32s(bias);
             if spherical(win) {
-                w[1] |= flag::SPHERICAL;
-                (w[13], w[14]) = s.tables(win, true)?;
+                w[word::FLAGS] |= flag::SPHERICAL;
+                (w[word::S2], w[word::S3]) = s.tables(win, true)?;
             }
         }
         Layer::MaxPool { win, c, .. } => {
-            w[0] = opcode::MAX_POOL;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::MAX_POOL;
+            w[word::FLAGS] = 0;
             dims(w, &[win.h, win.w, *c])?;
-            w[10] = geometry(win)?;
+            w[word::GEOMETRY] = geometry(win)?;
             if spherical(win) {
-                w[1] |= flag::SPHERICAL;
-                (w[13], _) = s.tables(win, false)?;
+                w[word::FLAGS] |= flag::SPHERICAL;
+                (w[word::S2], _) = s.tables(win, false)?;
             }
         }
         Layer::Dense {
@@ -279,20 +283,20 @@ fn float_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()>
             act,
             ..
         } => {
-            w[0] = opcode::DENSE;
-            w[1] = act_flags(*act);
+            w[word::OPCODE] = opcode::DENSE;
+            w[word::FLAGS] = act_flags(*act);
             dims(w, &[*rows, *inp, *out])?;
-            w[11] = s.weights(weight);
-            w[12] = s.opt_f32s(bias);
+            w[word::S0] = s.weights(weight);
+            w[word::S1] = s.opt_f32s(bias);
         }
         Layer::Transform { rows, d, .. } => {
-            w[0] = opcode::TRANSFORM;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::TRANSFORM;
+            w[word::FLAGS] = 0;
             dims(w, &[*rows, *d])?;
         }
         Layer::MaxRows { rows, c, .. } => {
-            w[0] = opcode::MAX_ROWS;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::MAX_ROWS;
+            w[word::FLAGS] = 0;
             dims(w, &[*rows, *c])?;
         }
         Layer::SqueezeExcite {
@@ -303,11 +307,11 @@ fn float_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()>
             fc2,
             ..
         } => {
-            w[0] = opcode::SQUEEZE_EXCITE;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::SQUEEZE_EXCITE;
+            w[word::FLAGS] = 0;
             dims(w, &[*rows, *c, *hidden])?;
-            w[11] = s.weights(fc1);
-            w[12] = s.weights(fc2);
+            w[word::S0] = s.weights(fc1);
+            w[word::S1] = s.weights(fc2);
         }
         Layer::NetVlad {
             n,
@@ -319,33 +323,33 @@ fn float_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()>
             centroids,
             ..
         } => {
-            w[0] = opcode::NETVLAD;
-            w[1] = if *normalize { flag::NORMALIZE_INPUT } else { 0 };
+            w[word::OPCODE] = opcode::NETVLAD;
+            w[word::FLAGS] = if *normalize { flag::NORMALIZE_INPUT } else { 0 };
             dims(w, &[*n, *c, *k])?;
             // Soft assignment is sensitive to its (alpha-scaled) weights, and
             // they are small: NetVLAD keeps f32 at every precision.
-            w[11] = s.f32s(assign);
-            w[12] = s.opt_f32s(bias);
-            w[13] = s.f32s(centroids);
+            w[word::S0] = s.f32s(assign);
+            w[word::S1] = s.opt_f32s(bias);
+            w[word::S2] = s.f32s(centroids);
         }
         Layer::Gating {
             d, weight, bias, ..
         } => {
-            w[0] = opcode::GATING;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::GATING;
+            w[word::FLAGS] = 0;
             dims(w, &[*d])?;
-            w[11] = s.weights(weight);
-            w[12] = s.f32s(bias);
+            w[word::S0] = s.weights(weight);
+            w[word::S1] = s.f32s(bias);
         }
         Layer::Quantize { len, q, .. } | Layer::Dequantize { len, q, .. } => {
-            w[0] = if matches!(layer, Layer::Quantize { .. }) {
+            w[word::OPCODE] = if matches!(layer, Layer::Quantize { .. }) {
                 opcode::QUANTIZE
             } else {
                 opcode::DEQUANTIZE
             };
-            w[1] = 0;
+            w[word::FLAGS] = 0;
             dims(w, &[*len])?;
-            w[15] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
+            w[word::QPARAMS] = s.params(&[q.zero_point, q.scale.to_bits() as i32], &[]);
         }
         other => anyhow::bail!("`{}` is an int8 op", other.kind()),
     }
@@ -368,22 +372,22 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             residual,
             ..
         } => {
-            w[0] = opcode::CONV_I8;
-            w[1] = if *relu { flag::RELU } else { 0 }
+            w[word::OPCODE] = opcode::CONV_I8;
+            w[word::FLAGS] = if *relu { flag::RELU } else { 0 }
                 | if residual.is_some() {
                     flag::RESIDUAL
                 } else {
                     0
                 };
             dims(w, &[win.h, win.w, *cin, *cout])?;
-            w[10] = geometry(win)?;
-            w[11] = s.i8s(&weight.values);
-            w[12] = s.i32s(&quantize_bias(bias, *input, weight, win.k * win.k * cin));
+            w[word::GEOMETRY] = geometry(win)?;
+            w[word::S0] = s.i8s(&weight.values);
+            w[word::S1] = s.i32s(&quantize_bias(bias, *input, weight, win.k * win.k * cin));
             if spherical(win) {
-                w[1] |= flag::SPHERICAL;
-                (w[13], w[14]) = s.tables(win, true)?;
+                w[word::FLAGS] |= flag::SPHERICAL;
+                (w[word::S2], w[word::S3]) = s.tables(win, true)?;
             } else if let Some(fill) = fill {
-                w[13] = s.i8s(fill);
+                w[word::S2] = s.i8s(fill);
             }
             let (rz, rm, rs) = residual.map_or((0, 0, 0), |(_, r)| {
                 let (m, shift) = quantize_multiplier(r.scale as f64 / output.scale as f64);
@@ -393,7 +397,7 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             let requant = requants(*input, weight, Some(*output));
             // Word 7 (the output scale) is for `inspect`; the kernels do not read it.
             let out_scale = output.scale.to_bits() as i32;
-            w[15] = s.params(
+            w[word::QPARAMS] = s.params(
                 &[
                     input.zero_point,
                     output.zero_point,
@@ -408,15 +412,15 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             );
         }
         Layer::MaxPoolI8 { win, c, q, .. } => {
-            w[0] = opcode::MAX_POOL_I8;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::MAX_POOL_I8;
+            w[word::FLAGS] = 0;
             dims(w, &[win.h, win.w, *c])?;
-            w[10] = geometry(win)?;
+            w[word::GEOMETRY] = geometry(win)?;
             if spherical(win) {
-                w[1] |= flag::SPHERICAL;
-                (w[13], _) = s.tables(win, false)?;
+                w[word::FLAGS] |= flag::SPHERICAL;
+                (w[word::S2], _) = s.tables(win, false)?;
             }
-            w[15] = s.params(&[q.zero_point], &[]);
+            w[word::QPARAMS] = s.params(&[q.zero_point], &[]);
         }
         Layer::DenseI8 {
             rows,
@@ -429,15 +433,15 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             act,
             ..
         } => {
-            w[0] = opcode::DENSE_I8;
-            w[1] = act_flags(*act)
+            w[word::OPCODE] = opcode::DENSE_I8;
+            w[word::FLAGS] = act_flags(*act)
                 | if *output == DenseOutput::F32 {
                     flag::OUTPUT_F32
                 } else {
                     0
                 };
             dims(w, &[*rows, *inp, *out])?;
-            w[11] = s.i8s(&weight.values);
+            w[word::S0] = s.i8s(&weight.values);
             let mut real_bias = bias.clone().unwrap_or_else(|| vec![0.0; *out]);
             if let DenseOutput::Channels(ch) = output {
                 anyhow::ensure!(
@@ -450,7 +454,7 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
                     .zip(ch)
                     .for_each(|(b, &(_, offset))| *b -= offset);
             }
-            w[12] = s.i32s(&quantize_bias(&real_bias, *input, weight, *inp));
+            w[word::S1] = s.i32s(&quantize_bias(&real_bias, *input, weight, *inp));
             let (out_zp, (min, max), requant, out_scale) = match output {
                 DenseOutput::F32 => (0, (-128, 127), requants(*input, weight, None), 0),
                 DenseOutput::Tensor(o) => (
@@ -471,11 +475,11 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
                     (0, (-127, 127), requant, 0)
                 }
             };
-            w[15] = s.params(&[input.zero_point, out_zp, min, max, out_scale], &requant);
+            w[word::QPARAMS] = s.params(&[input.zero_point, out_zp, min, max, out_scale], &requant);
         }
         Layer::MaxRowsI8 { rows, c, .. } => {
-            w[0] = opcode::MAX_ROWS_I8;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::MAX_ROWS_I8;
+            w[word::FLAGS] = 0;
             dims(w, &[*rows, *c])?;
         }
         Layer::GatingI8 {
@@ -485,13 +489,14 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             input,
             ..
         } => {
-            w[0] = opcode::GATING_I8;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::GATING_I8;
+            w[word::FLAGS] = 0;
             dims(w, &[*d])?;
-            w[11] = s.i8s(&weight.values);
-            w[12] = s.i32s(&quantize_bias(bias, *input, weight, *d));
+            w[word::S0] = s.i8s(&weight.values);
+            w[word::S1] = s.i32s(&quantize_bias(bias, *input, weight, *d));
             let requant = requants(*input, weight, None);
-            w[15] = s.params(&[input.zero_point, input.scale.to_bits() as i32], &requant);
+            w[word::QPARAMS] =
+                s.params(&[input.zero_point, input.scale.to_bits() as i32], &requant);
         }
         Layer::SqueezeExciteI8 {
             rows,
@@ -502,12 +507,12 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             features,
             ..
         } => {
-            w[0] = opcode::SQUEEZE_EXCITE_I8;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::SQUEEZE_EXCITE_I8;
+            w[word::FLAGS] = 0;
             dims(w, &[*rows, *c, *hidden])?;
-            w[11] = s.f32s(fc1);
-            w[12] = s.f32s(fc2);
-            w[15] = s.params(&[], &channel_pairs(features, *c)?);
+            w[word::S0] = s.f32s(fc1);
+            w[word::S1] = s.f32s(fc2);
+            w[word::QPARAMS] = s.params(&[], &channel_pairs(features, *c)?);
         }
         Layer::NetVladI8 {
             n,
@@ -519,16 +524,16 @@ fn int8_words(layer: &Layer, s: &mut Sections, w: &mut [u32; 16]) -> Result<()> 
             features,
             ..
         } => {
-            w[0] = opcode::NETVLAD_I8;
-            w[1] = 0;
+            w[word::OPCODE] = opcode::NETVLAD_I8;
+            w[word::FLAGS] = 0;
             dims(w, &[*n, *c, *k])?;
             // The kernel reads the assignment cluster-major.
             let (c, k) = (*c, *k);
             let cluster_major: Vec<f32> = (0..k * c).map(|i| assign[(i % c) * k + i / c]).collect();
-            w[11] = s.f32s(&cluster_major);
-            w[12] = s.opt_f32s(bias);
-            w[13] = s.f32s(centroids);
-            w[15] = s.params(&[], &channel_pairs(features, c)?);
+            w[word::S0] = s.f32s(&cluster_major);
+            w[word::S1] = s.opt_f32s(bias);
+            w[word::S2] = s.f32s(centroids);
+            w[word::QPARAMS] = s.params(&[], &channel_pairs(features, c)?);
         }
         other => anyhow::bail!("`{}` is not an int8 op", other.kind()),
     }
@@ -563,7 +568,7 @@ pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobS
     // The lowest format version that has every op and field of the blob.
     let version = records
         .iter()
-        .map(|r| opcode::since(r.0[0]))
+        .map(|r| opcode::since(r.0[word::OPCODE]))
         .fold(format::MIN_VERSION, u32::max)
         .max(if norm_section != 0 {
             format::NORMALISATION_VERSION
@@ -693,10 +698,10 @@ fn place_ops(net: &Network, arena: &Arena, records: &mut [OpRecord]) {
             Layer::NetVladI8 { src, gates, .. } => (*src, *gates),
             other => (other.reads()[0], None),
         };
-        r.0[2] = arena.offset(src);
-        r.0[3] = arena.offset(layer.writes());
-        r.0[4] = arena.scratch[i].map_or(NONE, |b| arena.offset(b));
-        r.0[5] = aux.map_or(NONE, |b| arena.offset(b));
+        r.0[word::SRC] = arena.offset(src);
+        r.0[word::DST] = arena.offset(layer.writes());
+        r.0[word::SCRATCH] = arena.scratch[i].map_or(NONE, |b| arena.offset(b));
+        r.0[word::AUX] = aux.map_or(NONE, |b| arena.offset(b));
     }
 }
 

@@ -2,7 +2,7 @@
 //! records are documented in [`crate::graph`], section "Int8 ops").
 
 use super::{
-    align_up, carve, flag, opcode, output_rows, prod, Graph, PoolTaps, Region, Sampler, NONE,
+    align_up, carve, flag, opcode, output_rows, prod, word, Graph, PoolTaps, Region, Sampler, NONE,
 };
 use crate::error::{Error, Result};
 use crate::format::DType;
@@ -186,14 +186,14 @@ pub(super) fn scratch_bytes(
     r: &super::OpRecord,
     taps_out_w: impl Fn() -> Result<(usize, usize)>,
 ) -> Result<usize> {
-    match r.0[0] {
+    match r.0[word::OPCODE] {
         opcode::CONV_I8 => {
             let (taps, out_w) = taps_out_w()?;
             Ok(align_up(prod(&[taps, out_w, 4])?) + prod(&[out_w, taps, r.dim(2)?])?)
         }
         opcode::MAX_POOL_I8 => {
             let (taps, out_w) = taps_out_w()?;
-            let per_tap = if r.0[1] & flag::SPHERICAL != 0 {
+            let per_tap = if r.0[word::FLAGS] & flag::SPHERICAL != 0 {
                 core::mem::size_of::<BilinearTap>()
             } else {
                 4
@@ -271,10 +271,10 @@ impl<'a> Graph<'a> {
                 let geom = self.geom(r)?;
                 let (cin, cout) = (r.dim(2)?, r.dim(3)?);
                 // A plain conv may name a per-channel padding fill in word 13.
-                let (fill, table_words) = if flags & flag::SPHERICAL == 0 && r.0[13] != NONE {
+                let (fill, table_words) = if flags & flag::SPHERICAL == 0 && r.0[word::S2] != NONE {
                     let mut rec = *r;
-                    rec.0[13] = NONE;
-                    (Some(self.i8s(r.0[13], cin)?), rec)
+                    rec.0[word::S2] = NONE;
+                    (Some(self.i8s(r.0[word::S2], cin)?), rec)
                 } else {
                     (None, *r)
                 };
@@ -304,10 +304,10 @@ impl<'a> Graph<'a> {
                     cout,
                     sampler,
                     fill,
-                    weight: self.i8s(r.0[11], prod(&[taps, cin, cout])?)?,
-                    bias: self.i32s(r.0[12], cout)?,
+                    weight: self.i8s(r.0[word::S0], prod(&[taps, cin, cout])?)?,
+                    bias: self.i32s(r.0[word::S1], cout)?,
                     params: {
-                        let p = self.params(r.0[15], cout)?;
+                        let p = self.params(r.0[word::QPARAMS], cout)?;
                         p.check_int8_output(residual.is_some())?;
                         p
                     },
@@ -328,13 +328,13 @@ impl<'a> Graph<'a> {
                     geom,
                     c,
                     sampler,
-                    zero_point: self.params(r.0[15], 0)?.zp(0)?,
+                    zero_point: self.params(r.0[word::QPARAMS], 0)?.zp(0)?,
                 }
             }
             opcode::DENSE_I8 => {
                 let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
                 let f32_out = flags & flag::OUTPUT_F32 != 0;
-                let params = self.params(r.0[15], out)?;
+                let params = self.params(r.0[word::QPARAMS], out)?;
                 params.zp(0)?;
                 if !f32_out {
                     params.check_int8_output(false)?;
@@ -349,8 +349,8 @@ impl<'a> Graph<'a> {
                     rows,
                     inp,
                     out,
-                    weight: self.i8s(r.0[11], prod(&[inp, out])?)?,
-                    bias: self.i32s(r.0[12], out)?,
+                    weight: self.i8s(r.0[word::S0], prod(&[inp, out])?)?,
+                    bias: self.i32s(r.0[word::S1], out)?,
                     params,
                     f32_out,
                     act,
@@ -366,7 +366,7 @@ impl<'a> Graph<'a> {
             }
             opcode::QUANTIZE | opcode::DEQUANTIZE => {
                 let len = r.dim(0)?;
-                let p = self.params(r.0[15], 0)?;
+                let p = self.params(r.0[word::QPARAMS], 0)?;
                 let (scale, zero_point) = (p.scale(1)?, p.zp(0)?);
                 let (f, q) = (prod(&[len, 4])?, len);
                 if code == opcode::QUANTIZE {
@@ -387,7 +387,7 @@ impl<'a> Graph<'a> {
             }
             opcode::GATING_I8 => {
                 let d = r.dim(0)?;
-                let params = self.params(r.0[15], d)?;
+                let params = self.params(r.0[word::QPARAMS], d)?;
                 params.zp(0)?;
                 params.scale(1)?;
                 let scratch = self.region(scratch, super::scratch_bytes(r)?)?;
@@ -397,8 +397,8 @@ impl<'a> Graph<'a> {
                     yq: (scratch.0, align_up(d)),
                     acc: (scratch.0 + align_up(d), d * 4),
                     d,
-                    weight: self.i8s(r.0[11], prod(&[d, d])?)?,
-                    bias: self.i32s(r.0[12], d)?,
+                    weight: self.i8s(r.0[word::S0], prod(&[d, d])?)?,
+                    bias: self.i32s(r.0[word::S1], d)?,
                     params,
                 }
             }
@@ -407,8 +407,8 @@ impl<'a> Graph<'a> {
                 if flags != 0
                     || aux != NONE
                     || rows > SE_MAX_ROWS
-                    || r.0[13] != NONE
-                    || r.0[14] != NONE
+                    || r.0[word::S2] != NONE
+                    || r.0[word::S3] != NONE
                 {
                     return Err(Error::BadGraph);
                 }
@@ -419,14 +419,14 @@ impl<'a> Graph<'a> {
                     rows,
                     c,
                     hidden,
-                    fc1: self.f32s(r.0[11], prod(&[c, hidden])?)?,
-                    fc2: self.f32s(r.0[12], prod(&[hidden, c])?)?,
-                    features: self.affine(r.0[15], c)?,
+                    fc1: self.f32s(r.0[word::S0], prod(&[c, hidden])?)?,
+                    fc2: self.f32s(r.0[word::S1], prod(&[hidden, c])?)?,
+                    features: self.affine(r.0[word::QPARAMS], c)?,
                 }
             }
             opcode::NETVLAD_I8 => {
                 let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
-                if flags != 0 || n > VLAD_MAX_POINTS || r.0[14] != NONE {
+                if flags != 0 || n > VLAD_MAX_POINTS || r.0[word::S3] != NONE {
                     return Err(Error::BadGraph);
                 }
                 let gates = if aux == NONE {
@@ -442,11 +442,11 @@ impl<'a> Graph<'a> {
                     n,
                     c,
                     k,
-                    features: self.affine(r.0[15], c)?,
+                    features: self.affine(r.0[word::QPARAMS], c)?,
                     weights: VladI8Weights {
-                        assign: self.f32s(r.0[11], prod(&[k, c])?)?,
-                        assign_bias: self.opt_f32s(r.0[12], k)?,
-                        centroids: self.f32s(r.0[13], prod(&[k, c])?)?,
+                        assign: self.f32s(r.0[word::S0], prod(&[k, c])?)?,
+                        assign_bias: self.opt_f32s(r.0[word::S1], k)?,
+                        centroids: self.f32s(r.0[word::S2], prod(&[k, c])?)?,
                     },
                 }
             }

@@ -31,3 +31,13 @@ pub mod vector;
 pub mod vlad;
 #[cfg(target_arch = "x86_64")]
 mod x86_64;
+
+/// `x`, checked to be `Some` in debug builds: for the lookups that a
+/// kernel's validated shapes guarantee. Release builds keep the caller's
+/// fallback (and no panic path); the tests, which run with debug
+/// assertions, fail on a broken invariant instead of computing with zeros.
+#[inline(always)]
+pub(crate) fn invariant<T>(x: Option<T>) -> Option<T> {
+    debug_assert!(x.is_some(), "a kernel's shape invariant does not hold");
+    x
+}

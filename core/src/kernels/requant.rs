@@ -3,6 +3,9 @@
 //! the exact TFLite functions, their branch-free forms, the residual
 //! epilogue and the SSE2 clamp.
 
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::invariant;
+
 /// A per-channel requantization: the real multiplier is
 /// `multiplier * 2^(shift - 31)`, with `multiplier` in `[2^30, 2^31)` (or 0)
 /// and `shift` in `-31 ..= 30`, as TFLite's `QuantizeMultiplier` produces.
@@ -173,9 +176,9 @@ pub(crate) fn requant_row<const SSE2: bool>(
             _ => 0,
         });
         (
-            out.get_mut(done..).unwrap_or(&mut []),
-            acc.get(done..).unwrap_or(&[]),
-            rq.get(done..).unwrap_or(&[]),
+            invariant(out.get_mut(done..)).unwrap_or(&mut []),
+            invariant(acc.get(done..)).unwrap_or(&[]),
+            invariant(rq.get(done..)).unwrap_or(&[]),
         )
     } else {
         (out, acc, rq)
@@ -297,22 +300,22 @@ pub(crate) fn requant_residual_row<const SSE2: bool>(
         let z = stage.zero_point;
         let done = clamp_rows_sse2(out, stage.min, stage.max, |j| {
             let (x, r, v) = (
-                acc.get(j).copied().unwrap_or(0),
+                invariant(acc.get(j)).copied().unwrap_or(0),
                 rq.get(j).copied().unwrap_or(Requant {
                     multiplier: 0,
                     shift: 0,
                 }),
-                rv.get(j).copied().unwrap_or(0),
+                invariant(rv.get(j)).copied().unwrap_or(0),
             );
             let v = requant_residual_value(x, r, v, rz, rr, z);
             // Saturating to i32 does not change the i8 clamp.
             v.clamp(-(1 << 20), 1 << 20) as i32
         });
         (
-            out.get_mut(done..).unwrap_or(&mut []),
-            acc.get(done..).unwrap_or(&[]),
-            rq.get(done..).unwrap_or(&[]),
-            rv.get(done..).unwrap_or(&[]),
+            invariant(out.get_mut(done..)).unwrap_or(&mut []),
+            invariant(acc.get(done..)).unwrap_or(&[]),
+            invariant(rq.get(done..)).unwrap_or(&[]),
+            invariant(rv.get(done..)).unwrap_or(&[]),
         )
     } else {
         (out, acc, rq, rv)

@@ -24,6 +24,7 @@
 //! up front and a mismatch (or an `m * k` that overflows) is
 //! [`Error::BadGraph`].
 
+use crate::kernels::invariant;
 use core::num::NonZeroUsize;
 
 use crate::error::{Error, Result};
@@ -537,15 +538,15 @@ impl<W: Weight> Args<'_, W> {
             let first = k0 == 0;
             let last = k0 + kc == k;
             // Pack rows k0..k0+kc, columns n0..n0+width of b, zero-padded.
-            let rows = self.b.get(k0 * n..(k0 + kc) * n).unwrap_or(&[]);
+            let rows = invariant(self.b.get(k0 * n..(k0 + kc) * n)).unwrap_or(&[]);
             for (dst, src) in bp.iter_mut().zip(rows_of(rows, n_nz)) {
                 *dst = [0.0; P];
-                let src = src.get(n0..n0 + width).unwrap_or(&[]);
+                let src = invariant(src.get(n0..n0 + width)).unwrap_or(&[]);
                 for (d, s) in dst.iter_mut().zip(src) {
                     *d = s.to_f32();
                 }
             }
-            let bp = bp.get(..kc).unwrap_or(&[]);
+            let bp = invariant(bp.get(..kc)).unwrap_or(&[]);
             let mut m0 = m_lo;
             while m0 < m_hi {
                 let rows = MR.min(m_hi - m0);
@@ -553,13 +554,13 @@ impl<W: Weight> Args<'_, W> {
                 // results are computed but never stored.
                 let a_rows: [&[f32]; MR] = core::array::from_fn(|r| {
                     let i = m0 + r.min(rows - 1);
-                    self.a.get(i * k + k0..i * k + k0 + kc).unwrap_or(&[])
+                    invariant(self.a.get(i * k + k0..i * k + k0 + kc)).unwrap_or(&[])
                 });
                 let mut acc = [[0.0f32; P]; MR];
                 if !first {
                     for (r, acc_row) in acc.iter_mut().enumerate().take(rows) {
                         let at = (m0 + r) * n + n0;
-                        let src = c.get(at..at + width).unwrap_or(&[]);
+                        let src = invariant(c.get(at..at + width)).unwrap_or(&[]);
                         for (d, s) in acc_row.iter_mut().zip(src) {
                             *d = *s;
                         }
@@ -668,7 +669,7 @@ unsafe fn micro<V: Variant, const R: usize, const P: usize>(
         let lo = kb * KA;
         let hi = lo + bchunk.len();
         for (r, row) in a.iter().enumerate() {
-            let src = row.get(lo..hi).unwrap_or(&[]);
+            let src = invariant(row.get(lo..hi)).unwrap_or(&[]);
             for (dst, x) in ap.iter_mut().zip(src) {
                 if let Some(d) = dst.get_mut(r) {
                     *d = *x;
@@ -707,7 +708,7 @@ pub fn gemm_reference<W: Weight>(
         return Ok(());
     }
     for (i, c_row) in c.chunks_exact_mut(n).enumerate() {
-        let a_row = a.get(i * k..(i + 1) * k).unwrap_or(&[]);
+        let a_row = invariant(a.get(i * k..(i + 1) * k)).unwrap_or(&[]);
         for (j, cv) in c_row.iter_mut().enumerate() {
             let mut s = 0.0f32;
             for (x, w) in a_row.iter().zip(b.iter().skip(j).step_by(n)) {

@@ -49,6 +49,7 @@
 //! mismatch is [`Error::BadGraph`].
 
 use crate::error::{Error, Result};
+use crate::kernels::invariant;
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
@@ -343,7 +344,7 @@ pub fn gemm_i8_reference(
             *out = match &residual {
                 None => requant_one(acc, r, stage.zero_point, stage.min, stage.max),
                 Some(res) => {
-                    let v = res.values.get(i * n + j).copied().unwrap_or(0);
+                    let v = invariant(res.values.get(i * n + j)).copied().unwrap_or(0);
                     requant_residual(acc, r, v, res.zero_point, res.requant, stage)
                 }
             };
@@ -377,9 +378,9 @@ pub fn gemm_i8_i32_reference(
 
 /// `bias[j] + sum_p a[i][p] * b[j][p]`, wrapping, in order.
 fn dot_reference(a: &[i8], b: &[i8], k: usize, i: usize, j: usize, bias: &[i32]) -> i32 {
-    let ar = a.get(i * k..(i + 1) * k).unwrap_or(&[]);
-    let br = b.get(j * k..(j + 1) * k).unwrap_or(&[]);
-    let mut acc = bias.get(j).copied().unwrap_or(0);
+    let ar = invariant(a.get(i * k..(i + 1) * k)).unwrap_or(&[]);
+    let br = invariant(b.get(j * k..(j + 1) * k)).unwrap_or(&[]);
+    let mut acc = invariant(bias.get(j)).copied().unwrap_or(0);
     for (&x, &w) in ar.iter().zip(br) {
         acc = acc.wrapping_add(i32::from(x) * i32::from(w));
     }
@@ -543,7 +544,7 @@ pub fn gemm_kernel_name(kernels: Kernels) -> &'static str {
 /// Row `i` (`len` long) of a row-major matrix, or empty if out of range.
 #[inline(always)]
 fn row(x: &[i8], i: usize, len: usize) -> &[i8] {
-    x.get(i * len..(i + 1) * len).unwrap_or(&[])
+    invariant(x.get(i * len..(i + 1) * len)).unwrap_or(&[])
 }
 
 /// The shared blocked loop over micro-kernel `K` (tile shape `MR x NR`,
@@ -585,10 +586,10 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
         // correction (`128 * sum_p b[j][p]` for VNNI).
         for (jj, d) in col_add.iter_mut().enumerate().take(nb) {
             let j = j0 + jj;
-            let bj = bias.get(j).copied().unwrap_or(0);
+            let bj = invariant(bias.get(j)).copied().unwrap_or(0);
             *d = bj.wrapping_sub(K::column_offset(row(b, j, k)));
         }
-        let col_add = col_add.get(..nb).unwrap_or(&[]);
+        let col_add = invariant(col_add.get(..nb)).unwrap_or(&[]);
         let b_rows = |jj: usize, cols: usize, c: usize| row(b, j0 + jj + c.min(cols - 1), k);
         let mut i0 = 0;
         while i0 + MR <= m {
@@ -600,8 +601,8 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
                 // SAFETY: the caller guarantees `K`'s features.
                 let t = unsafe { K::tile::<MR, NR>(&a_rows, &br, k) };
                 for (dst, t) in buf.iter_mut().zip(&t) {
-                    let dst = dst.get_mut(jj..jj + cols).unwrap_or(&mut []);
-                    let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
+                    let dst = invariant(dst.get_mut(jj..jj + cols)).unwrap_or(&mut []);
+                    let add = invariant(col_add.get(jj..jj + cols)).unwrap_or(&[]);
                     for ((d, &s), &o) in dst.iter_mut().zip(t).zip(add) {
                         *d = s.wrapping_add(o);
                     }
@@ -609,7 +610,7 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
                 jj += cols;
             }
             for (r, acc) in buf.iter().enumerate() {
-                emit(i0 + r, j0, acc.get(..nb).unwrap_or(&[]));
+                emit(i0 + r, j0, invariant(acc.get(..nb)).unwrap_or(&[]));
             }
             i0 += MR;
         }
@@ -622,14 +623,14 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
                 let br: [&[i8]; NR1] = core::array::from_fn(|c| b_rows(jj, cols, c));
                 // SAFETY: the caller guarantees `K`'s features.
                 let [t] = unsafe { K::tile::<1, NR1>(&a_rows, &br, k) };
-                let dst = buf[0].get_mut(jj..jj + cols).unwrap_or(&mut []);
-                let add = col_add.get(jj..jj + cols).unwrap_or(&[]);
+                let dst = invariant(buf[0].get_mut(jj..jj + cols)).unwrap_or(&mut []);
+                let add = invariant(col_add.get(jj..jj + cols)).unwrap_or(&[]);
                 for ((d, &s), &o) in dst.iter_mut().zip(&t).zip(add) {
                     *d = s.wrapping_add(o);
                 }
                 jj += cols;
             }
-            emit(i0, j0, buf[0].get(..nb).unwrap_or(&[]));
+            emit(i0, j0, invariant(buf[0].get(..nb)).unwrap_or(&[]));
             i0 += 1;
         }
         j0 += nb;
@@ -756,6 +757,9 @@ mod tests {
             (6, 1151, 5),
             (33, 200, 130),
             (300, 27, 24),
+            // More rows than one chunk of the VNNI small-`k` driver.
+            (1100, 37, 40),
+            (515, 256, 33),
             (40, 3, 1),
             (4, 1, 300),
             (3, 4608, 150),

@@ -4,6 +4,7 @@
 //! shuffle tree into one vector.
 #![allow(clippy::incompatible_msrv)]
 
+use crate::kernels::invariant;
 use core::arch::x86_64::{
     __m512i, _mm512_add_epi32, _mm512_castps_si512, _mm512_castsi512_ps, _mm512_dpbusd_epi32,
     _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_set1_epi32, _mm512_set1_epi8,
@@ -31,11 +32,18 @@ const PW: usize = 32;
 /// Rows per small-`k` tile.
 const PR: usize = 8;
 
+/// Rows of `a` per chunk of the small-`k` driver: their offset corrections
+/// are computed once per chunk (2 KB of stack), and each panel of `b` is
+/// packed once per chunk.
+const CHUNK: usize = 512;
+
 /// The small-`k` driver (`k <= SMALL_K_MAX`): a `[k / 4][32][4]` panel of
 /// `b + 128` (as `u8`, zero padded: 8 KB) is packed per 32 columns, and
 /// an `8 x 32` kernel broadcasts 4 bytes of each row of `a` against it,
 /// so no horizontal reduction is needed. The offset correction is
-/// `128 * sum_p a[i][p]` per row. Same contract as `super::drive`.
+/// `128 * sum_p a[i][p]` per row, computed once per row of a chunk of
+/// [`CHUNK`] rows, which all run against each panel in turn. Same contract
+/// as `super::drive`.
 ///
 /// # Safety
 /// The CPU must support AVX-512 F, BW and VNNI.
@@ -55,60 +63,102 @@ pub unsafe fn drive_small_k(
     let quads = k.div_ceil(4);
     let mut panel = [[[0u8; 4]; PW]; SMALL_K_MAX / 4];
     let mut out = [[0i32; PW]; PR];
-    let mut j0 = 0;
-    while j0 < n {
-        let cols = PW.min(n - j0);
-        for (q, pq) in panel.iter_mut().enumerate().take(quads) {
-            for (c, pc) in pq.iter_mut().enumerate() {
-                *pc = [0; 4];
-                if c < cols {
-                    let br = super::row(b, j0 + c, k);
-                    for (e, d) in pc.iter_mut().enumerate() {
-                        if let Some(&x) = br.get(4 * q + e) {
-                            *d = (x as u8) ^ 0x80;
-                        }
+    let mut corrections = [0i32; CHUNK];
+    let mut c0 = 0;
+    while c0 < m {
+        let chunk = CHUNK.min(m - c0);
+        for (r, d) in corrections.iter_mut().enumerate().take(chunk) {
+            *d = super::row(a, c0 + r, k)
+                .iter()
+                .fold(0i32, |s, &x| s.wrapping_add(i32::from(x)))
+                .wrapping_mul(128);
+        }
+        let mut j0 = 0;
+        while j0 < n {
+            let cols = PW.min(n - j0);
+            let panel = pack_panel(&mut panel, b, j0, cols, k, quads);
+            let mut add = [0i32; PW];
+            for (c, d) in add.iter_mut().enumerate().take(cols) {
+                *d = invariant(bias.get(j0 + c)).copied().unwrap_or(0);
+            }
+            let mut r = 0;
+            while r < chunk {
+                let i0 = c0 + r;
+                if r + PR <= chunk {
+                    let rows: [&[i8]; PR] = core::array::from_fn(|t| super::row(a, i0 + t, k));
+                    let corr: [i32; PR] = core::array::from_fn(|t| {
+                        invariant(corrections.get(r + t)).copied().unwrap_or(0)
+                    });
+                    // SAFETY: the caller guarantees the features.
+                    unsafe { panel_tile::<PR>(&rows, &corr, k, panel, &add, &mut out) };
+                    for (t, o) in out.iter().enumerate() {
+                        emit(i0 + t, j0, invariant(o.get(..cols)).unwrap_or(&[]));
                     }
+                    r += PR;
+                } else {
+                    let rows = [super::row(a, i0, k)];
+                    let corr = [invariant(corrections.get(r)).copied().unwrap_or(0)];
+                    let (o, _) = out.split_at_mut(1);
+                    let Ok(o) = <&mut [[i32; PW]; 1]>::try_from(o) else {
+                        return;
+                    };
+                    // SAFETY: the caller guarantees the features.
+                    unsafe { panel_tile::<1>(&rows, &corr, k, panel, &add, o) };
+                    emit(i0, j0, invariant(o[0].get(..cols)).unwrap_or(&[]));
+                    r += 1;
                 }
             }
+            j0 += cols;
         }
-        let mut add = [0i32; PW];
-        for (c, d) in add.iter_mut().enumerate().take(cols) {
-            *d = bias.get(j0 + c).copied().unwrap_or(0);
-        }
-        let panel = panel.get(..quads).unwrap_or(&[]);
-        let mut i0 = 0;
-        while i0 < m {
-            if i0 + PR <= m {
-                let rows: [&[i8]; PR] = core::array::from_fn(|r| super::row(a, i0 + r, k));
-                // SAFETY: the caller guarantees the features.
-                unsafe { panel_tile::<PR>(&rows, k, panel, &add, &mut out) };
-                for (r, o) in out.iter().enumerate() {
-                    emit(i0 + r, j0, o.get(..cols).unwrap_or(&[]));
-                }
-                i0 += PR;
-            } else {
-                let rows = [super::row(a, i0, k)];
-                let (o, _) = out.split_at_mut(1);
-                let Ok(o) = <&mut [[i32; PW]; 1]>::try_from(o) else {
-                    return;
-                };
-                // SAFETY: the caller guarantees the features.
-                unsafe { panel_tile::<1>(&rows, k, panel, &add, o) };
-                emit(i0, j0, o[0].get(..cols).unwrap_or(&[]));
-                i0 += 1;
-            }
-        }
-        j0 += cols;
+        c0 += chunk;
     }
 }
 
+/// Packs columns `j0 .. j0 + cols` of `b` (rows of `k`) as `b + 128` into
+/// the first `quads` quads of `panel` (`panel[q][c]` = bytes `4q .. 4q + 4`
+/// of column `c`, missing bytes and columns 0) and returns them.
+#[inline(always)]
+fn pack_panel<'p>(
+    panel: &'p mut [[[u8; 4]; PW]; SMALL_K_MAX / 4],
+    b: &[i8],
+    j0: usize,
+    cols: usize,
+    k: usize,
+    quads: usize,
+) -> &'p [[[u8; 4]; PW]] {
+    let panel = invariant(panel.get_mut(..quads)).unwrap_or(&mut []);
+    for c in 0..PW {
+        let br: &[i8] = if c < cols {
+            super::row(b, j0 + c, k)
+        } else {
+            &[]
+        };
+        let (full, rest) = br.as_chunks::<4>();
+        let mut full = full.iter();
+        for pq in panel.iter_mut() {
+            if let Some(d) = pq.get_mut(c) {
+                *d = full.next().map_or([0; 4], |q| q.map(|x| (x as u8) ^ 0x80));
+            }
+        }
+        // The partial last quad (`k % 4` bytes), zero padded.
+        if let Some(d) = panel.last_mut().and_then(|pq| pq.get_mut(c)) {
+            for (d, &x) in d.iter_mut().zip(rest) {
+                *d = (x as u8) ^ 0x80;
+            }
+        }
+    }
+    panel
+}
+
 /// `out[r][c] = add[c] + sum_p a[r][p] * b[c][p]` (wrapping) for the
-/// packed panel (`panel.len() == ceil(k / 4)`); rows shorter than `k`
-/// give nothing.
+/// packed panel (`panel.len() == ceil(k / 4)`) of `b + 128`, given the
+/// offset corrections `corr[r] = 128 * sum_p a[r][p]`; rows shorter than
+/// `k` give nothing.
 #[inline(never)]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 fn panel_tile<const R: usize>(
     a: &[&[i8]; R],
+    corr: &[i32; R],
     k: usize,
     panel: &[[[u8; 4]; PW]],
     add: &[i32; PW],
@@ -150,12 +200,8 @@ fn panel_tile<const R: usize>(
         }
         let add0 = _mm512_loadu_si512(add.as_ptr().cast());
         let add1 = _mm512_loadu_si512(add.as_ptr().add(16).cast());
-        for ((o, acc_r), ar) in out.iter_mut().zip(&acc).zip(a) {
-            let sum = ar
-                .iter()
-                .take(k)
-                .fold(0i32, |s, &x| s.wrapping_add(i32::from(x)));
-            let corr = _mm512_set1_epi32(sum.wrapping_mul(128));
+        for ((o, acc_r), &corr) in out.iter_mut().zip(&acc).zip(corr) {
+            let corr = _mm512_set1_epi32(corr);
             let v0 = _mm512_sub_epi32(_mm512_add_epi32(acc_r[0], add0), corr);
             let v1 = _mm512_sub_epi32(_mm512_add_epi32(acc_r[1], add1), corr);
             _mm512_storeu_si512(o.as_mut_ptr().cast(), v0);
@@ -231,7 +277,9 @@ pub fn tile<const R: usize, const C: usize>(
     for (r, out_r) in out.iter_mut().enumerate() {
         for (c, o) in out_r.iter_mut().enumerate() {
             let s = r * C + c;
-            *o = lanes.get(4 * (s % 4) + s / 4).copied().unwrap_or(0);
+            *o = invariant(lanes.get(4 * (s % 4) + s / 4))
+                .copied()
+                .unwrap_or(0);
         }
     }
     out
