@@ -90,12 +90,21 @@ pub fn dot_norm_i8_portable(q: &[i8], x: &[i8]) -> (i32, i32) {
 }
 
 /// [`dot_norm_i8_reference`] in the variant `kernels` names, bit-exact
-/// with it: SSE2 `pmaddwd` on x86-64 (every variant but the portable one),
-/// else [`dot_norm_i8_portable`].
+/// with it: on x86-64 SSE2, AVX2 or AVX-512 BW `pmaddwd` (the widest the
+/// variant has), else [`dot_norm_i8_portable`].
 pub fn dot_norm_i8(kernels: Kernels, q: &[i8], x: &[i8]) -> (i32, i32) {
+    let len = q.len().min(x.len());
+    let (q, x) = (q.get(..len).unwrap_or(&[]), x.get(..len).unwrap_or(&[]));
     match kernels.isa() {
         #[cfg(target_arch = "x86_64")]
-        Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni => sse2::dot_norm(q, x),
+        Isa::Sse2 => sse2::dot_norm(q, x),
+        // SAFETY: `kernels` proves that the CPU has AVX2.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => unsafe { avx2::dot_norm(q, x) },
+        // SAFETY: `kernels` proves that the CPU has AVX-512 F and BW (both
+        // variants include them).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx512Vnni => unsafe { avx512::dot_norm(q, x) },
         _ => dot_norm_i8_portable(q, x),
     }
 }
@@ -104,7 +113,94 @@ pub fn dot_norm_i8(kernels: Kernels, q: &[i8], x: &[i8]) -> (i32, i32) {
 pub fn dot_kernel_name(kernels: Kernels) -> &'static str {
     match kernels.isa() {
         Isa::Portable => "portable",
-        _ => "sse2",
+        #[cfg(target_arch = "x86_64")]
+        Isa::Sse2 => "sse2",
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2Fma => "avx2",
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx512Vnni => "avx512bw",
+        #[allow(unreachable_patterns)]
+        _ => "portable",
+    }
+}
+
+/// AVX2: 16 bytes of each vector per step, sign-extended to 16 `i16`
+/// lanes, multiplied and summed in adjacent pairs by `vpmaddwd` (exact, as
+/// in [`sse2`]), accumulated in 8 `i32` lanes.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use core::arch::x86_64::{
+        _mm256_add_epi32, _mm256_cvtepi8_epi16, _mm256_madd_epi16, _mm256_setzero_si256,
+        _mm256_storeu_si256, _mm_loadu_si128,
+    };
+
+    /// `(sum q * x, sum x * x)` of two slices of the same length.
+    #[target_feature(enable = "avx2")]
+    pub fn dot_norm(q: &[i8], x: &[i8]) -> (i32, i32) {
+        let (qc, qr) = q.as_chunks::<16>();
+        let (xc, xr) = x.as_chunks::<16>();
+        let mut dot = _mm256_setzero_si256();
+        let mut norm = _mm256_setzero_si256();
+        for (a, b) in qc.iter().zip(xc) {
+            // SAFETY: each load reads the 16 bytes of a `[i8; 16]`
+            // (unaligned loads).
+            let (a, b) = unsafe {
+                (
+                    _mm_loadu_si128(a.as_ptr().cast()),
+                    _mm_loadu_si128(b.as_ptr().cast()),
+                )
+            };
+            let (a, b) = (_mm256_cvtepi8_epi16(a), _mm256_cvtepi8_epi16(b));
+            dot = _mm256_add_epi32(dot, _mm256_madd_epi16(a, b));
+            norm = _mm256_add_epi32(norm, _mm256_madd_epi16(b, b));
+        }
+        let (mut d, mut n) = ([0i32; 8], [0i32; 8]);
+        // SAFETY: unaligned 32-byte stores into `[i32; 8]`s.
+        unsafe {
+            _mm256_storeu_si256(d.as_mut_ptr().cast(), dot);
+            _mm256_storeu_si256(n.as_mut_ptr().cast(), norm);
+        }
+        let (rd, rn) = super::dot_norm_i8_reference(qr, xr);
+        (d.iter().sum::<i32>() + rd, n.iter().sum::<i32>() + rn)
+    }
+}
+
+/// AVX-512 BW: as [`avx2`] with 32 bytes per step into 16 `i32` lanes.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use core::arch::x86_64::{
+        _mm256_loadu_si256, _mm512_add_epi32, _mm512_cvtepi8_epi16, _mm512_madd_epi16,
+        _mm512_setzero_si512, _mm512_storeu_si512,
+    };
+
+    /// `(sum q * x, sum x * x)` of two slices of the same length.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub fn dot_norm(q: &[i8], x: &[i8]) -> (i32, i32) {
+        let (qc, qr) = q.as_chunks::<32>();
+        let (xc, xr) = x.as_chunks::<32>();
+        let mut dot = _mm512_setzero_si512();
+        let mut norm = _mm512_setzero_si512();
+        for (a, b) in qc.iter().zip(xc) {
+            // SAFETY: each load reads the 32 bytes of a `[i8; 32]`
+            // (unaligned loads).
+            let (a, b) = unsafe {
+                (
+                    _mm256_loadu_si256(a.as_ptr().cast()),
+                    _mm256_loadu_si256(b.as_ptr().cast()),
+                )
+            };
+            let (a, b) = (_mm512_cvtepi8_epi16(a), _mm512_cvtepi8_epi16(b));
+            dot = _mm512_add_epi32(dot, _mm512_madd_epi16(a, b));
+            norm = _mm512_add_epi32(norm, _mm512_madd_epi16(b, b));
+        }
+        let (mut d, mut n) = ([0i32; 16], [0i32; 16]);
+        // SAFETY: unaligned 64-byte stores into `[i32; 16]`s.
+        unsafe {
+            _mm512_storeu_si512(d.as_mut_ptr().cast(), dot);
+            _mm512_storeu_si512(n.as_mut_ptr().cast(), norm);
+        }
+        let (rd, rn) = super::dot_norm_i8_reference(qr, xr);
+        (d.iter().sum::<i32>() + rd, n.iter().sum::<i32>() + rn)
     }
 }
 
@@ -138,7 +234,7 @@ mod sse2 {
         lanes.iter().sum()
     }
 
-    /// `(sum q * x, sum x * x)` over the common length.
+    /// `(sum q * x, sum x * x)` of two slices of the same length.
     pub fn dot_norm(q: &[i8], x: &[i8]) -> (i32, i32) {
         let qc = q.chunks_exact(16);
         let xc = x.chunks_exact(16);
