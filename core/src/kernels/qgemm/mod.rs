@@ -426,6 +426,31 @@ trait MicroKernel {
         k: usize,
     ) -> [[i32; C]; R];
 
+    /// Whether the kernel has a row-offset form ([`MicroKernel::row_tile`]),
+    /// which products of fewer than `MR` rows use: their per-column
+    /// offsets would cost a whole extra pass over `b` (a 1 x 65536 x 256
+    /// layer took twice as long with it).
+    const ROW_FORM: bool = false;
+
+    /// The term [`MicroKernel::row_tile`]'s sums must be corrected by.
+    fn row_offset(a_row: &[i8]) -> i32 {
+        let _ = a_row;
+        0
+    }
+
+    /// One row against `C` columns: `out[c] = sum_p a[p] * b[c][p] +
+    /// row_offset(a)` (wrapping); the default is [`MicroKernel::tile`]
+    /// (kernels without an offset).
+    ///
+    /// # Safety
+    /// The CPU must support the kernel's target features.
+    #[inline(always)]
+    unsafe fn row_tile<const C: usize>(a: &[i8], b: &[&[i8]; C], k: usize) -> [i32; C] {
+        // SAFETY: the caller guarantees the kernel's features.
+        let [t] = unsafe { Self::tile::<1, C>(&[a], b, k) };
+        t
+    }
+
     /// The small-`k` driver (`k <= SMALL_K_MAX`), same contract as
     /// [`drive`]; the default does nothing.
     ///
@@ -511,7 +536,22 @@ impl MicroKernel for Vnni {
         k: usize,
     ) -> [[i32; C]; R] {
         // SAFETY: the caller guarantees the VNNI kernel's features.
-        unsafe { vnni::tile::<R, C>(a, b, k) }
+        unsafe { vnni::tile::<R, C, false>(a, b, k) }
+    }
+
+    const ROW_FORM: bool = true;
+
+    #[inline(always)]
+    fn row_offset(a_row: &[i8]) -> i32 {
+        // `128 * sum_p a[p]`, as `column_offset` is for `b`.
+        vnni::column_offset(a_row)
+    }
+
+    #[inline(always)]
+    unsafe fn row_tile<const C: usize>(a: &[i8], b: &[&[i8]; C], k: usize) -> [i32; C] {
+        // SAFETY: the caller guarantees the VNNI kernel's features.
+        let [t] = unsafe { vnni::tile::<1, C, true>(&[a], b, k) };
+        t
     }
 
     #[inline(always)]
@@ -576,6 +616,11 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
         dsp::drive_row_pairs(m, k, n, a, b, bias, emit);
         return;
     }
+    if K::ROW_FORM && m < MR {
+        // SAFETY: the caller guarantees `K`'s features.
+        unsafe { drive_rows::<K, NR1>(m, k, n, a, b, bias, emit) };
+        return;
+    }
     let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;
     let mut col_add = [0i32; NB_MAX];
     let mut buf = [[0i32; NB_MAX]; MR];
@@ -634,6 +679,40 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
             i0 += 1;
         }
         j0 += nb;
+    }
+}
+
+/// [`drive`] for a kernel's row-offset form ([`MicroKernel::ROW_FORM`]):
+/// each row against `NR1` columns at a time, corrected by its row offset.
+///
+/// # Safety
+/// The CPU must support `K`'s target features.
+#[inline(always)]
+unsafe fn drive_rows<K: MicroKernel, const NR1: usize>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    bias: &[i32],
+    mut emit: impl FnMut(usize, usize, &[i32]),
+) {
+    for i in 0..m {
+        let a_row = row(a, i, k);
+        let offset = K::row_offset(a_row);
+        let mut j0 = 0;
+        while j0 < n {
+            let cols = NR1.min(n - j0);
+            let br: [&[i8]; NR1] = core::array::from_fn(|c| row(b, j0 + c.min(cols - 1), k));
+            // SAFETY: the caller guarantees `K`'s features.
+            let mut t = unsafe { K::row_tile::<NR1>(a_row, &br, k) };
+            let add = invariant(bias.get(j0..j0 + cols)).unwrap_or(&[]);
+            for (d, &b) in t.iter_mut().zip(add) {
+                *d = d.wrapping_add(b).wrapping_sub(offset);
+            }
+            emit(i, j0, invariant(t.get(..cols)).unwrap_or(&[]));
+            j0 += cols;
+        }
     }
 }
 

@@ -220,11 +220,12 @@ pub fn column_offset(b_row: &[i8]) -> i32 {
         .wrapping_mul(128)
 }
 
-/// `out[r][c] = sum_p (a[r][p] + 128) * b[c][p]` (wrapping) over `p < k`
-/// for `R * C == 16` (otherwise, or if a row is shorter than `k`, zeros).
+/// `out[r][c] = sum_p (a[r][p] + 128) * b[c][p]` (wrapping) over `p < k`,
+/// or with `FLIP_B` `sum_p a[r][p] * (b[c][p] + 128)`, for `R * C == 16`
+/// (otherwise, or if a row is shorter than `k`, zeros).
 #[inline(never)]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-pub fn tile<const R: usize, const C: usize>(
+pub fn tile<const R: usize, const C: usize, const FLIP_B: bool>(
     a: &[&[i8]; R],
     b: &[&[i8]; C],
     k: usize,
@@ -245,29 +246,40 @@ pub fn tile<const R: usize, const C: usize>(
         let flip = _mm512_set1_epi8(-128);
         let mut acc = [_mm512_setzero_si512(); 16];
         let mut p = 0;
+        // The operand offset by 128 is `vpdpbusd`'s unsigned one.
+        let a_flip = if FLIP_B { _mm512_setzero_si512() } else { flip };
+        let b_flip = if FLIP_B { flip } else { _mm512_setzero_si512() };
+        let dot = |acc: __m512i, av: __m512i, bv: __m512i| {
+            if FLIP_B {
+                _mm512_dpbusd_epi32(acc, bv, av)
+            } else {
+                _mm512_dpbusd_epi32(acc, av, bv)
+            }
+        };
         while p + 64 <= k {
             let av: [__m512i; R] = core::array::from_fn(|r| {
-                _mm512_xor_si512(_mm512_loadu_si512(a[r].as_ptr().add(p).cast()), flip)
+                _mm512_xor_si512(_mm512_loadu_si512(a[r].as_ptr().add(p).cast()), a_flip)
             });
             for c in 0..C {
-                let bv = _mm512_loadu_si512(b[c].as_ptr().add(p).cast());
+                let bv = _mm512_xor_si512(_mm512_loadu_si512(b[c].as_ptr().add(p).cast()), b_flip);
                 for r in 0..R {
-                    acc[r * C + c] = _mm512_dpbusd_epi32(acc[r * C + c], av[r], bv);
+                    acc[r * C + c] = dot(acc[r * C + c], av[r], bv);
                 }
             }
             p += 64;
         }
         if p < k {
             let mask = u64::MAX >> (64 - (k - p));
-            // Masked-off bytes load as 0: `0 ^ 0x80` times a zero weight
-            // byte adds nothing.
+            // Masked-off bytes load as 0: `0 ^ 0x80` times a zero byte of
+            // the other operand adds nothing.
             let av: [__m512i; R] = core::array::from_fn(|r| {
-                _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, a[r].as_ptr().add(p)), flip)
+                _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, a[r].as_ptr().add(p)), a_flip)
             });
             for c in 0..C {
-                let bv = _mm512_maskz_loadu_epi8(mask, b[c].as_ptr().add(p));
+                let bv =
+                    _mm512_xor_si512(_mm512_maskz_loadu_epi8(mask, b[c].as_ptr().add(p)), b_flip);
                 for r in 0..R {
-                    acc[r * C + c] = _mm512_dpbusd_epi32(acc[r * C + c], av[r], bv);
+                    acc[r * C + c] = dot(acc[r * C + c], av[r], bv);
                 }
             }
         }
