@@ -188,6 +188,100 @@ pub(crate) fn requant_row<const SSE2: bool>(
     }
 }
 
+/// [`requant_row`] with AVX-512: 16 outputs per step in 32-bit lanes (64
+/// bits only for the products), bit-identical to [`requant_fast`] for valid
+/// requantizations: SRDHM's `h` fits in `i32` (`|y * M| < 2^62`), the even
+/// and odd lanes' products come from `vpmuldq`, the rounding shift is
+/// `(h >> e) + [h & mask > (mask >> 1) + [h < 0]]` (gemmlowp's form of
+/// `(h + half - neg) >> e`, without its overflow), and the result is
+/// limited to `+-256` before the zero point is added (which cannot change
+/// the clamped value).
+///
+/// # Safety
+/// The CPU must support AVX-512 F and BW.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(crate) unsafe fn requant_row_avx512(
+    out: &mut [i8],
+    acc: &[i32],
+    rq: &[Requant],
+    zero_point: i32,
+    min: i8,
+    max: i8,
+) {
+    use core::arch::x86_64::{
+        _mm512_add_epi32, _mm512_add_epi64, _mm512_and_si512, _mm512_cmpgt_epi32_mask,
+        _mm512_cvtepi32_epi8, _mm512_loadu_si512, _mm512_mask_blend_epi32, _mm512_mask_sub_epi32,
+        _mm512_max_epi32, _mm512_min_epi32, _mm512_mul_epi32, _mm512_permutex2var_epi32,
+        _mm512_set1_epi32, _mm512_set1_epi64, _mm512_setr_epi32, _mm512_setzero_si512,
+        _mm512_slli_epi64, _mm512_sllv_epi32, _mm512_srai_epi32, _mm512_srai_epi64,
+        _mm512_srav_epi32, _mm512_srli_epi32, _mm512_srli_epi64, _mm512_sub_epi32,
+        _mm_storeu_si128,
+    };
+    let len = out.len().min(acc.len()).min(rq.len());
+    let (out, acc, rq) = (
+        invariant(out.get_mut(..len)).unwrap_or(&mut []),
+        invariant(acc.get(..len)).unwrap_or(&[]),
+        invariant(rq.get(..len)).unwrap_or(&[]),
+    );
+    let (o16, o_rest) = out.as_chunks_mut::<16>();
+    let (a16, a_rest) = acc.as_chunks::<16>();
+    let (r16, r_rest) = rq.as_chunks::<16>();
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let (zero, one) = (_mm512_setzero_si512(), _mm512_set1_epi32(1));
+    let round = _mm512_set1_epi64(1 << 30);
+    let (lo, hi) = (
+        _mm512_set1_epi32(i32::from(min)),
+        _mm512_set1_epi32(i32::from(max)),
+    );
+    let (lim_lo, lim_hi) = (_mm512_set1_epi32(-256), _mm512_set1_epi32(256));
+    let zp = _mm512_set1_epi32(zero_point);
+    for ((o, a), r) in o16.iter_mut().zip(a16).zip(r16) {
+        // SAFETY: unaligned loads of 64 bytes from a `[i32; 16]` and of 2 x
+        // 64 bytes from a `[Requant; 16]` (`repr(C)`: multiplier, shift);
+        // a 16-byte store into a `[i8; 16]`.
+        let (x, r0, r1) = unsafe {
+            (
+                _mm512_loadu_si512(a.as_ptr().cast()),
+                _mm512_loadu_si512(r.as_ptr().cast()),
+                _mm512_loadu_si512(r.as_ptr().add(8).cast()),
+            )
+        };
+        let m = _mm512_permutex2var_epi32(r0, even, r1);
+        let s = _mm512_permutex2var_epi32(r0, odd, r1);
+        let left = _mm512_and_si512(_mm512_max_epi32(s, zero), _mm512_set1_epi32(31));
+        let right = _mm512_and_si512(
+            _mm512_max_epi32(_mm512_sub_epi32(zero, s), zero),
+            _mm512_set1_epi32(63),
+        );
+        let y = _mm512_sllv_epi32(x, left);
+        let p_even = _mm512_add_epi64(_mm512_mul_epi32(y, m), round);
+        let p_odd = _mm512_add_epi64(
+            _mm512_mul_epi32(_mm512_srli_epi64::<32>(y), _mm512_srli_epi64::<32>(m)),
+            round,
+        );
+        // floor(p / 2^31) into the low (even) and high (odd) halves.
+        let h = _mm512_mask_blend_epi32(
+            0xAAAA,
+            _mm512_srai_epi64::<31>(p_even),
+            _mm512_slli_epi64::<1>(p_odd),
+        );
+        let mask = _mm512_sub_epi32(_mm512_sllv_epi32(one, right), one);
+        let threshold = _mm512_sub_epi32(_mm512_srli_epi32::<1>(mask), _mm512_srai_epi32::<31>(h));
+        let up = _mm512_cmpgt_epi32_mask(_mm512_and_si512(h, mask), threshold);
+        let q = _mm512_srav_epi32(h, right);
+        let q = _mm512_mask_sub_epi32(q, up, q, _mm512_set1_epi32(-1));
+        let q = _mm512_min_epi32(_mm512_max_epi32(q, lim_lo), lim_hi);
+        let v = _mm512_min_epi32(_mm512_max_epi32(_mm512_add_epi32(q, zp), lo), hi);
+        // SAFETY: see above.
+        unsafe { _mm_storeu_si128(o.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(v)) };
+    }
+    for ((o, &x), &r) in o_rest.iter_mut().zip(a_rest).zip(r_rest) {
+        *o = requant_fast(x, r, zero_point, min, max);
+    }
+}
+
 /// [`requant_fast`] without the final clamp, as `i32`: `|h| < 2^31` and the
 /// rounding shift does not increase it, so only the zero point can leave
 /// the `i32` range, and saturating there does not change the clamped value.
@@ -431,6 +525,51 @@ pub(crate) mod tests {
                 requant_one(x, r, z, -128, 127),
                 "{x} {r:?} {z}"
             );
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx512_requant_row_equals_the_fast_form() {
+        if !crate::Isa::Avx512.is_supported() {
+            return;
+        }
+        let mut rng = Rng(0x2468_ace0);
+        for len in [0usize, 1, 15, 16, 17, 32, 100, 4096] {
+            for trial in 0..40u32 {
+                let acc: std::vec::Vec<i32> = (0..len)
+                    .map(|i| match (i as u32 + trial) % 5 {
+                        0 => rng.next() as i32,
+                        1 => [i32::MIN, i32::MAX, 0, -1, 1][(i % 5) as usize],
+                        _ => rng.next() as i32 >> (rng.next() % 32),
+                    })
+                    .collect();
+                let rqs: std::vec::Vec<Requant> = (0..len)
+                    .map(|i| {
+                        let m = match i % 7 {
+                            0 => 0,
+                            1 => i32::MAX,
+                            _ => rng.range(1 << 30, i32::MAX),
+                        };
+                        rq(m, rng.range(-31, 30))
+                    })
+                    .collect();
+                let z = rng.range(-128, 127);
+                let (lo, hi) = match trial % 3 {
+                    0 => (-128, 127),
+                    1 => (z.max(-128) as i8, 127),
+                    _ => (-100, 90),
+                };
+                let want: std::vec::Vec<i8> = acc
+                    .iter()
+                    .zip(&rqs)
+                    .map(|(&x, &r)| requant_fast(x, r, z, lo, hi))
+                    .collect();
+                let mut got = std::vec![0i8; len];
+                // SAFETY: the CPU has AVX-512 F and BW (checked above).
+                unsafe { requant_row_avx512(&mut got, &acc, &rqs, z, lo, hi) };
+                assert_eq!(got, want, "len {len} trial {trial}");
+            }
         }
     }
 

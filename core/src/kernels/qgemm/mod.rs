@@ -55,6 +55,8 @@ use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
 #[cfg(not(panoloc_arm_dsp))]
 use crate::kernels::requant::requant_row;
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::requant::requant_row_avx512;
 use crate::kernels::requant::{
     requant_one, requant_residual, requant_residual_row, OutputStage, Requant, Residual,
 };
@@ -207,7 +209,7 @@ fn dispatch(kernels: Kernels, g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 fn run_portable(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: the base kernel needs no target feature beyond the build's.
     unsafe {
-        run::<Base, { base_kernel::MR }, { base_kernel::NR }, { base_kernel::NR1 }, false>(
+        run::<Base, { base_kernel::MR }, { base_kernel::NR }, { base_kernel::NR1 }, false, false>(
             g, bias, out,
         )
     }
@@ -217,7 +219,7 @@ fn run_portable(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 #[cfg(target_arch = "x86_64")]
 fn run_sse2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: SSE2 is part of x86-64.
-    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, true>(g, bias, out) }
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, true, false>(g, bias, out) }
 }
 
 /// The AVX2 variant: the `pmaddwd` kernel, the output stage compiled for
@@ -226,7 +228,7 @@ fn run_sse2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 #[target_feature(enable = "avx,avx2,fma")]
 fn run_avx2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: the SSE2 kernel needs nothing beyond x86-64.
-    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, false>(g, bias, out) }
+    unsafe { run::<Sse2, { sse2::MR }, { sse2::NR }, { sse2::NR1 }, false, false>(g, bias, out) }
 }
 
 /// The AVX-512 VNNI variant.
@@ -234,12 +236,13 @@ fn run_avx2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl,avx512vnni")]
 fn run_vnni(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: this function's features are the VNNI kernel's.
-    unsafe { run::<Vnni, { vnni::MR }, { vnni::NR }, { vnni::NR1 }, false>(g, bias, out) }
+    unsafe { run::<Vnni, { vnni::MR }, { vnni::NR }, { vnni::NR1 }, false, true>(g, bias, out) }
 }
 
 /// The shared body of both GEMMs for micro-kernel `K` (`MR`, `NR`, `NR1`
-/// its tile shape), the int8 clamp with SSE2 packs when `SSE2`: inlined
-/// into each variant's entry point, so it is compiled with its features.
+/// its tile shape), the int8 clamp with SSE2 packs when `SSE2`, the
+/// AVX-512 output stage when `AVX512`: inlined into each variant's entry
+/// point, so it is compiled with its features.
 ///
 /// # Safety
 /// The CPU must support `K`'s target features.
@@ -250,6 +253,7 @@ unsafe fn run<
     const NR: usize,
     const NR1: usize,
     const SSE2: bool,
+    const AVX512: bool,
 >(
     g: Gemm<'_>,
     bias: &[i32],
@@ -287,6 +291,14 @@ unsafe fn run<
                     // ARMv7E-M: the DSP kernel's 32-bit output stage.
                     #[cfg(panoloc_arm_dsp)]
                     dsp::requant_row(out, acc, rq, z, lo, hi);
+                    #[cfg(target_arch = "x86_64")]
+                    if AVX512 {
+                        // (Inside the `unsafe` above: `K`'s features, which
+                        // the caller guarantees, include AVX-512 F and BW
+                        // when `AVX512`.)
+                        requant_row_avx512(out, acc, rq, z, lo, hi);
+                        return;
+                    }
                     #[cfg(not(panoloc_arm_dsp))]
                     requant_row::<SSE2>(out, acc, rq, z, lo, hi);
                 })
