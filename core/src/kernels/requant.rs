@@ -540,7 +540,7 @@ pub(crate) mod tests {
                 let acc: std::vec::Vec<i32> = (0..len)
                     .map(|i| match (i as u32 + trial) % 5 {
                         0 => rng.next() as i32,
-                        1 => [i32::MIN, i32::MAX, 0, -1, 1][(i % 5) as usize],
+                        1 => [i32::MIN, i32::MAX, 0, -1, 1][i % 5],
                         _ => rng.next() as i32 >> (rng.next() % 32),
                     })
                     .collect();
