@@ -40,6 +40,8 @@
 // Host test builds compile the module only for its unit tests.
 #![cfg_attr(not(panoloc_arm_dsp), allow(dead_code))]
 
+use core::mem::MaybeUninit;
+
 use crate::kernels::requant::Requant;
 
 /// Rows of `a` per tile.
@@ -119,8 +121,10 @@ pub fn drive_row_pairs(
 ) {
     let full = k / 4 * 4;
     let padded = k.div_ceil(4) * 4;
-    let mut xq = [0u32; KC];
-    let mut acc = [[0i32; NB]; 2];
+    // Not zeroed (2 KB and 1 KB per call would cost more than a small
+    // GEMM): each use writes the prefix it reads (`fill_uninit`).
+    let mut xq_buf = [MaybeUninit::<[u32; 4]>::uninit(); KC / 4];
+    let mut acc_buf = [[MaybeUninit::<i32>::uninit(); NB]; 2];
     let mut i0 = 0;
     while i0 < m {
         let i1 = if i0 + 1 < m { i0 + 1 } else { i0 };
@@ -128,15 +132,12 @@ pub fn drive_row_pairs(
         let mut j0 = 0;
         while j0 < n {
             let nb = NB.min(n - j0);
-            let [acc0, acc1] = &mut acc;
-            let (Some(acc0), Some(acc1)) = (acc0.get_mut(..nb), acc1.get_mut(..nb)) else {
+            let Some(col_bias) = bias.get(j0..j0 + nb) else {
                 return;
             };
-            let col_bias = bias.get(j0..).unwrap_or(&[]);
-            for ((s0, s1), &bj) in acc0.iter_mut().zip(acc1.iter_mut()).zip(col_bias) {
-                *s0 = bj;
-                *s1 = bj;
-            }
+            let [acc0, acc1] = &mut acc_buf;
+            let acc0 = fill_uninit(acc0, col_bias.iter().copied());
+            let acc1 = fill_uninit(acc1, col_bias.iter().copied());
             // Chunks of the rows padded with zeros to whole words: a zero
             // byte of `a` adds nothing whatever the weight byte it meets, so
             // the last partial word needs no scalar tail, except for the
@@ -144,20 +145,32 @@ pub fn drive_row_pairs(
             let mut p0 = 0;
             while p0 < padded {
                 let len = KC.min(padded - p0);
-                let xq = xq.get_mut(..len).unwrap_or(&mut []);
                 let end = k.min(p0 + len);
-                expand_pair(
+                // `len / 4` groups of 4 words (the rows' bytes `p0 .. end`
+                // in `len / 4` words, the last zero padded).
+                let xq = expand_pair(
                     a0.get(p0..end).unwrap_or(&[]),
                     a1.get(p0..end).unwrap_or(&[]),
-                    xq,
+                    &mut xq_buf,
                 );
                 // Bytes of whole words in this chunk.
                 let whole = full.saturating_sub(p0).min(len);
+                // The column pairs whose padded reads stay inside `b` (all
+                // but perhaps the last pair of `b`), in one checked run.
+                let pairs = nb / 2;
+                let start = j0 * k + p0;
+                let steps = xq.len() / 4;
+                let fast = if block_fits(b.len(), start, k, steps, pairs) {
+                    pairs
+                } else {
+                    pairs.saturating_sub(1)
+                };
+                pair_block(xq, b.get(start..).unwrap_or(&[]), k, fast, acc0, acc1);
                 // `as_chunks_mut`, not `chunks_exact_mut`: no run-time chunk
                 // size, so no division (and no panic path) at opt-level s.
                 let sums = acc0.as_chunks_mut::<2>().0.iter_mut();
                 let sums = sums.zip(acc1.as_chunks_mut::<2>().0.iter_mut());
-                for (q, ([s00, s01], [s10, s11])) in sums.enumerate() {
+                for (q, ([s00, s01], [s10, s11])) in sums.enumerate().take(pairs).skip(fast) {
                     let t = column_pair_dots(xq, b, (j0 + 2 * q) * k, p0, k, whole, [a0, a1]);
                     *s00 = s00.wrapping_add(t[0]);
                     *s01 = s01.wrapping_add(t[1]);
@@ -180,6 +193,53 @@ pub fn drive_row_pairs(
             j0 += nb;
         }
         i0 += 2;
+    }
+}
+
+/// Whether `pairs >= 1` column pairs from byte `start` of `b` (`b_len`
+/// bytes; columns `stride` bytes apart) can each read `4 * steps` bytes of
+/// both columns: the last one ends at `start + (2 pairs - 1) stride + 4
+/// steps`.
+#[inline(always)]
+fn block_fits(b_len: usize, start: usize, stride: usize, steps: usize, pairs: usize) -> bool {
+    let end = (2 * pairs)
+        .checked_sub(1)
+        .and_then(|c| c.checked_mul(stride))
+        .and_then(|c| c.checked_add(start))
+        .and_then(|c| c.checked_add(4 * steps));
+    end.is_some_and(|end| end <= b_len)
+}
+
+/// Adds [`pair_dots`] of the expanded chunk `xq` against `pairs` column
+/// pairs to the accumulators: pair `q` is the columns at `2 q stride` and
+/// `(2 q + 1) stride` of `y`, its sums go to `acc0[2 q ..][..2]` (row 0)
+/// and `acc1[2 q ..][..2]` (row 1). One bounds check for the run (nothing
+/// is done unless every read fits), then the assembly loop per pair with
+/// the accumulators as its initial sums.
+#[inline(always)]
+fn pair_block(
+    xq: &[u32],
+    y: &[i8],
+    stride: usize,
+    pairs: usize,
+    acc0: &mut [i32],
+    acc1: &mut [i32],
+) {
+    let steps = xq.len() / 4;
+    if steps == 0 || pairs == 0 || !block_fits(y.len(), 0, stride, steps, pairs) {
+        return;
+    }
+    let (s0, _) = acc0.as_chunks_mut::<2>();
+    let (s1, _) = acc1.as_chunks_mut::<2>();
+    let mut at = 0;
+    for (s0, s1) in s0.iter_mut().zip(s1.iter_mut()).take(pairs) {
+        let mut c = [s0[0], s0[1], s1[0], s1[1]];
+        // `at + stride + 4 * steps <= y.len()` for every pair taken
+        // (`block_fits`), `xq.len() >= 4 * steps`.
+        pair_dots_at(xq, y, at, stride, steps, &mut c);
+        *s0 = [c[0], c[1]];
+        *s1 = [c[2], c[3]];
+        at += 2 * stride;
     }
 }
 
@@ -249,24 +309,101 @@ fn sub(x: &[i8], at: usize, len: usize) -> &[i8] {
     x.get(at..at + len).unwrap_or(&[])
 }
 
-/// Sign-extends the whole words of the row pair `a0`, `a1` (equally long)
-/// into `xq` (`a0.len()` words): per word `[SXTB16(a0), SXTB16(a1),
-/// SXTB16(a0, ROR 8), SXTB16(a1, ROR 8)]`.
+/// Sign-extends the row pair `a0`, `a1` (equally long, the last partial
+/// word zero padded) into `xq`, as many words as fit, and returns what it
+/// wrote: per word `[SXTB16(a0), SXTB16(a1), SXTB16(a0, ROR 8), SXTB16(a1,
+/// ROR 8)]`.
 #[inline(always)]
-fn expand_pair(a0: &[i8], a1: &[i8], xq: &mut [u32]) {
-    let (w0, t0) = a0.as_chunks::<4>();
-    let (w1, t1) = a1.as_chunks::<4>();
-    let (dst, _) = xq.as_chunks_mut::<4>();
-    let mut dst = dst.iter_mut();
-    // `dst` last in the zip: it is not advanced past the whole words.
-    for ((x0, x1), d) in w0.iter().zip(w1).zip(&mut dst) {
-        let (x0, x1) = (word(x0), word(x1));
-        *d = [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)];
-    }
-    if let (false, Some(d)) = (t0.is_empty(), dst.next()) {
+fn expand_pair<'x>(a0: &[i8], a1: &[i8], xq: &'x mut [MaybeUninit<[u32; 4]>]) -> &'x [u32] {
+    let (_, t0) = a0.as_chunks::<4>();
+    let (_, t1) = a1.as_chunks::<4>();
+    let mut written = expand_words(a0, a1, xq);
+    if let (false, Some(slot)) = (t0.is_empty(), xq.get_mut(written)) {
         let (x0, x1) = (padded_word(t0), padded_word(t1));
-        *d = [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)];
+        slot.write([sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)]);
+        written += 1;
     }
+    let done = xq.get(..written).unwrap_or(&[]);
+    // SAFETY: `expand_words` and the tail wrote the first `written` slots,
+    // and `MaybeUninit<T>` has the layout of `T`.
+    let done: &[[u32; 4]] =
+        unsafe { core::slice::from_raw_parts(done.as_ptr().cast(), done.len()) };
+    done.as_flattened()
+}
+
+/// The whole words of [`expand_pair`]: writes the first `w = min(a0.len()
+/// / 4, a1.len() / 4, dst.len())` slots of `dst` and returns `w`. One loop
+/// of inline assembly, 10 instructions per word pair (2 `LDR`, 4
+/// `SXTB16`, 2 `STRD`, `SUBS`, `BNE`).
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn expand_words(a0: &[i8], a1: &[i8], dst: &mut [MaybeUninit<[u32; 4]>]) -> usize {
+    let words = (a0.len() / 4).min(a1.len() / 4).min(dst.len());
+    if words == 0 {
+        return 0;
+    }
+    // SAFETY: the loop runs `words >= 1` times; step `s` reads the words at
+    // `4 s` of `a0` and `a1` (`LDR`, unaligned allowed on ARMv7-M; `4 s + 4
+    // <= a.len()`) and writes the 16 bytes of `dst[s]` (`s < dst.len()`;
+    // `[u32; 4]` is word aligned, as `STRD` needs). Only registers, the
+    // flags and those slots are written.
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {x0}, [{p0}], #4",
+            "ldr {x1}, [{p1}], #4",
+            "sxtb16 {e0}, {x0}",
+            "sxtb16 {e1}, {x1}",
+            "sxtb16 {x0}, {x0}, ror #8",
+            "sxtb16 {x1}, {x1}, ror #8",
+            "strd {e0}, {e1}, [{d}], #16",
+            "strd {x0}, {x1}, [{d}, #-8]",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            p0 = inout(reg) a0.as_ptr() => _,
+            p1 = inout(reg) a1.as_ptr() => _,
+            d = inout(reg) dst.as_mut_ptr() => _,
+            n = inout(reg) words => _,
+            x0 = out(reg) _,
+            x1 = out(reg) _,
+            e0 = out(reg) _,
+            e1 = out(reg) _,
+            options(nostack),
+        );
+    }
+    words
+}
+
+/// Host model of the assembly loop of [`expand_words`].
+#[cfg(not(panoloc_arm_dsp))]
+fn expand_words(a0: &[i8], a1: &[i8], dst: &mut [MaybeUninit<[u32; 4]>]) -> usize {
+    let (w0, _) = a0.as_chunks::<4>();
+    let (w1, _) = a1.as_chunks::<4>();
+    let words = fill_uninit(
+        dst,
+        w0.iter().zip(w1).map(|(x0, x1)| {
+            let (x0, x1) = (word(x0), word(x1));
+            [sxtb16(x0), sxtb16(x1), sxtb16_ror8(x0), sxtb16_ror8(x1)]
+        }),
+    );
+    words.len()
+}
+
+/// Writes `items` into the first slots of `buf` (as many as both have) and
+/// returns those slots, now initialized.
+#[inline(always)]
+pub(super) fn fill_uninit<T: Copy>(
+    buf: &mut [MaybeUninit<T>],
+    items: impl IntoIterator<Item = T>,
+) -> &mut [T] {
+    let mut n = 0;
+    for (slot, v) in buf.iter_mut().zip(items) {
+        slot.write(v);
+        n += 1;
+    }
+    // SAFETY: the first `n <= buf.len()` slots were just written, and
+    // `MaybeUninit<T>` has the layout of `T`.
+    unsafe { core::slice::from_raw_parts_mut(buf.as_mut_ptr().cast::<T>(), n) }
 }
 
 /// Up to 4 bytes as a little-endian word, zero padded.
@@ -296,19 +433,28 @@ fn pair_dots(xq: &[u32], y: &[i8], stride: usize) -> [i32; 4] {
 }
 
 /// [`pair_dots`] after its checks (`steps >= 1` words, `xq.len() >= 4 *
-/// steps`, `y.len() >= stride + 4 * steps`): one loop of inline assembly,
-/// 19 instructions per 4 bytes.
-#[cfg(panoloc_arm_dsp)]
+/// steps`, `y.len() >= stride + 4 * steps`).
 #[inline(always)]
 fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mut [i32; 4]) {
+    pair_dots_at(xq, y, 0, stride, steps, c);
+}
+
+/// The `2 x 2` sums of [`pair_dots`] over `y[at..]`, added to `c`
+/// (`steps >= 1` words, `xq.len() >= 4 * steps`, `y.len() >= at + stride +
+/// 4 * steps`, which the callers check): one loop of inline assembly, 19
+/// instructions per 4 bytes.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn pair_dots_at(xq: &[u32], y: &[i8], at: usize, stride: usize, steps: usize, c: &mut [i32; 4]) {
     let [mut c00, mut c01, mut c10, mut c11] = *c;
     // SAFETY: per step the loop reads 16 bytes of `xq` (two `LDRD`, word
     // aligned as `xq` is `[u32]`), `steps` steps: `4 * steps <= xq.len()`
-    // words; and the words at `4 s` and `stride + 4 s` of `y` (`LDR`,
-    // unaligned allowed on ARMv7-M), the last ending at `stride + 4 *
-    // steps <= y.len()`. `off = stride - 4` (wrapping) addresses column 1
-    // after the post-increment of `pb`. `steps >= 1`, so the count-down
-    // ends. Only registers and the flags are written.
+    // words; and the words at `at + 4 s` and `at + stride + 4 s` of `y`
+    // (`LDR`, unaligned allowed on ARMv7-M), the last ending at `at +
+    // stride + 4 * steps <= y.len()` (so `y.as_ptr() + at` is in bounds).
+    // `off = stride - 4` (wrapping) addresses column 1 after the
+    // post-increment of `pb`. `steps >= 1`, so the count-down ends. Only
+    // registers and the flags are written.
     unsafe {
         core::arch::asm!(
             "2:",
@@ -332,7 +478,7 @@ fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mu
             "subs {n}, {n}, #1",
             "bne 2b",
             pa = inout(reg) xq.as_ptr() => _,
-            pb = inout(reg) y.as_ptr() => _,
+            pb = inout(reg) y.as_ptr().wrapping_add(at) => _,
             off = in(reg) stride.wrapping_sub(4),
             n = inout(reg) steps => _,
             c00 = inout(reg) c00,
@@ -349,10 +495,11 @@ fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mu
     *c = [c00, c01, c10, c11];
 }
 
-/// Host model of the assembly loop of [`pair_dots_unchecked`] (same reads,
-/// same instruction semantics).
+/// Host model of the assembly loop of [`pair_dots_at`] (same reads, same
+/// instruction semantics).
 #[cfg(not(panoloc_arm_dsp))]
-fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mut [i32; 4]) {
+fn pair_dots_at(xq: &[u32], y: &[i8], at: usize, stride: usize, steps: usize, c: &mut [i32; 4]) {
+    let y = y.get(at..).unwrap_or(&[]);
     let at = |p: usize| {
         y.get(p..p + 4).map_or(0, |w| {
             u32::from_le_bytes([w[0] as u8, w[1] as u8, w[2] as u8, w[3] as u8])

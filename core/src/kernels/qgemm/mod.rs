@@ -273,6 +273,24 @@ unsafe fn run<
             c,
         } => {
             let (z, lo, hi) = (stage.zero_point, stage.min, stage.max);
+            // ARMv7E-M: the table-driven 32-bit output stage, when it covers
+            // the requantizations.
+            #[cfg(panoloc_arm_dsp)]
+            {
+                let mut buf = dsp_requant::channels();
+                if let Some(table) = dsp_requant::PlainTable::new(stage.requant, &mut buf) {
+                    // SAFETY: the caller guarantees `K`'s features.
+                    unsafe {
+                        drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                            let at = i * n + j0;
+                            if let Some(out) = c.get_mut(at..at + acc.len()) {
+                                table.row(j0, out, acc, z, lo, hi);
+                            }
+                        })
+                    }
+                    return;
+                }
+            }
             // SAFETY: the caller guarantees `K`'s features.
             unsafe {
                 drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
@@ -296,6 +314,35 @@ unsafe fn run<
             residual: Some(res),
             c,
         } => {
+            // ARMv7E-M: the table-driven 32-bit residual stage, when it
+            // covers the requantizations.
+            #[cfg(panoloc_arm_dsp)]
+            {
+                let mut buf = dsp_requant::channels();
+                if let Some(table) = dsp_requant::ResidualTable::new(
+                    stage.requant,
+                    bias,
+                    k,
+                    &res,
+                    stage.zero_point,
+                    &mut buf,
+                ) {
+                    let (lo, hi) = (stage.min, stage.max);
+                    // SAFETY: the caller guarantees `K`'s features.
+                    unsafe {
+                        drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
+                            let at = i * n + j0;
+                            if let (Some(out), Some(rv)) = (
+                                c.get_mut(at..at + acc.len()),
+                                res.values.get(at..at + acc.len()),
+                            ) {
+                                table.row(j0, out, acc, rv, lo, hi);
+                            }
+                        })
+                    }
+                    return;
+                }
+            }
             // SAFETY: the caller guarantees `K`'s features.
             unsafe {
                 drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
@@ -633,6 +680,8 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
 
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod dsp_requant;
 #[cfg(not(panoloc_arm_dsp))]
 mod portable;
 
