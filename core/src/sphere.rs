@@ -372,25 +372,47 @@ impl<'a> NearestTable<'a> {
             if period > 1 << 31 || p >= period {
                 return Err(Error::BadTable);
             }
-            let (mut p, mut q, mut r) = (p, q as u32, r);
             let (dq, m) = (dq as u32, m as u32);
-            for (wo, o) in dst.iter_mut().enumerate() {
-                if wo > 0 {
-                    p += step;
+            // Biased by half a period (`period` is even): `q`, `r` become
+            // the quotient and remainder of `p * m + period / 2`, whose
+            // quotient is the rounded one, ties up; a tie (`r == 0` now)
+            // rounds to even instead, one less when `q` is odd.
+            let half = period >> 1;
+            let (mut q, mut r) = if r >= half {
+                ((q as u32).wrapping_add(1), r - half)
+            } else {
+                (q as u32, r + half)
+            };
+            // The columns in runs that do not wrap around the period (one
+            // wrap at most for a valid geometry): inside a run `p` needs no
+            // tracking; between runs `p * m` drops by `period * m`.
+            let mut p = p;
+            let mut rest = dst;
+            while !rest.is_empty() {
+                // Columns before `p` reaches `period`: `p + (run - 1) *
+                // step < period`.
+                let run = (period - 1 - p)
+                    .checked_div(step)
+                    .map_or(rest.len(), |d| (d as usize).saturating_add(1))
+                    .min(rest.len());
+                let (now, later) = rest.split_at_mut(run);
+                for o in now.iter_mut() {
+                    let tie = u32::from(r == 0) & q;
+                    *o = row_base.wrapping_add(q.wrapping_sub(tie & 1));
                     q = q.wrapping_add(dq);
                     r += dr;
                     if r >= period {
                         r -= period;
                         q = q.wrapping_add(1);
                     }
-                    if p >= period {
-                        p -= period;
-                        q = q.wrapping_sub(m);
-                    }
                 }
-                let twice = r << 1;
-                let up = u32::from(twice > period || (twice == period && q & 1 == 1));
-                *o = row_base.wrapping_add(q.wrapping_add(up));
+                // `p + run * step < period + step <= 2 period`; it is at
+                // least `period` when `later` is not empty.
+                p = p
+                    .wrapping_add((run as u32).wrapping_mul(step))
+                    .wrapping_sub(period);
+                q = q.wrapping_sub(m);
+                rest = later;
             }
         }
         // Exceptions of this row.
@@ -631,6 +653,10 @@ mod tests {
             (1024, 1),
             (1000, 2),
             (32767, 40),
+            (17, 4),
+            (7, 6),
+            (2, 1),
+            (3, 2),
         ] {
             let g = geom(1, w, 3, s);
             let (taps, out_w) = (g.taps(), g.out_w());
