@@ -230,6 +230,28 @@ impl ColumnWalk {
     }
 }
 
+/// `(p (w - 1) / (w << Q), p (w - 1) % (w << Q))`, the start of a
+/// nearest-table column walk, for `p < w << Q` and `0 < w < 32768`
+/// (`None` otherwise), in 32-bit arithmetic (a 64-bit division is a
+/// library call on 32-bit cores): with `p = pi 2^Q + pf` and `pi (w - 1) =
+/// qa w + ra`, `p (w - 1) = qa (w << Q) + (ra 2^Q + pf (w - 1))`, whose
+/// last term is below `2^(Q+1) w <= 2^32`.
+fn walk_start(p: u64, w: usize) -> Option<(u64, u64)> {
+    let w = u32::try_from(w).ok().filter(|&w| w > 0 && w < 32768)?;
+    let p = u32::try_from(p).ok()?;
+    let period = w << SPHERE_Q;
+    if p >= period {
+        return None;
+    }
+    let m = w - 1;
+    let (pi, pf) = (p >> SPHERE_Q, p & ((1 << SPHERE_Q) - 1));
+    let a = pi * m;
+    let (qa, ra) = (a.checked_div(w)?, a.checked_rem(w)?);
+    let b = (ra << SPHERE_Q) + pf * m;
+    let (qb, rb) = (b.checked_div(period)?, b.checked_rem(period)?);
+    Some((u64::from(qa + qb), u64::from(rb)))
+}
+
 /// Number of exception records `e` with `key(e) < bound`, for records sorted by
 /// `key`; `exceptions.len()` must be a multiple of 4.
 fn lower_bound(exceptions: &[u16], bound: (u16, u16, u16)) -> usize {
@@ -353,9 +375,8 @@ impl<'a> NearestTable<'a> {
             }
             let row_base = iy.wrapping_mul(g.w as u32);
             let walk = ColumnWalk::new(g, off_q);
-            let start = walk.p * m;
-            let (q, r) = (start / period, start % period);
-            // The walk in 32 bits (the setup stays in 64; 64-bit adds and
+            let (q, r) = walk_start(walk.p, g.w).ok_or(Error::BadTable)?;
+            // The walk in 32 bits (64-bit adds and
             // compares double the cost on 32-bit cores): a valid geometry
             // has `w < 32768` and `off_q < period`, so `period < 2^31` and
             // `p`, `r` stay below `2 * period < 2^32`; `q` only feeds `ix` (taken modulo 2^32)
@@ -638,6 +659,37 @@ mod tests {
         t3.fill_row(0, &mut o3).unwrap();
         // p = 0.75, 1.75, 2.75 -> * 2/3 = 0.5 (tie -> 0), 1.1667 -> 1, 1.8333 -> 2.
         assert_eq!(o3, [0, 1, 2]);
+    }
+
+    #[test]
+    fn walk_start_equals_64_bit_division() {
+        let mut x = 0x1234_5678u32;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x
+        };
+        for i in 0..200_000u32 {
+            let w = match i % 4 {
+                0 => [1, 2, 32767, 32766][(i / 4 % 4) as usize],
+                _ => 1 + next() % 32767,
+            } as usize;
+            let period = (w as u64) << SPHERE_Q;
+            let p = match i % 3 {
+                0 => period - 1 - u64::from(next() % 3).min(period - 1),
+                _ => u64::from(next()) % period,
+            };
+            let start = p * (w as u64 - 1);
+            assert_eq!(
+                walk_start(p, w),
+                Some((start / period, start % period)),
+                "{p} {w}"
+            );
+        }
+        assert_eq!(walk_start(1 << SPHERE_Q, 1), None);
+        assert_eq!(walk_start(0, 0), None);
+        assert_eq!(walk_start(0, 32768), None);
     }
 
     #[test]
