@@ -110,6 +110,10 @@ const NB: usize = 128;
 /// that is 2 `LDRD`, 3 `LDR`, 4 `SXTB16` and 8 `SMLAD` (1.19 instructions
 /// per MAC with the loop), plus the expansion, shared by all columns. The
 /// `k % 4` tail bytes are a scalar loop.
+///
+/// Compiled once (`emit` is a trait object, called once per row and column
+/// block): one copy of the driver whatever the output stage.
+#[inline(never)]
 pub fn drive_row_pairs(
     m: usize,
     k: usize,
@@ -117,7 +121,7 @@ pub fn drive_row_pairs(
     a: &[i8],
     b: &[i8],
     bias: &[i32],
-    mut emit: impl FnMut(usize, usize, &[i32]),
+    emit: &mut dyn FnMut(usize, usize, &[i32]),
 ) {
     let full = k / 4 * 4;
     let padded = k.div_ceil(4) * 4;
@@ -782,7 +786,7 @@ mod tests {
             let bias: Vec<i32> = (0..n).map(|_| rng.next() as i32).collect();
             let mut got = std::vec![0i32; m * n];
             let mut seen = std::vec![0u32; m * n];
-            drive_row_pairs(m, k, n, &a, &b, &bias, |i, j0, acc| {
+            drive_row_pairs(m, k, n, &a, &b, &bias, &mut |i, j0, acc| {
                 for (jj, &v) in acc.iter().enumerate() {
                     got[i * n + j0 + jj] = v;
                     seen[i * n + j0 + jj] += 1;

@@ -614,7 +614,7 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
     // ARMv7E-M: the DSP kernel's own driver (row pairs expanded once).
     #[cfg(panoloc_arm_dsp)]
     if m >= 2 {
-        dsp::drive_row_pairs(m, k, n, a, b, bias, emit);
+        dsp::drive_row_pairs(m, k, n, a, b, bias, &mut emit);
         return;
     }
     let nb_max = (B_BLOCK_BYTES / k.max(1)).clamp(16, NB_MAX) / 16 * 16;
