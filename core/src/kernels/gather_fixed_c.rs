@@ -6,6 +6,7 @@
 //! [`super::gather::gather_int8_patches`] uses it on `target_arch = "arm"`.
 
 use crate::error::{Error, Result};
+use crate::kernels::rows::rows_mut;
 use crate::kernels::taps::OUTSIDE;
 
 /// The patch matrix of one output row: `patch[wo][t * c + ch]` =
@@ -61,9 +62,17 @@ fn gather<const C: usize>(
     if !rest.is_empty() || Some(cells.len()) != out_w.checked_mul(taps) {
         return Err(Error::BadGraph);
     }
-    for (t, tap_idx) in idx.chunks_exact(out_w.max(1)).enumerate() {
-        for (wo, &i) in tap_idx.iter().enumerate() {
-            let cell = cells.get_mut(wo * taps + t).ok_or(Error::BadGraph)?;
+    // Output column by column (the patch row is written in order), the
+    // index of tap `t` read `out_w` entries apart.
+    let Some(taps_nz) = core::num::NonZeroUsize::new(taps) else {
+        return Err(Error::BadGraph);
+    };
+    for (wo, row) in rows_mut(cells, taps_nz).enumerate() {
+        let tap_idx = idx.get(wo..).unwrap_or(&[]);
+        let mut at = 0;
+        for cell in row.iter_mut() {
+            let i = *tap_idx.get(at).ok_or(Error::BadGraph)?;
+            at += out_w;
             *cell = if i == OUTSIDE {
                 fill
             } else {
