@@ -193,9 +193,8 @@ pub(crate) fn requant_row<const SSE2: bool>(
 /// requantizations: SRDHM's `h` fits in `i32` (`|y * M| < 2^62`), the even
 /// and odd lanes' products come from `vpmuldq`, the rounding shift is
 /// `(h >> e) + [h & mask > (mask >> 1) + [h < 0]]` (gemmlowp's form of
-/// `(h + half - neg) >> e`, without its overflow), and the result is
-/// limited to `+-256` before the zero point is added (which cannot change
-/// the clamped value).
+/// `(h + half - neg) >> e`, without its overflow), and the zero point is
+/// added after clamping to `[min - z, max - z]`, which cannot overflow.
 ///
 /// # Safety
 /// The CPU must support AVX-512 F and BW.
@@ -231,11 +230,9 @@ pub(crate) unsafe fn requant_row_avx512(
     let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
     let (zero, one) = (_mm512_setzero_si512(), _mm512_set1_epi32(1));
     let round = _mm512_set1_epi64(1 << 30);
-    let (lo, hi) = (
-        _mm512_set1_epi32(i32::from(min)),
-        _mm512_set1_epi32(i32::from(max)),
-    );
-    let (lim_lo, lim_hi) = (_mm512_set1_epi32(-256), _mm512_set1_epi32(256));
+    // `clamp(q + z, min, max) = clamp(q, min - z, max - z) + z`.
+    let lo = _mm512_set1_epi32(i32::from(min) - zero_point);
+    let hi = _mm512_set1_epi32(i32::from(max) - zero_point);
     let zp = _mm512_set1_epi32(zero_point);
     for ((o, a), r) in o16.iter_mut().zip(a16).zip(r16) {
         // SAFETY: unaligned loads of 64 bytes from a `[i32; 16]` and of 2 x
@@ -272,8 +269,7 @@ pub(crate) unsafe fn requant_row_avx512(
         let up = _mm512_cmpgt_epi32_mask(_mm512_and_si512(h, mask), threshold);
         let q = _mm512_srav_epi32(h, right);
         let q = _mm512_mask_sub_epi32(q, up, q, _mm512_set1_epi32(-1));
-        let q = _mm512_min_epi32(_mm512_max_epi32(q, lim_lo), lim_hi);
-        let v = _mm512_min_epi32(_mm512_max_epi32(_mm512_add_epi32(q, zp), lo), hi);
+        let v = _mm512_add_epi32(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi), zp);
         // SAFETY: see above.
         unsafe { _mm_storeu_si128(o.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(v)) };
     }
