@@ -17,13 +17,24 @@
 //! | [`Isa::Avx512`] | `avx,avx2,fma,avx512f,avx512bw,avx512dq,avx512vl` |
 //! | [`Isa::Avx512Vnni`] | the above and `avx512vnni` |
 //!
-//! On other architectures (Cortex-M, AArch64) there is nothing to detect:
-//! only [`Isa::Portable`] exists, and it means the kernels the build selects
-//! at compile time (e.g. the Cortex-M DSP ones where `target_feature = "dsp"`).
+//! On AArch64 NEON is part of the base architecture: [`Isa::Neon`] is
+//! always supported there. [`Isa::NeonDot`] (the dot-product extension's
+//! `sdot`) is supported only in builds for CPUs that have it
+//! (`-C target-feature=+dotprod`, or a `-C target-cpu` that implies it):
+//! reading the ID registers from user mode is emulated by Linux 4.11 and
+//! later only, and `core` has no `std` to ask the OS (`getauxval`), so it is
+//! not detected at run time and never claimed without the build's promise.
+//!
+//! On other architectures (Cortex-M) there is nothing to detect: only
+//! [`Isa::Portable`] exists, and it means the kernels the build selects at
+//! compile time (e.g. the Cortex-M DSP ones where `target_feature = "dsp"`).
 
-/// A kernel variant. Ordered from the most portable to the fastest; every
-/// kernel family maps each variant to the best code path it has for it (a
-/// family without AVX-512 code runs its AVX2 path under [`Isa::Avx512`]).
+/// A kernel variant. Ordered, within each architecture's variants, from the
+/// most portable to the fastest ([`Isa::Portable`] first, x86-64 ones, then
+/// AArch64 ones); every kernel family maps each variant to the best code
+/// path it has for it (a family without AVX-512 code runs its AVX2 path
+/// under [`Isa::Avx512`], one without NEON code its portable path under
+/// [`Isa::Neon`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Isa {
     /// Portable Rust only: the scalar-loop kernels (the Cortex-M ones),
@@ -37,20 +48,29 @@ pub enum Isa {
     Avx512,
     /// [`Isa::Avx512`] with AVX-512 VNNI (`vpdpbusd` int8 dot products).
     Avx512Vnni,
+    /// AArch64 NEON (Advanced SIMD) intrinsics: every AArch64 CPU.
+    Neon,
+    /// [`Isa::Neon`] with the dot-product extension (`sdot` int8 dot
+    /// products); supported only by builds compiled with
+    /// `target_feature = "dotprod"` (see the module documentation).
+    NeonDot,
 }
 
 impl Isa {
     /// Every variant, most portable first.
-    pub const ALL: [Isa; 5] = [
+    pub const ALL: [Isa; 7] = [
         Isa::Portable,
         Isa::Sse2,
         Isa::Avx2Fma,
         Isa::Avx512,
         Isa::Avx512Vnni,
+        Isa::Neon,
+        Isa::NeonDot,
     ];
 
     /// A short lower-case name (`"portable"`, `"sse2"`, `"avx2-fma"`,
-    /// `"avx512"`, `"avx512-vnni"`), for logs and benchmarks.
+    /// `"avx512"`, `"avx512-vnni"`, `"neon"`, `"neon-dot"`), for logs and
+    /// benchmarks.
     pub const fn name(self) -> &'static str {
         match self {
             Isa::Portable => "portable",
@@ -58,6 +78,8 @@ impl Isa {
             Isa::Avx2Fma => "avx2-fma",
             Isa::Avx512 => "avx512",
             Isa::Avx512Vnni => "avx512-vnni",
+            Isa::Neon => "neon",
+            Isa::NeonDot => "neon-dot",
         }
     }
 
@@ -89,6 +111,12 @@ impl Isa {
         Isa::ALL.into_iter().filter(move |i| i.supported_by(f))
     }
 
+    /// Whether the variant's float kernels use fused multiply-adds (unless
+    /// made [reproducible](Kernels::reproducible)): the AVX2 + FMA ones.
+    const fn has_fma_kernels(self) -> bool {
+        matches!(self, Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni)
+    }
+
     fn supported_by(self, f: cpu::Features) -> bool {
         match self {
             Isa::Portable => true,
@@ -96,6 +124,8 @@ impl Isa {
             Isa::Avx2Fma => f.avx2_fma,
             Isa::Avx512 => f.avx512,
             Isa::Avx512Vnni => f.avx512 && f.vnni,
+            Isa::Neon => f.neon,
+            Isa::NeonDot => f.neon && f.dotprod,
         }
     }
 }
@@ -138,7 +168,7 @@ impl Kernels {
     fn checked(isa: Isa) -> Kernels {
         Kernels {
             isa,
-            fused: isa >= Isa::Avx2Fma,
+            fused: isa.has_fma_kernels(),
         }
     }
 
@@ -182,6 +212,8 @@ mod cpu {
         pub avx2_fma: bool,
         pub avx512: bool,
         pub vnni: bool,
+        pub neon: bool,
+        pub dotprod: bool,
     }
 
     fn cpuid(leaf: u32, sub: u32) -> CpuidResult {
@@ -236,19 +268,25 @@ mod cpu {
             avx2_fma,
             avx512: avx2_fma && avx512 && zmm,
             vnni: bit(l7.ecx, 11),
+            neon: false,
+            dotprod: false,
         }
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 mod cpu {
-    /// Nothing to detect: only the portable variant exists.
+    /// Nothing to detect at run time: NEON is baseline on AArch64, the
+    /// dot-product extension is what the build promises (see the module
+    /// documentation), and elsewhere only the portable variant exists.
     #[derive(Clone, Copy)]
     pub(super) struct Features {
         pub sse2: bool,
         pub avx2_fma: bool,
         pub avx512: bool,
         pub vnni: bool,
+        pub neon: bool,
+        pub dotprod: bool,
     }
 
     pub(super) fn features() -> Features {
@@ -257,6 +295,12 @@ mod cpu {
             avx2_fma: false,
             avx512: false,
             vnni: false,
+            neon: cfg!(all(target_arch = "aarch64", target_feature = "neon")),
+            dotprod: cfg!(all(
+                target_arch = "aarch64",
+                target_feature = "neon",
+                target_feature = "dotprod"
+            )),
         }
     }
 }
@@ -274,7 +318,7 @@ pub(crate) fn test_on(isa: Isa, body: fn(Kernels)) {
 
 /// `per_isa! { fn name(kernels) { body } }`: a module `name` with one test
 /// per kernel variant (`portable`, `sse2`, `avx2_fma`, `avx512`,
-/// `avx512_vnni`), each running `body` with that variant, or printing that
+/// `avx512_vnni`, `neon`, `neon_dot`), each running `body` with that variant, or printing that
 /// it is skipped when the CPU lacks it (as tract's per-variant test macros).
 #[cfg(test)]
 macro_rules! per_isa {
@@ -311,6 +355,16 @@ macro_rules! per_isa {
             fn avx512_vnni() {
                 test_on(Isa::Avx512Vnni, body);
             }
+
+            #[test]
+            fn neon() {
+                test_on(Isa::Neon, body);
+            }
+
+            #[test]
+            fn neon_dot() {
+                test_on(Isa::NeonDot, body);
+            }
         }
     };
 }
@@ -328,20 +382,58 @@ mod tests {
         let best = Isa::detect();
         assert!(best.is_supported());
         assert_eq!(Isa::supported().last(), Some(best));
+        // The AArch64 variants, after the x86-64 ones in the order.
+        let aarch64 = |i: Isa| matches!(i, Isa::Neon | Isa::NeonDot);
         for isa in Isa::ALL {
             assert_eq!(Isa::from_name(isa.name()), Some(isa));
-            if isa <= best {
-                // Each variant's features include the previous ones'.
+            if isa == Isa::Portable || (isa <= best && aarch64(isa) == aarch64(best)) {
+                // Each variant's features include the previous ones' (of
+                // the same architecture).
                 assert!(isa.is_supported(), "{isa:?}");
             }
+            if isa.is_supported() && isa != Isa::Portable {
+                assert_eq!(aarch64(isa), cfg!(target_arch = "aarch64"), "{isa:?}");
+            }
         }
+        assert_eq!(
+            Isa::Neon.is_supported(),
+            cfg!(target_arch = "aarch64"),
+            "NEON is baseline on AArch64, absent elsewhere"
+        );
+        assert_eq!(
+            Isa::NeonDot.is_supported(),
+            cfg!(all(target_arch = "aarch64", target_feature = "dotprod")),
+            "dot product: exactly where the build promises it"
+        );
         std::println!("detected: {}", best.name());
         for k in Kernels::supported() {
-            assert_eq!(k.fused(), k.isa() >= Isa::Avx2Fma);
+            assert_eq!(
+                k.fused(),
+                matches!(k.isa(), Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni)
+            );
             assert!(!k.reproducible().fused());
             assert_eq!(k.reproducible().isa(), k.isa());
         }
         assert!(!Kernels::PORTABLE.fused());
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    #[test]
+    fn aarch64_variants_agree_with_std() {
+        // NEON always; the dot product only where the build promises it,
+        // and then the CPU (as the OS reports it to `std`) must have it.
+        assert_eq!(
+            Isa::Neon.is_supported(),
+            std::arch::is_aarch64_feature_detected!("neon")
+        );
+        if Isa::NeonDot.is_supported() {
+            assert!(std::arch::is_aarch64_feature_detected!("dotprod"));
+        }
+        std::println!(
+            "the CPU has dotprod: {}; this build uses it: {}",
+            std::arch::is_aarch64_feature_detected!("dotprod"),
+            Isa::NeonDot.is_supported()
+        );
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -362,6 +454,7 @@ mod tests {
                     && std::is_x86_feature_detected!("avx512vl")
             }
             Isa::Avx512Vnni => std_says_vnni(),
+            Isa::Neon | Isa::NeonDot => false,
         };
         fn std_says_vnni() -> bool {
             std::is_x86_feature_detected!("avx2")

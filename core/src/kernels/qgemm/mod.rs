@@ -39,6 +39,9 @@
 //!   (`pmaddwd` on sign-extended bytes, about 20-24 GMAC/s at large `k`),
 //!   the output stage's clamp done by saturating packs under SSE2 and by
 //!   LLVM-vectorised scalar code compiled for AVX2 above it;
+//! * [`Isa::NeonDot`]: AArch64 `sdot` (dot-product extension), 4 x 4 tiles;
+//! * [`Isa::Neon`]: AArch64 NEON intrinsics (`smull` / `smull2` to exact
+//!   `i16` products, `sadalp` into `i32` lanes), 4 x 4 tiles;
 //! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
 //!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
 //!   (the build selects a DSP kernel there at compile time, if any).
@@ -50,7 +53,7 @@
 
 use crate::error::{Error, Result};
 use crate::kernels::invariant;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
 #[cfg(not(panoloc_arm_dsp))]
@@ -200,6 +203,14 @@ fn dispatch(kernels: Kernels, g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
             // and VNNI (and AVX2, FMA).
             unsafe { run_vnni(g, bias, out) }
         }
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => run_neon(g, bias, out),
+        #[cfg(target_arch = "aarch64")]
+        Isa::NeonDot => {
+            // SAFETY: `kernels` proves that the CPU supports the dot-product
+            // extension (and NEON).
+            unsafe { run_neon_dot(g, bias, out) }
+        }
         _ => run_portable(g, bias, out),
     }
 }
@@ -237,6 +248,23 @@ fn run_avx2(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 fn run_vnni(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: this function's features are the VNNI kernel's.
     unsafe { run::<Vnni, { vnni::MR }, { vnni::NR }, { vnni::NR1 }, false, true>(g, bias, out) }
+}
+
+/// The NEON variant (every AArch64).
+#[cfg(target_arch = "aarch64")]
+fn run_neon(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: NEON is part of the AArch64 base architecture.
+    unsafe { run::<Neon, { neon::MR }, { neon::NR }, { neon::NR1 }, false>(g, bias, out) }
+}
+
+/// The AArch64 dot-product variant.
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon,dotprod")]
+fn run_neon_dot(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
+    // SAFETY: this function's features are the `sdot` kernel's.
+    unsafe {
+        run::<NeonDot, { neon_dot::MR }, { neon_dot::NR }, { neon_dot::NR1 }, false>(g, bias, out)
+    }
 }
 
 /// The shared body of both GEMMs for micro-kernel `K` (`MR`, `NR`, `NR1`
@@ -573,6 +601,17 @@ micro_kernel!(
     Sse2 = sse2
 );
 
+#[cfg(target_arch = "aarch64")]
+micro_kernel!(
+    /// The NEON `smull` / `sadalp` kernel.
+    Neon = neon
+);
+#[cfg(target_arch = "aarch64")]
+micro_kernel!(
+    /// The AArch64 `sdot` kernel (the caller guarantees `dotprod`).
+    NeonDot = neon_dot
+);
+
 /// The AVX-512 VNNI kernel, with its small-`k` driver.
 #[cfg(target_arch = "x86_64")]
 struct Vnni;
@@ -629,13 +668,18 @@ impl MicroKernel for Vnni {
 }
 
 /// Name of the GEMM micro-kernel the variant `kernels` runs (`"portable"`,
-/// `"sse2"` or `"avx512vnni"`), for benchmarks and logs.
+/// `"sse2"`, `"avx512vnni"`, `"neon"` or `"neon-dot"`), for benchmarks and
+/// logs.
 pub fn gemm_kernel_name(kernels: Kernels) -> &'static str {
     match kernels.isa() {
         #[cfg(target_arch = "x86_64")]
         Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => Sse2::NAME,
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512Vnni => Vnni::NAME,
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => Neon::NAME,
+        #[cfg(target_arch = "aarch64")]
+        Isa::NeonDot => NeonDot::NAME,
         _ => Base::NAME,
     }
 }
@@ -787,6 +831,12 @@ mod sse2;
 
 #[cfg(target_arch = "x86_64")]
 mod vnni;
+
+#[cfg(target_arch = "aarch64")]
+mod neon;
+
+#[cfg(target_arch = "aarch64")]
+mod neon_dot;
 
 #[cfg(test)]
 mod tests {
