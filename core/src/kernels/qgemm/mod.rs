@@ -994,6 +994,31 @@ mod tests {
     }
 
     per_isa! {
+    fn int8_gemm_extreme_values_every_tail(kernels) {
+        // -128 * -128 pairs (whose sum overflows i16) and mixed extremes,
+        // at every `k % 16` and `k % 8` tail, in full and one-row tiles.
+        let (m, n) = (9usize, 11usize);
+        for k in 0..=50usize {
+            for pattern in 0..3 {
+                let val = |i: usize| match pattern {
+                    0 => -128i8,
+                    1 => if i % 3 == 0 { 127 } else { -128 },
+                    _ => if i % 2 == 0 { -128 } else { -127 },
+                };
+                let a: Vec<i8> = (0..m * k).map(val).collect();
+                let b: Vec<i8> = (0..n * k).map(|i| val(i + 1)).collect();
+                let bias: Vec<i32> = (0..n as i32).map(|j| j * 1000 - 5000).collect();
+                let mut c = vec![0; m * n];
+                let mut r = vec![1; m * n];
+                gemm_i8_i32(kernels, m, k, n, &a, &b, &bias, &mut c).unwrap();
+                gemm_i8_i32_reference(m, k, n, &a, &b, &bias, &mut r).unwrap();
+                assert_eq!(c, r, "k={k} pattern={pattern}");
+            }
+        }
+    }
+    }
+
+    per_isa! {
     fn int8_gemm_output_stage_by_hand(kernels) {
         // 1 x 2 x 2: acc = [bias0 + 1*2 + 3*4, bias1 + 1*-1 + 3*-2]
         let a = [1i8, 3];

@@ -3,12 +3,14 @@
 //! bytes of a row pair adds four sums of four exact `i8 * i8` products (at
 //! most `4 * 2^14` in magnitude) to the four `i32` lanes of the dot
 //! product's accumulator, wrapping modulo 2^32 as the reference's sums. The
-//! rest of `k` is a scalar loop; the lanes are reduced with `addv`
-//! (`vaddvq_s32`). `sdot` is issued with `asm!`: its intrinsic
+//! last `k % 16` bytes are one more step on zero-padded copies; the lanes
+//! are reduced with `addv` (`vaddvq_s32`). `sdot` is issued with `asm!`: its intrinsic
 //! (`vdotq_s32`) is not stable.
 
 use core::arch::aarch64::{int32x4_t, int8x16_t, vaddvq_s32, vdupq_n_s32, vld1q_s8};
 use core::arch::asm;
+
+use super::neon::padded;
 
 /// Rows of `a` per tile.
 pub const MR: usize = 4;
@@ -60,8 +62,9 @@ pub fn tile<const R: usize, const C: usize>(
     }
     let full = k / 16 * 16;
     // SAFETY: every row holds at least `k` bytes (checked above) and the
-    // loads read bytes `p .. p + 16` with `p + 16 <= full <= k`. NEON is
-    // part of the AArch64 base architecture; `dotprod` is this function's.
+    // loads read bytes `p .. p + 16` with `p + 16 <= full <= k`, or a
+    // 16-byte local array. NEON is part of the AArch64 base architecture;
+    // `dotprod` is this function's.
     unsafe {
         let mut acc: [[int32x4_t; C]; R] = [[vdupq_n_s32(0); C]; R];
         let mut p = 0;
@@ -75,13 +78,21 @@ pub fn tile<const R: usize, const C: usize>(
             }
             p += 16;
         }
-        for ((out_r, acc_r), ar) in out.iter_mut().zip(&acc).zip(a) {
-            for ((o, v), bc) in out_r.iter_mut().zip(acc_r).zip(b) {
-                let mut s = vaddvq_s32(*v);
-                for (&x, &w) in ar.iter().zip(bc.iter()).take(k).skip(full) {
-                    s = s.wrapping_add(i32::from(x) * i32::from(w));
+        if full < k {
+            // The last `k % 16` bytes, zero-padded (zeros add nothing).
+            let ap: [[i8; 16]; R] = core::array::from_fn(|r| padded(a[r], full, k));
+            let av: [int8x16_t; R] = core::array::from_fn(|r| vld1q_s8(ap[r].as_ptr()));
+            for (c, bc) in b.iter().enumerate() {
+                let bp = padded(bc, full, k);
+                let bv = vld1q_s8(bp.as_ptr());
+                for (acc_r, av) in acc.iter_mut().zip(&av) {
+                    acc_r[c] = sdot(acc_r[c], *av, bv);
                 }
-                *o = s;
+            }
+        }
+        for (out_r, acc_r) in out.iter_mut().zip(&acc) {
+            for (o, v) in out_r.iter_mut().zip(acc_r) {
+                *o = vaddvq_s32(*v);
             }
         }
     }
