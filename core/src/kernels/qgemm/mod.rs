@@ -1002,8 +1002,8 @@ mod tests {
             for pattern in 0..3 {
                 let val = |i: usize| match pattern {
                     0 => -128i8,
-                    1 => if i % 3 == 0 { 127 } else { -128 },
-                    _ => if i % 2 == 0 { -128 } else { -127 },
+                    1 => if i.is_multiple_of(3) { 127 } else { -128 },
+                    _ => if i.is_multiple_of(2) { -128 } else { -127 },
                 };
                 let a: Vec<i8> = (0..m * k).map(val).collect();
                 let b: Vec<i8> = (0..n * k).map(|i| val(i + 1)).collect();
