@@ -7,7 +7,7 @@
 //!   assignment times the features, summed in `i64`.
 //!
 //! Each has a scalar reference ([`logits_reference`], [`aggregate_reference`])
-//! and three implementations that give the same integers, chosen at run time
+//! and implementations that give the same integers, chosen at run time
 //! by the caller's [`Kernels`] (one file each):
 //!
 //! * AVX-512 VNNI ([`crate::Isa::Avx512Vnni`]; `vnni.rs`, `vnni_logits.rs`): the
@@ -19,7 +19,10 @@
 //!   of 4 points interleaved per 32-bit lane (u8 weights broadcast).
 //! * SSE2 (the other x86-64 variants; `sse2.rs`): `pmaddwd` on 16-bit
 //!   lanes, the features sign-extended (8 per instruction).
-//! * Portable Rust ([`crate::Isa::Portable`], and Cortex-M, AArch64): plain loops in
+//! * NEON (the AArch64 variants; `neon.rs`), the logits only: `smlal` on
+//!   16-bit lanes, the features sign-extended (8 per instruction pair); the
+//!   aggregation runs the portable loops there.
+//! * Portable Rust ([`crate::Isa::Portable`], and Cortex-M): plain loops in
 //!   `i32`.
 //!
 //! No function here allocates or panics; bad lengths or out-of-range
@@ -27,7 +30,7 @@
 
 use crate::error::{Error, Result};
 use crate::kernels::align::align_up;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
 #[cfg(target_arch = "x86_64")]
@@ -97,6 +100,8 @@ pub fn logits(
         }
         #[cfg(target_arch = "x86_64")]
         Isa::Sse2 | Isa::Avx2Fma | Isa::Avx512 => sse2::logits(n, c, k, q, w, out),
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon | Isa::NeonDot => neon::logits(n, c, k, q, w, out),
         _ => {
             let _ = scratch;
             logits_portable(c, k, q, w, out);
@@ -392,6 +397,9 @@ mod sse2;
 
 #[cfg(target_arch = "x86_64")]
 mod vnni;
+
+#[cfg(target_arch = "aarch64")]
+mod neon;
 
 #[cfg(test)]
 mod tests {

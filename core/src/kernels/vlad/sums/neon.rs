@@ -1,0 +1,102 @@
+//! AArch64 NEON kernel of the logits (every AArch64 CPU): 8 features
+//! sign-extended to `i16` (`sxtl`, `vmovl_s8`), multiplied by 8 weights into
+//! `i32` lanes (`smlal` / `smlal2`, `vmlal_s16` / `vmlal_high_s16`: exact
+//! products, wrapping sums), reduced with `addv`. The aggregation runs the
+//! portable code.
+
+use core::arch::aarch64::{
+    int16x8_t, int32x4_t, vaddvq_s32, vdupq_n_s32, vget_low_s16, vld1_s8, vld1q_s16,
+    vmlal_high_s16, vmlal_s16, vmovl_s8,
+};
+
+/// `out[r][cc] = sum_p x[r][p] * w[cc][p]` over `p < c` for rows of
+/// `c` features and `c` weights (wrapping); rows shorter than `c` give
+/// zeros.
+#[inline(always)]
+fn tile<const R: usize, const C: usize>(x: [&[i8]; R], w: [&[i16]; C], c: usize) -> [[i32; C]; R] {
+    let mut out = [[0i32; C]; R];
+    if x.iter().any(|r| r.len() < c) || w.iter().any(|r| r.len() < c) {
+        return out;
+    }
+    let full = c / 8 * 8;
+    // SAFETY: NEON is part of the AArch64 base architecture. Every row
+    // holds at least `c` elements (checked above); the loads read elements
+    // `p .. p + 8` with `p + 8 <= full <= c` (8 bytes of `x`, 16 of `w`).
+    unsafe {
+        let mut acc: [[int32x4_t; C]; R] = [[vdupq_n_s32(0); C]; R];
+        let mut p = 0;
+        while p < full {
+            let xv: [int16x8_t; R] =
+                core::array::from_fn(|r| vmovl_s8(vld1_s8(x[r].as_ptr().add(p))));
+            for (cc, wr) in w.iter().enumerate() {
+                let wv = vld1q_s16(wr.as_ptr().add(p));
+                let wl = vget_low_s16(wv);
+                for (acc_r, xr) in acc.iter_mut().zip(&xv) {
+                    let lo = vmlal_s16(acc_r[cc], vget_low_s16(*xr), wl);
+                    acc_r[cc] = vmlal_high_s16(lo, *xr, wv);
+                }
+            }
+            p += 8;
+        }
+        for ((o_r, acc_r), xr) in out.iter_mut().zip(&acc).zip(&x) {
+            for ((o, &v), wr) in o_r.iter_mut().zip(acc_r).zip(&w) {
+                let mut s = vaddvq_s32(v);
+                for (&a, &b) in xr.iter().zip(wr.iter()).take(c).skip(full) {
+                    s = s.wrapping_add(i32::from(a) * i32::from(b));
+                }
+                *o = s;
+            }
+        }
+    }
+    out
+}
+
+/// [`super::logits`] with `smlal`: tiles of 4 rows x 4 clusters (16
+/// accumulators), the last rows and clusters one at a time.
+pub fn logits(n: usize, c: usize, k: usize, q: &[i8], w: &[i16], out: &mut [i32]) {
+    let row = |i: usize| q.get(i * c..(i + 1) * c).unwrap_or(&[]);
+    let wrow = |j: usize| w.get(j * c..(j + 1) * c).unwrap_or(&[]);
+    let mut i0 = 0;
+    while i0 < n {
+        let rows = if i0 + 4 <= n { 4 } else { 1 };
+        let mut j0 = 0;
+        while j0 < k {
+            let cols = if j0 + 4 <= k { 4 } else { 1 };
+            let mut put = |r: usize, cc: usize, v: i32| {
+                if let Some(o) = out.get_mut((i0 + r) * 2 * k + j0 + cc) {
+                    *o = v;
+                }
+            };
+            let rs = [row(i0), row(i0 + 1), row(i0 + 2), row(i0 + 3)];
+            let ws = [wrow(j0), wrow(j0 + 1), wrow(j0 + 2), wrow(j0 + 3)];
+            match (rows, cols) {
+                (4, 4) => {
+                    let t = tile::<4, 4>(rs, ws, c);
+                    for (r, tr) in t.iter().enumerate() {
+                        for (cc, &v) in tr.iter().enumerate() {
+                            put(r, cc, v);
+                        }
+                    }
+                }
+                (4, _) => {
+                    let t = tile::<4, 1>(rs, [ws[0]], c);
+                    for (r, tr) in t.iter().enumerate() {
+                        put(r, 0, tr[0]);
+                    }
+                }
+                (_, 4) => {
+                    let [t] = tile::<1, 4>([rs[0]], ws, c);
+                    for (cc, &v) in t.iter().enumerate() {
+                        put(0, cc, v);
+                    }
+                }
+                _ => {
+                    let [[v]] = tile::<1, 1>([rs[0]], [ws[0]], c);
+                    put(0, 0, v);
+                }
+            }
+            j0 += cols;
+        }
+        i0 += rows;
+    }
+}
