@@ -39,9 +39,12 @@
 //!   (`pmaddwd` on sign-extended bytes, about 20-24 GMAC/s at large `k`),
 //!   the output stage's clamp done by saturating packs under SSE2 and by
 //!   LLVM-vectorised scalar code compiled for AVX2 above it;
-//! * [`Isa::NeonDot`]: AArch64 `sdot` (dot-product extension), 4 x 4 tiles;
+//! * [`Isa::NeonDot`]: AArch64 `sdot` (dot-product extension), 4 x 4 tiles
+//!   (inner loop 27 instructions per 256 multiply-adds, against 64 per 64
+//!   in the portable 4 x 2 loop LLVM makes for AArch64);
 //! * [`Isa::Neon`]: AArch64 NEON intrinsics (`smull` / `smull2` to exact
-//!   `i16` products, `sadalp` into `i32` lanes), 4 x 4 tiles;
+//!   `i16` products, `sadalp` into `i32` lanes), 4 x 4 tiles (75
+//!   instructions per 256 multiply-adds);
 //! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
 //!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
 //!   (the build selects a DSP kernel there at compile time, if any).
