@@ -257,7 +257,7 @@ fn run_vnni(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 #[cfg(target_arch = "aarch64")]
 fn run_neon(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: NEON is part of the AArch64 base architecture.
-    unsafe { run::<Neon, { neon::MR }, { neon::NR }, { neon::NR1 }, false>(g, bias, out) }
+    unsafe { run::<Neon, { neon::MR }, { neon::NR }, { neon::NR1 }, false, false>(g, bias, out) }
 }
 
 /// The AArch64 dot-product variant.
@@ -266,7 +266,9 @@ fn run_neon(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
 fn run_neon_dot(g: Gemm<'_>, bias: &[i32], out: Out<'_, '_>) {
     // SAFETY: this function's features are the `sdot` kernel's.
     unsafe {
-        run::<NeonDot, { neon_dot::MR }, { neon_dot::NR }, { neon_dot::NR1 }, false>(g, bias, out)
+        run::<NeonDot, { neon_dot::MR }, { neon_dot::NR }, { neon_dot::NR1 }, false, false>(
+            g, bias, out,
+        )
     }
 }
 
