@@ -392,6 +392,77 @@ fn portable(
     }
 }
 
+/// A logits tile kernel: `out[r][j] = sum_p x[r][p] * w[j][p]` over
+/// `p < c` (wrapping) for `R` rows of `c` features and `C` clusters' `c`
+/// weights; rows shorter than `c` give zeros.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+trait LogitsTile {
+    /// The tile.
+    fn tile<const R: usize, const C: usize>(
+        x: [&[i8]; R],
+        w: [&[i16]; C],
+        c: usize,
+    ) -> [[i32; C]; R];
+}
+
+/// [`logits`] with the tile kernel `T`: tiles of `R` rows x 4 clusters,
+/// the last rows and clusters one at a time. The logits of point `i` and
+/// cluster `j` go to `out[i * 2k + j]`.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[inline(always)]
+fn logits_by_tiles<T: LogitsTile, const R: usize>(
+    n: usize,
+    c: usize,
+    k: usize,
+    q: &[i8],
+    w: &[i16],
+    out: &mut [i32],
+) {
+    let row = |i: usize| q.get(i * c..(i + 1) * c).unwrap_or(&[]);
+    let wrow = |j: usize| w.get(j * c..(j + 1) * c).unwrap_or(&[]);
+    let mut i0 = 0;
+    while i0 < n {
+        let rows = if i0 + R <= n { R } else { 1 };
+        let mut j0 = 0;
+        while j0 < k {
+            let cols = if j0 + 4 <= k { 4 } else { 1 };
+            let mut put = |r: usize, cc: usize, v: i32| {
+                if let Some(o) = out.get_mut((i0 + r) * 2 * k + j0 + cc) {
+                    *o = v;
+                }
+            };
+            let rs: [&[i8]; R] = core::array::from_fn(|r| row(i0 + r));
+            let ws: [&[i16]; 4] = core::array::from_fn(|j| wrow(j0 + j));
+            match (rows == R, cols) {
+                (true, 4) => {
+                    for (r, tr) in T::tile::<R, 4>(rs, ws, c).iter().enumerate() {
+                        for (cc, &v) in tr.iter().enumerate() {
+                            put(r, cc, v);
+                        }
+                    }
+                }
+                (true, _) => {
+                    for (r, tr) in T::tile::<R, 1>(rs, [ws[0]], c).iter().enumerate() {
+                        put(r, 0, tr[0]);
+                    }
+                }
+                (false, 4) => {
+                    let [t] = T::tile::<1, 4>([rs[0]], ws, c);
+                    for (cc, &v) in t.iter().enumerate() {
+                        put(0, cc, v);
+                    }
+                }
+                (false, _) => {
+                    let [[v]] = T::tile::<1, 1>([rs[0]], [ws[0]], c);
+                    put(0, 0, v);
+                }
+            }
+            j0 += cols;
+        }
+        i0 += rows;
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod sse2;
 

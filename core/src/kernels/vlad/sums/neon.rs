@@ -54,49 +54,19 @@ fn tile<const R: usize, const C: usize>(x: [&[i8]; R], w: [&[i16]; C], c: usize)
 /// [`super::logits`] with `smlal`: tiles of 4 rows x 4 clusters (16
 /// accumulators), the last rows and clusters one at a time.
 pub fn logits(n: usize, c: usize, k: usize, q: &[i8], w: &[i16], out: &mut [i32]) {
-    let row = |i: usize| q.get(i * c..(i + 1) * c).unwrap_or(&[]);
-    let wrow = |j: usize| w.get(j * c..(j + 1) * c).unwrap_or(&[]);
-    let mut i0 = 0;
-    while i0 < n {
-        let rows = if i0 + 4 <= n { 4 } else { 1 };
-        let mut j0 = 0;
-        while j0 < k {
-            let cols = if j0 + 4 <= k { 4 } else { 1 };
-            let mut put = |r: usize, cc: usize, v: i32| {
-                if let Some(o) = out.get_mut((i0 + r) * 2 * k + j0 + cc) {
-                    *o = v;
-                }
-            };
-            let rs = [row(i0), row(i0 + 1), row(i0 + 2), row(i0 + 3)];
-            let ws = [wrow(j0), wrow(j0 + 1), wrow(j0 + 2), wrow(j0 + 3)];
-            match (rows, cols) {
-                (4, 4) => {
-                    let t = tile::<4, 4>(rs, ws, c);
-                    for (r, tr) in t.iter().enumerate() {
-                        for (cc, &v) in tr.iter().enumerate() {
-                            put(r, cc, v);
-                        }
-                    }
-                }
-                (4, _) => {
-                    let t = tile::<4, 1>(rs, [ws[0]], c);
-                    for (r, tr) in t.iter().enumerate() {
-                        put(r, 0, tr[0]);
-                    }
-                }
-                (_, 4) => {
-                    let [t] = tile::<1, 4>([rs[0]], ws, c);
-                    for (cc, &v) in t.iter().enumerate() {
-                        put(0, cc, v);
-                    }
-                }
-                _ => {
-                    let [[v]] = tile::<1, 1>([rs[0]], [ws[0]], c);
-                    put(0, 0, v);
-                }
-            }
-            j0 += cols;
-        }
-        i0 += rows;
+    super::logits_by_tiles::<Tiles, 4>(n, c, k, q, w, out);
+}
+
+/// This module's [`tile`].
+struct Tiles;
+
+impl super::LogitsTile for Tiles {
+    #[inline(always)]
+    fn tile<const R: usize, const C: usize>(
+        x: [&[i8]; R],
+        w: [&[i16]; C],
+        c: usize,
+    ) -> [[i32; C]; R] {
+        tile::<R, C>(x, w, c)
     }
 }
