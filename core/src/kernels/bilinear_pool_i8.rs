@@ -6,7 +6,7 @@
 //! [`super::pool::bilinear_max_pool_row_i8`].
 
 use crate::error::{Error, Result};
-use crate::kernels::pool::q15_weight;
+use crate::kernels::pool::{bilinear_row_width_i8, q15_weight};
 use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
 /// One output row of the spherical bilinear max-pool on int8, same contract
@@ -27,17 +27,7 @@ pub fn bilinear_max_pool_row_i8_flat(
     taps: usize,
     out: &mut [i8],
 ) -> Result<()> {
-    if taps == 0
-        || c == 0
-        || !taps_row.len().is_multiple_of(taps)
-        || !(-128..=127).contains(&zero_point)
-    {
-        return Err(Error::BadGraph);
-    }
-    let out_w = taps_row.len() / taps;
-    if Some(out.len()) != out_w.checked_mul(c) {
-        return Err(Error::BadGraph);
-    }
+    let out_w = bilinear_row_width_i8(c, zero_point, taps_row.len(), taps, out.len())?;
     let pixel = |index: u32| -> Result<&[i8]> {
         let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
         src.get(start..start + c).ok_or(Error::BadGraph)

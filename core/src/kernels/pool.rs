@@ -128,6 +128,33 @@ pub fn q15_weight(w: f32) -> i32 {
     (x as i32).clamp(-32768, 32768)
 }
 
+/// The output width of one int8 bilinear max-pool row, after checking its
+/// arguments (`taps` and `c` non-zero, `taps_row_len` a multiple of `taps`,
+/// `out_len = out_w * c`, `zero_point` in `-128 ..= 127`; else
+/// [`Error::BadGraph`]): shared by [`bilinear_max_pool_row_i8`] and its
+/// straight-loop form.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+pub(crate) fn bilinear_row_width_i8(
+    c: usize,
+    zero_point: i32,
+    taps_row_len: usize,
+    taps: usize,
+    out_len: usize,
+) -> Result<usize> {
+    if taps == 0
+        || c == 0
+        || !taps_row_len.is_multiple_of(taps)
+        || !(-128..=127).contains(&zero_point)
+    {
+        return Err(Error::BadGraph);
+    }
+    let out_w = taps_row_len / taps;
+    if Some(out_len) != out_w.checked_mul(c) {
+        return Err(Error::BadGraph);
+    }
+    Ok(out_w)
+}
+
 /// One output row of the spherical bilinear max-pool on int8, with the same
 /// scale and zero point in and out (`taps_row` and shapes as in
 /// [`bilinear_max_pool_row`]).
@@ -147,17 +174,7 @@ pub fn bilinear_max_pool_row_i8(
     taps: usize,
     out: &mut [i8],
 ) -> Result<()> {
-    if taps == 0
-        || c == 0
-        || !taps_row.len().is_multiple_of(taps)
-        || !(-128..=127).contains(&zero_point)
-    {
-        return Err(Error::BadGraph);
-    }
-    let out_w = taps_row.len() / taps;
-    if Some(out.len()) != out_w.checked_mul(c) {
-        return Err(Error::BadGraph);
-    }
+    let out_w = bilinear_row_width_i8(c, zero_point, taps_row.len(), taps, out.len())?;
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(i8::MIN);
         for t in 0..taps {
