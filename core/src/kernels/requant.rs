@@ -5,6 +5,15 @@
 
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::invariant;
+#[cfg(target_arch = "x86_64")]
+use core::arch::x86_64::{
+    __m128i, __m512i, _mm512_add_epi32, _mm512_add_epi64, _mm512_and_si512,
+    _mm512_cmpgt_epi32_mask, _mm512_cmplt_epi32_mask, _mm512_cvtepi32_epi8, _mm512_loadu_si512,
+    _mm512_mask_sub_epi32, _mm512_max_epi32, _mm512_min_epi32, _mm512_mul_epi32,
+    _mm512_permutex2var_epi32, _mm512_set1_epi32, _mm512_set1_epi64, _mm512_setr_epi32,
+    _mm512_setzero_si512, _mm512_shuffle_epi32, _mm512_sllv_epi32, _mm512_srav_epi32,
+    _mm512_srli_epi32, _mm512_srli_epi64, _mm512_storeu_si512, _mm512_sub_epi32, _mm_storeu_si128,
+};
 
 /// A per-channel requantization: the real multiplier is
 /// `multiplier * 2^(shift - 31)`, with `multiplier` in `[2^30, 2^31)` (or 0)
@@ -208,15 +217,6 @@ pub(crate) unsafe fn requant_row_avx512(
     min: i8,
     max: i8,
 ) {
-    use core::arch::x86_64::{
-        _mm512_add_epi32, _mm512_add_epi64, _mm512_and_si512, _mm512_cmpgt_epi32_mask,
-        _mm512_cvtepi32_epi8, _mm512_loadu_si512, _mm512_mask_blend_epi32, _mm512_mask_sub_epi32,
-        _mm512_max_epi32, _mm512_min_epi32, _mm512_mul_epi32, _mm512_permutex2var_epi32,
-        _mm512_set1_epi32, _mm512_set1_epi64, _mm512_setr_epi32, _mm512_setzero_si512,
-        _mm512_slli_epi64, _mm512_sllv_epi32, _mm512_srai_epi32, _mm512_srai_epi64,
-        _mm512_srav_epi32, _mm512_srli_epi32, _mm512_srli_epi64, _mm512_sub_epi32,
-        _mm_storeu_si128,
-    };
     let len = out.len().min(acc.len()).min(rq.len());
     let (out, acc, rq) = (
         invariant(out.get_mut(..len)).unwrap_or(&mut []),
@@ -226,55 +226,234 @@ pub(crate) unsafe fn requant_row_avx512(
     let (o16, o_rest) = out.as_chunks_mut::<16>();
     let (a16, a_rest) = acc.as_chunks::<16>();
     let (r16, r_rest) = rq.as_chunks::<16>();
-    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    let (zero, one) = (_mm512_setzero_si512(), _mm512_set1_epi32(1));
-    let round = _mm512_set1_epi64(1 << 30);
-    // `clamp(q + z, min, max) = clamp(q, min - z, max - z) + z`.
-    let lo = _mm512_set1_epi32(i32::from(min) - zero_point);
-    let hi = _mm512_set1_epi32(i32::from(max) - zero_point);
-    let zp = _mm512_set1_epi32(zero_point);
+    let clamp = Avx512Clamp::new(zero_point, min, max);
     for ((o, a), r) in o16.iter_mut().zip(a16).zip(r16) {
-        // SAFETY: unaligned loads of 64 bytes from a `[i32; 16]` and of 2 x
-        // 64 bytes from a `[Requant; 16]` (`repr(C)`: multiplier, shift);
-        // a 16-byte store into a `[i8; 16]`.
-        let (x, r0, r1) = unsafe {
-            (
-                _mm512_loadu_si512(a.as_ptr().cast()),
-                _mm512_loadu_si512(r.as_ptr().cast()),
-                _mm512_loadu_si512(r.as_ptr().add(8).cast()),
-            )
-        };
-        let m = _mm512_permutex2var_epi32(r0, even, r1);
-        let s = _mm512_permutex2var_epi32(r0, odd, r1);
-        let left = _mm512_and_si512(_mm512_max_epi32(s, zero), _mm512_set1_epi32(31));
-        let right = _mm512_and_si512(
-            _mm512_max_epi32(_mm512_sub_epi32(zero, s), zero),
-            _mm512_set1_epi32(63),
-        );
-        let y = _mm512_sllv_epi32(x, left);
-        let p_even = _mm512_add_epi64(_mm512_mul_epi32(y, m), round);
-        let p_odd = _mm512_add_epi64(
-            _mm512_mul_epi32(_mm512_srli_epi64::<32>(y), _mm512_srli_epi64::<32>(m)),
-            round,
-        );
-        // floor(p / 2^31) into the low (even) and high (odd) halves.
-        let h = _mm512_mask_blend_epi32(
-            0xAAAA,
-            _mm512_srai_epi64::<31>(p_even),
-            _mm512_slli_epi64::<1>(p_odd),
-        );
-        let mask = _mm512_sub_epi32(_mm512_sllv_epi32(one, right), one);
-        let threshold = _mm512_sub_epi32(_mm512_srli_epi32::<1>(mask), _mm512_srai_epi32::<31>(h));
-        let up = _mm512_cmpgt_epi32_mask(_mm512_and_si512(h, mask), threshold);
-        let q = _mm512_srav_epi32(h, right);
-        let q = _mm512_mask_sub_epi32(q, up, q, _mm512_set1_epi32(-1));
-        let v = _mm512_add_epi32(_mm512_min_epi32(_mm512_max_epi32(q, lo), hi), zp);
-        // SAFETY: see above.
-        unsafe { _mm_storeu_si128(o.as_mut_ptr().cast(), _mm512_cvtepi32_epi8(v)) };
+        let c = Avx512Channels16::new(r);
+        // SAFETY: unaligned 64-byte load from a `[i32; 16]`, 16-byte store
+        // into a `[i8; 16]`.
+        unsafe {
+            let x = _mm512_loadu_si512(a.as_ptr().cast());
+            _mm_storeu_si128(o.as_mut_ptr().cast(), c.requant(x, &clamp));
+        }
     }
     for ((o, &x), &r) in o_rest.iter_mut().zip(a_rest).zip(r_rest) {
         *o = requant_fast(x, r, zero_point, min, max);
+    }
+}
+
+/// The clamp and zero point of the AVX-512 output stage:
+/// `clamp(q + z, min, max) = clamp(q, min - z, max - z) + z`.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx512Clamp {
+    lo: __m512i,
+    hi: __m512i,
+    zero_point: __m512i,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Avx512Clamp {
+    #[inline(always)]
+    fn new(zero_point: i32, min: i8, max: i8) -> Self {
+        // SAFETY: broadcasts; only inlined into AVX-512 functions.
+        unsafe {
+            Self {
+                lo: _mm512_set1_epi32(i32::from(min) - zero_point),
+                hi: _mm512_set1_epi32(i32::from(max) - zero_point),
+                zero_point: _mm512_set1_epi32(zero_point),
+            }
+        }
+    }
+}
+
+/// The per-channel constants of the AVX-512 output stage for 16 channels,
+/// derived from their [`Requant`]s: the multipliers (even lanes in place,
+/// odd lanes moved down), the left and right shifts, the rounding mask and
+/// its half.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Avx512Channels16 {
+    m_even: __m512i,
+    m_odd: __m512i,
+    left: __m512i,
+    right: __m512i,
+    mask: __m512i,
+    half: __m512i,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Avx512Channels16 {
+    /// The constants of 16 channels.
+    #[inline(always)]
+    fn new(r: &[Requant; 16]) -> Self {
+        // SAFETY: 2 x 64-byte unaligned loads from a `[Requant; 16]`
+        // (`repr(C)`: multiplier, shift); only inlined into AVX-512
+        // functions.
+        unsafe {
+            let r0 = _mm512_loadu_si512(r.as_ptr().cast());
+            let r1 = _mm512_loadu_si512(r.as_ptr().add(8).cast());
+            let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+            let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+            let zero = _mm512_setzero_si512();
+            let m = _mm512_permutex2var_epi32(r0, even, r1);
+            let s = _mm512_permutex2var_epi32(r0, odd, r1);
+            let right = _mm512_and_si512(
+                _mm512_max_epi32(_mm512_sub_epi32(zero, s), zero),
+                _mm512_set1_epi32(63),
+            );
+            let one = _mm512_set1_epi32(1);
+            let mask = _mm512_sub_epi32(_mm512_sllv_epi32(one, right), one);
+            Self {
+                m_even: m,
+                m_odd: _mm512_srli_epi64::<32>(m),
+                left: _mm512_and_si512(_mm512_max_epi32(s, zero), _mm512_set1_epi32(31)),
+                right,
+                mask,
+                half: _mm512_srli_epi32::<1>(mask),
+            }
+        }
+    }
+
+    /// 16 requantized outputs of the accumulators `x`, as bytes. Most
+    /// steps avoid the shift unit (one port on x86): the odd lanes move
+    /// down by a shuffle, `floor(p / 2^31)` is the high half of `p + p`,
+    /// gathered from the even and odd products by one permute, and the
+    /// `[h < 0]` of the threshold is a masked add.
+    #[inline(always)]
+    fn requant(&self, x: __m512i, clamp: &Avx512Clamp) -> __m128i {
+        // SAFETY: register arithmetic; only inlined into AVX-512 functions.
+        unsafe {
+            let round = _mm512_set1_epi64(1 << 30);
+            let minus_one = _mm512_set1_epi32(-1);
+            // Lane 2i: the high half of the even product of pair i; lane
+            // 2i + 1: the high half of its odd product.
+            let high = _mm512_setr_epi32(1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31);
+            let y = _mm512_sllv_epi32(x, self.left);
+            let y_odd = _mm512_shuffle_epi32::<0xF5>(y);
+            let p_even = _mm512_add_epi64(_mm512_mul_epi32(y, self.m_even), round);
+            let p_odd = _mm512_add_epi64(_mm512_mul_epi32(y_odd, self.m_odd), round);
+            let h = _mm512_permutex2var_epi32(
+                _mm512_add_epi64(p_even, p_even),
+                high,
+                _mm512_add_epi64(p_odd, p_odd),
+            );
+            let negative = _mm512_cmplt_epi32_mask(h, _mm512_setzero_si512());
+            let threshold = _mm512_mask_sub_epi32(self.half, negative, self.half, minus_one);
+            let up = _mm512_cmpgt_epi32_mask(_mm512_and_si512(h, self.mask), threshold);
+            let q = _mm512_srav_epi32(h, self.right);
+            let q = _mm512_mask_sub_epi32(q, up, q, minus_one);
+            let v = _mm512_add_epi32(
+                _mm512_min_epi32(_mm512_max_epi32(q, clamp.lo), clamp.hi),
+                clamp.zero_point,
+            );
+            _mm512_cvtepi32_epi8(v)
+        }
+    }
+}
+
+/// The AVX-512 output stage of one table of requantizations (one per
+/// output channel), with the constants of a run of up to
+/// [`AVX512_CHANNELS`] consecutive channels kept across calls: a GEMM whose
+/// rows come to the output stage column block by column block derives each
+/// block's constants once instead of once per row
+/// ([`Avx512Channels::requant_row`]).
+#[cfg(target_arch = "x86_64")]
+pub(crate) struct Avx512Channels<'a> {
+    /// The requantization of every output channel.
+    requant: &'a [Requant],
+    /// First channel held, `usize::MAX` when none.
+    start: usize,
+    /// Channels held (their groups of 16 in `words`).
+    len: usize,
+    /// `[m_even, m_odd, left, right, mask, half]` of each group of 16
+    /// channels (3 KB).
+    words: [[[i32; 16]; 6]; AVX512_CHANNELS / 16],
+}
+
+/// Most channels [`Avx512Channels`] keeps: the int8 GEMM's column block.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const AVX512_CHANNELS: usize = 128;
+
+#[cfg(target_arch = "x86_64")]
+impl<'a> Avx512Channels<'a> {
+    /// The output stage of `requant`, holding no constants yet.
+    pub(crate) const fn new(requant: &'a [Requant]) -> Self {
+        Self {
+            requant,
+            start: usize::MAX,
+            len: 0,
+            words: [[[0; 16]; 6]; AVX512_CHANNELS / 16],
+        }
+    }
+
+    /// [`requant_row_avx512`] of channels `start .. start + acc.len()`,
+    /// deriving their constants only if the previous call covered other
+    /// channels (the last `len % 16` take [`requant_fast`]). Rows of more
+    /// than [`AVX512_CHANNELS`] take [`requant_row_avx512`]; channels past
+    /// the table give nothing.
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512 F and BW.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(crate) unsafe fn requant_row(
+        &mut self,
+        start: usize,
+        out: &mut [i8],
+        acc: &[i32],
+        zero_point: i32,
+        min: i8,
+        max: i8,
+    ) {
+        let Some(rq) = self.requant.get(start..start.saturating_add(acc.len())) else {
+            return;
+        };
+        let len = out.len().min(acc.len());
+        if len > AVX512_CHANNELS {
+            // SAFETY: this function's features.
+            unsafe { requant_row_avx512(out, acc, rq, zero_point, min, max) };
+            return;
+        }
+        let (out, acc) = (
+            invariant(out.get_mut(..len)).unwrap_or(&mut []),
+            invariant(acc.get(..len)).unwrap_or(&[]),
+        );
+        if self.start != start || self.len != len {
+            let (r16, _) = rq.as_chunks::<16>();
+            for (w, r) in self.words.iter_mut().zip(r16) {
+                let c = Avx512Channels16::new(r);
+                for (d, v) in w
+                    .iter_mut()
+                    .zip([c.m_even, c.m_odd, c.left, c.right, c.mask, c.half])
+                {
+                    // SAFETY: a 64-byte unaligned store into a `[i32; 16]`.
+                    unsafe { _mm512_storeu_si512(d.as_mut_ptr().cast(), v) };
+                }
+            }
+            (self.start, self.len) = (start, len);
+        }
+        let clamp = Avx512Clamp::new(zero_point, min, max);
+        let (o16, o_rest) = out.as_chunks_mut::<16>();
+        let (a16, a_rest) = acc.as_chunks::<16>();
+        for ((o, a), w) in o16.iter_mut().zip(a16).zip(&self.words) {
+            // SAFETY: unaligned 64-byte loads from `[i32; 16]`s, a 16-byte
+            // store into a `[i8; 16]`.
+            unsafe {
+                let c = Avx512Channels16 {
+                    m_even: _mm512_loadu_si512(w[0].as_ptr().cast()),
+                    m_odd: _mm512_loadu_si512(w[1].as_ptr().cast()),
+                    left: _mm512_loadu_si512(w[2].as_ptr().cast()),
+                    right: _mm512_loadu_si512(w[3].as_ptr().cast()),
+                    mask: _mm512_loadu_si512(w[4].as_ptr().cast()),
+                    half: _mm512_loadu_si512(w[5].as_ptr().cast()),
+                };
+                let x = _mm512_loadu_si512(a.as_ptr().cast());
+                _mm_storeu_si128(o.as_mut_ptr().cast(), c.requant(x, &clamp));
+            }
+        }
+        let (_, r_rest) = rq.as_chunks::<16>();
+        for ((o, &x), &r) in o_rest.iter_mut().zip(a_rest).zip(r_rest) {
+            *o = requant_fast(x, r, zero_point, min, max);
+        }
     }
 }
 
@@ -531,7 +710,7 @@ pub(crate) mod tests {
             return;
         }
         let mut rng = Rng(0x2468_ace0);
-        for len in [0usize, 1, 15, 16, 17, 32, 100, 4096] {
+        for len in [0usize, 1, 15, 16, 17, 32, 48, 100, 144, 4096] {
             for trial in 0..40u32 {
                 let acc: std::vec::Vec<i32> = (0..len)
                     .map(|i| match (i as u32 + trial) % 5 {
@@ -565,6 +744,23 @@ pub(crate) mod tests {
                 // SAFETY: the CPU has AVX-512 F and BW (checked above).
                 unsafe { requant_row_avx512(&mut got, &acc, &rqs, z, lo, hi) };
                 assert_eq!(got, want, "len {len} trial {trial}");
+                // The kept constants: rows of 16 or 32 channels at starts
+                // that repeat and change.
+                let mut channels = Avx512Channels::new(&rqs);
+                for start in [0, 0, 16, 16, 0] {
+                    let end = len.min(start + [16, 32, 40, 128][trial as usize % 4]);
+                    if start > end {
+                        continue;
+                    }
+                    let mut got = std::vec![0i8; end - start];
+                    // SAFETY: as above.
+                    unsafe { channels.requant_row(start, &mut got, &acc[start..end], z, lo, hi) };
+                    assert_eq!(
+                        got,
+                        want[start..end],
+                        "len {len} trial {trial} start {start}"
+                    );
+                }
             }
         }
     }

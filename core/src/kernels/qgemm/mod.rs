@@ -62,7 +62,7 @@ use crate::kernels::isa::Kernels;
 #[cfg(not(panoloc_arm_dsp))]
 use crate::kernels::requant::requant_row;
 #[cfg(target_arch = "x86_64")]
-use crate::kernels::requant::requant_row_avx512;
+use crate::kernels::requant::Avx512Channels;
 use crate::kernels::requant::{
     requant_one, requant_residual, requant_residual_row, OutputStage, Requant, Residual,
 };
@@ -329,6 +329,8 @@ unsafe fn run<
                     return;
                 }
             }
+            #[cfg(target_arch = "x86_64")]
+            let mut channels = Avx512Channels::new(stage.requant);
             // SAFETY: the caller guarantees `K`'s features.
             unsafe {
                 drive::<K, MR, NR, NR1>(m, k, n, a, b, bias, |i, j0, acc| {
@@ -347,7 +349,7 @@ unsafe fn run<
                         // (Inside the `unsafe` above: `K`'s features, which
                         // the caller guarantees, include AVX-512 F and BW
                         // when `AVX512`.)
-                        requant_row_avx512(out, acc, rq, z, lo, hi);
+                        channels.requant_row(j0, out, acc, z, lo, hi);
                         return;
                     }
                     #[cfg(not(panoloc_arm_dsp))]
