@@ -9,7 +9,8 @@ use core::arch::x86_64::{
     __m512i, _mm512_add_epi32, _mm512_castps_si512, _mm512_castsi512_ps, _mm512_dpbusd_epi32,
     _mm512_loadu_si512, _mm512_maskz_loadu_epi8, _mm512_set1_epi32, _mm512_set1_epi8,
     _mm512_setzero_si512, _mm512_shuffle_i32x4, _mm512_shuffle_ps, _mm512_storeu_si512,
-    _mm512_sub_epi32, _mm512_unpackhi_epi64, _mm512_unpacklo_epi64, _mm512_xor_si512,
+    _mm512_sub_epi32, _mm512_unpackhi_epi32, _mm512_unpackhi_epi64, _mm512_unpacklo_epi32,
+    _mm512_unpacklo_epi64, _mm512_xor_si512,
 };
 
 /// Rows of `a` per tile.
@@ -116,9 +117,108 @@ pub unsafe fn drive_small_k(
 
 /// Packs columns `j0 .. j0 + cols` of `b` (rows of `k`) as `b + 128` into
 /// the first `quads` quads of `panel` (`panel[q][c]` = bytes `4q .. 4q + 4`
-/// of column `c`, missing bytes and columns 0) and returns them.
+/// of column `c`, missing bytes and columns 0) and returns them: by
+/// [`pack_panel_transposed`] for whole panels with `k` a multiple of 64,
+/// else column by column.
 #[inline(always)]
 fn pack_panel<'p>(
+    panel: &'p mut [[[u8; 4]; PW]; SMALL_K_MAX / 4],
+    b: &[i8],
+    j0: usize,
+    cols: usize,
+    k: usize,
+    quads: usize,
+) -> &'p [[[u8; 4]; PW]] {
+    if cols == PW && k.is_multiple_of(64) && quads == k / 4 {
+        // SAFETY: the callers of this module's drivers guarantee AVX-512 F
+        // and BW.
+        unsafe { pack_panel_transposed(panel, b, j0, k) };
+        return invariant(panel.get(..quads)).unwrap_or(&[]);
+    }
+    pack_panel_by_column(panel, b, j0, cols, k, quads)
+}
+
+/// [`pack_panel`] of `PW` whole columns with `k` a multiple of 64 (up to
+/// [`SMALL_K_MAX`]): each block of 16 columns by 64 bytes is transposed as
+/// a 16 x 16 matrix of 4-byte quads in registers (32- and 64-bit unpacks,
+/// then two rounds of 128-bit lane shuffles). Columns past `b` or a `k`
+/// not a multiple of 64 leave `panel` as it is.
+///
+/// # Safety
+/// The CPU must support AVX-512 F and BW.
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn pack_panel_transposed(
+    panel: &mut [[[u8; 4]; PW]; SMALL_K_MAX / 4],
+    b: &[i8],
+    j0: usize,
+    k: usize,
+) {
+    if !k.is_multiple_of(64) || k > SMALL_K_MAX {
+        return;
+    }
+    let Some(cols) = j0.checked_mul(k).and_then(|at| b.get(at..at + PW * k)) else {
+        return;
+    };
+    let flip = _mm512_set1_epi8(-128);
+    for c0 in (0..PW).step_by(16) {
+        for q0 in (0..k / 4).step_by(16) {
+            // SAFETY: row `c0 + i` of `cols` is bytes `(c0 + i) * k ..` of
+            // `PW * k`; the load reads its bytes `4 * q0 .. 4 * q0 + 64`,
+            // `4 * q0 + 64 <= k`. The stores write the 16 quads
+            // `panel[q0 + q][c0 .. c0 + 16]` (64 bytes each), with
+            // `q0 + q < k / 4 <= SMALL_K_MAX / 4` and `c0 + 16 <= PW`.
+            unsafe {
+                let r: [__m512i; 16] = core::array::from_fn(|i| {
+                    let at = cols.as_ptr().add((c0 + i) * k + 4 * q0);
+                    _mm512_xor_si512(_mm512_loadu_si512(at.cast()), flip)
+                });
+                // a[2i] (a[2i + 1]) holds, per 128-bit lane L, quads 4L and
+                // 4L + 1 (4L + 2 and 4L + 3) of columns 2i and 2i + 1.
+                let a: [__m512i; 16] = core::array::from_fn(|i| {
+                    let (x, y) = (r[i & !1], r[i | 1]);
+                    if i % 2 == 0 {
+                        _mm512_unpacklo_epi32(x, y)
+                    } else {
+                        _mm512_unpackhi_epi32(x, y)
+                    }
+                });
+                // b4[4j + s] holds, per lane L, quad 4L + s of columns
+                // 4j .. 4j + 4.
+                let b4: [__m512i; 16] = core::array::from_fn(|i| {
+                    let (j, s) = (i / 4, i % 4);
+                    let (x, y) = (a[4 * j + s / 2], a[4 * j + 2 + s / 2]);
+                    if s % 2 == 0 {
+                        _mm512_unpacklo_epi64(x, y)
+                    } else {
+                        _mm512_unpackhi_epi64(x, y)
+                    }
+                });
+                for s in 0..4 {
+                    let v = [b4[s], b4[4 + s], b4[8 + s], b4[12 + s]];
+                    let w0 = _mm512_shuffle_i32x4::<0x44>(v[0], v[1]);
+                    let w1 = _mm512_shuffle_i32x4::<0xEE>(v[0], v[1]);
+                    let w2 = _mm512_shuffle_i32x4::<0x44>(v[2], v[3]);
+                    let w3 = _mm512_shuffle_i32x4::<0xEE>(v[2], v[3]);
+                    // Quad 4L + s of columns c0 .. c0 + 16, L = 0 .. 4.
+                    let out = [
+                        _mm512_shuffle_i32x4::<0x88>(w0, w2),
+                        _mm512_shuffle_i32x4::<0xDD>(w0, w2),
+                        _mm512_shuffle_i32x4::<0x88>(w1, w3),
+                        _mm512_shuffle_i32x4::<0xDD>(w1, w3),
+                    ];
+                    for (l, o) in out.into_iter().enumerate() {
+                        let dst = panel.as_mut_ptr().add(q0 + 4 * l + s).cast::<[u8; 4]>();
+                        _mm512_storeu_si512(dst.add(c0).cast(), o);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`pack_panel`] column by column (any `cols` and `k`).
+#[inline(always)]
+fn pack_panel_by_column<'p>(
     panel: &'p mut [[[u8; 4]; PW]; SMALL_K_MAX / 4],
     b: &[i8],
     j0: usize,
@@ -331,5 +431,38 @@ fn reduce16(v: &[__m512i; 16]) -> __m512i {
             _mm512_castps_si512(_mm512_shuffle_ps::<0x88>(x, y)),
             _mm512_castps_si512(_mm512_shuffle_ps::<0xDD>(x, y)),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+
+    #[test]
+    fn transposed_panel_packing_equals_column_packing() {
+        if !crate::Isa::Avx512Vnni.is_supported() {
+            return;
+        }
+        let mut seed = 0x9e37_79b9u32;
+        for k in [64usize, 128, 192, 256] {
+            let n = 3 * PW + 5;
+            let b: std::vec::Vec<i8> = (0..n * k)
+                .map(|_| {
+                    seed ^= seed << 13;
+                    seed ^= seed >> 17;
+                    seed ^= seed << 5;
+                    (seed >> 8) as i8
+                })
+                .collect();
+            for j0 in [0, PW, 2 * PW, 3] {
+                let quads = k / 4;
+                let mut want = [[[0u8; 4]; PW]; SMALL_K_MAX / 4];
+                let mut got = [[[7u8; 4]; PW]; SMALL_K_MAX / 4];
+                let want = pack_panel_by_column(&mut want, &b, j0, PW, k, quads).to_vec();
+                let got = pack_panel(&mut got, &b, j0, PW, k, quads).to_vec();
+                assert_eq!(got, want, "k {k} j0 {j0}");
+            }
+        }
     }
 }
