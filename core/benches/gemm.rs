@@ -55,6 +55,12 @@ fn main() {
         .skip(1)
         .find(|a| !a.starts_with("--"))
         .unwrap_or_default();
+    if let (_, Some(peak)) = common::peak_gmacs() {
+        println!(
+            "this core's peak (vfmadd from registers): {:.1} GFLOP/s",
+            2.0 * peak
+        );
+    }
     let shapes: &[(usize, usize, usize)] = &[
         (512, 147, 8),
         (512, 147, 16),

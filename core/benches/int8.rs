@@ -37,6 +37,9 @@ fn main() {
         .unwrap_or_default();
     let kernels = common::kernels();
     println!("kernel: {}", gemm_kernel_name(kernels));
+    if let (Some(peak), _) = common::peak_gmacs() {
+        println!("this core's peak (vpdpbusd from registers): {peak:.1} GMAC/s");
+    }
     let shapes: &[(usize, usize, usize)] = &[
         (512, 147, 64),
         (256, 576, 64),

@@ -38,3 +38,70 @@ pub fn kernels() -> panoloc::Kernels {
         .unwrap_or_else(|| panic!("PANOLOC_ISA={name}: not a variant name"));
     panoloc::Kernels::new(isa).unwrap_or_else(|| panic!("this CPU does not support {name}"))
 }
+
+/// This core's peak multiply-accumulate rate for the int8 (`vpdpbusd`,
+/// 64 MACs per instruction) and f32 (`vfmadd`, 16 per instruction)
+/// AVX-512 instructions, in GMAC/s: 16 independent accumulators in
+/// registers, no loads, so only the execution ports limit it. `None` without
+/// AVX-512 (VNNI for int8).
+#[allow(dead_code)]
+pub fn peak_gmacs() -> (Option<f64>, Option<f64>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let int8 = std::is_x86_feature_detected!("avx512vnni").then(|| {
+            // SAFETY: the CPU has AVX-512 F and VNNI (checked).
+            64.0 * 16.0 * PEAK_STEPS as f64 / time(|| unsafe { peak::int8() }) / 1e9
+        });
+        let f32 = std::is_x86_feature_detected!("avx512f").then(|| {
+            // SAFETY: the CPU has AVX-512 F (checked).
+            16.0 * 16.0 * PEAK_STEPS as f64 / time(|| unsafe { peak::f32() }) / 1e9
+        });
+        (int8, f32)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    (None, None)
+}
+
+/// Steps of the peak loops (16 instructions each).
+#[allow(dead_code)]
+const PEAK_STEPS: usize = 1 << 16;
+
+#[cfg(target_arch = "x86_64")]
+#[allow(dead_code)]
+mod peak {
+    use super::PEAK_STEPS;
+    use std::arch::x86_64::{
+        __m512, __m512i, _mm512_dpbusd_epi32, _mm512_fmadd_ps, _mm512_set1_epi32, _mm512_set1_ps,
+    };
+    use std::hint::black_box;
+
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    pub unsafe fn int8() {
+        let (a, b) = (
+            black_box(_mm512_set1_epi32(0x0101_0101)),
+            black_box(_mm512_set1_epi32(0x0102_0304)),
+        );
+        let mut acc: [__m512i; 16] = [_mm512_set1_epi32(0); 16];
+        for _ in 0..PEAK_STEPS {
+            for x in acc.iter_mut() {
+                *x = _mm512_dpbusd_epi32(*x, a, b);
+            }
+        }
+        black_box(acc);
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn f32() {
+        let (a, b) = (
+            black_box(_mm512_set1_ps(1.0)),
+            black_box(_mm512_set1_ps(1e-9)),
+        );
+        let mut acc: [__m512; 16] = [_mm512_set1_ps(0.0); 16];
+        for _ in 0..PEAK_STEPS {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_ps(a, b, *x);
+            }
+        }
+        black_box(acc);
+    }
+}
