@@ -162,6 +162,9 @@ pub fn netvlad_i8_scratch_bytes(n: usize, c: usize, k: usize) -> Option<usize> {
     Layout::new(n, c, k)?.total()
 }
 
+/// Rows [`squeeze_excite_gates_i8`] sums in 16 bits before widening.
+const SE_BLOCK_ROWS: usize = 256;
+
 /// Bytes of scratch [`squeeze_excite_gates_i8`] needs (`None` on overflow).
 pub fn squeeze_excite_i8_scratch_bytes(c: usize, hidden: usize) -> Option<usize> {
     c.checked_mul(2)?.checked_add(hidden)?.checked_mul(4)
@@ -286,15 +289,27 @@ pub fn squeeze_excite_gates_i8(
     let (sums, rest) = scratch.split_at_mut_checked(c * 4).ok_or(Error::BadGraph)?;
     let (mean, rest) = rest.split_at_mut_checked(c * 4).ok_or(Error::BadGraph)?;
     let h = rest.get_mut(..hidden * 4).ok_or(Error::BadGraph)?;
-    let (sums, mean, h): (&mut [i32], &mut [f32], &mut [f32]) =
-        (cast_mut(sums)?, cast_mut(mean)?, cast_mut(h)?);
+    let sums: &mut [i32] = cast_mut(sums)?;
     sums.fill(0);
-    for row in q.chunks_exact(c) {
-        for (s, &v) in sums.iter_mut().zip(row) {
-            // |sum| <= 128 * rows <= 2^30: exact.
-            *s = s.wrapping_add(i32::from(v));
+    {
+        // Blocks of SE_BLOCK_ROWS rows summed in `i16` (in `mean`'s
+        // scratch, before the means), twice the lanes of `i32`:
+        // |block sum| <= 128 * SE_BLOCK_ROWS = 2^15, exact (-2^15 fits).
+        let partial: &mut [i16] = cast_mut(mean.get_mut(..c * 2).ok_or(Error::BadGraph)?)?;
+        for block in q.chunks(SE_BLOCK_ROWS * c) {
+            partial.fill(0);
+            for row in block.chunks_exact(c) {
+                for (p, &v) in partial.iter_mut().zip(row) {
+                    *p = p.wrapping_add(i16::from(v));
+                }
+            }
+            for (s, &p) in sums.iter_mut().zip(partial.iter()) {
+                // |sum| <= 128 * rows <= 2^30: exact.
+                *s = s.wrapping_add(i32::from(p));
+            }
         }
     }
+    let (mean, h): (&mut [f32], &mut [f32]) = (cast_mut(mean)?, cast_mut(h)?);
     let inv_rows = 1.0 / rows as f32;
     for ((m, &s), f) in mean.iter_mut().zip(sums.iter()).zip(features) {
         *m = f.scale * (s as f32 * inv_rows) + f.offset;
@@ -803,9 +818,23 @@ mod tests {
 
     #[test]
     fn squeeze_excite_gates_follow_float() {
+        // 37 rows; 600 (past two 16-bit blocks) with channels 0 and 1 at
+        // the int8 extremes.
+        for rows in [37, 600] {
+            squeeze_excite_case(rows);
+        }
+    }
+
+    fn squeeze_excite_case(rows: usize) {
         let mut rng = Rng(0xfeed);
-        let (rows, c, hidden) = (37, 24, 6);
-        let t = case(rows, c, 1, &mut rng);
+        let (c, hidden) = (24, 6);
+        let mut t = case(rows, c, 1, &mut rng);
+        if rows > SE_BLOCK_ROWS {
+            for row in t.q.chunks_exact_mut(c) {
+                row[0] = i8::MIN;
+                row[1] = i8::MAX;
+            }
+        }
         let fc1: Vec<f32> = (0..c * hidden).map(|_| rng.f32()).collect();
         let fc2: Vec<f32> = (0..c * hidden).map(|_| rng.f32()).collect();
         let mut scratch = vec![0u32; squeeze_excite_i8_scratch_bytes(c, hidden).unwrap() / 4];
