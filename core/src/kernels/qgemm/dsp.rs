@@ -318,7 +318,11 @@ fn sub(x: &[i8], at: usize, len: usize) -> &[i8] {
 /// wrote: per word `[SXTB16(a0), SXTB16(a1), SXTB16(a0, ROR 8), SXTB16(a1,
 /// ROR 8)]`.
 #[inline(always)]
-fn expand_pair<'x>(a0: &[i8], a1: &[i8], xq: &'x mut [MaybeUninit<[u32; 4]>]) -> &'x [u32] {
+pub(super) fn expand_pair<'x>(
+    a0: &[i8],
+    a1: &[i8],
+    xq: &'x mut [MaybeUninit<[u32; 4]>],
+) -> &'x [u32] {
     let (_, t0) = a0.as_chunks::<4>();
     let (_, t1) = a1.as_chunks::<4>();
     let mut written = expand_words(a0, a1, xq);
@@ -639,7 +643,7 @@ fn word(x: &[i8; 4]) -> u32 {
 /// halfwords.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
-fn sxtb16(x: u32) -> u32 {
+pub(super) fn sxtb16(x: u32) -> u32 {
     let r: u32;
     // SAFETY: a register-only DSP instruction of ARMv7E-M (the targets
     // `panoloc_arm_dsp` is set for); it reads `x`, writes `r` and nothing
@@ -659,7 +663,7 @@ fn sxtb16(x: u32) -> u32 {
 /// and high halfwords.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
-fn sxtb16_ror8(x: u32) -> u32 {
+pub(super) fn sxtb16_ror8(x: u32) -> u32 {
     let r: u32;
     // SAFETY: as in `sxtb16`.
     unsafe {
@@ -677,7 +681,7 @@ fn sxtb16_ror8(x: u32) -> u32 {
 /// halfwords signed, modulo 2^32.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
-fn smlad(x: u32, y: u32, acc: i32) -> i32 {
+pub(super) fn smlad(x: u32, y: u32, acc: i32) -> i32 {
     let r: i32;
     // SAFETY: a register-only DSP instruction of ARMv7E-M; it reads `x`,
     // `y`, `acc`, writes `r` and may set the sticky Q flag (so no
@@ -697,7 +701,7 @@ fn smlad(x: u32, y: u32, acc: i32) -> i32 {
 
 /// Host model of `SXTB16` (for the unit tests).
 #[cfg(not(panoloc_arm_dsp))]
-fn sxtb16(x: u32) -> u32 {
+pub(super) fn sxtb16(x: u32) -> u32 {
     let lo = x as u8 as i8 as i16 as u16;
     let hi = (x >> 16) as u8 as i8 as i16 as u16;
     u32::from(lo) | (u32::from(hi) << 16)
@@ -705,13 +709,13 @@ fn sxtb16(x: u32) -> u32 {
 
 /// Host model of `SXTB16 .., ROR #8`.
 #[cfg(not(panoloc_arm_dsp))]
-fn sxtb16_ror8(x: u32) -> u32 {
+pub(super) fn sxtb16_ror8(x: u32) -> u32 {
     sxtb16(x.rotate_right(8))
 }
 
 /// Host model of `SMLAD`.
 #[cfg(not(panoloc_arm_dsp))]
-fn smlad(x: u32, y: u32, acc: i32) -> i32 {
+pub(super) fn smlad(x: u32, y: u32, acc: i32) -> i32 {
     let (xl, xh) = (i32::from(x as i16), i32::from((x >> 16) as i16));
     let (yl, yh) = (i32::from(y as i16), i32::from((y >> 16) as i16));
     acc.wrapping_add(xl * yl).wrapping_add(xh * yh)

@@ -315,6 +315,11 @@ unsafe fn run<
             // the requantizations.
             #[cfg(panoloc_arm_dsp)]
             {
+                // The fused small-`k` kernel (1x1 convolutions), when it
+                // covers the GEMM.
+                if dsp_small_k::gemm_plain(m, k, n, a, b, stage, &mut *c) {
+                    return;
+                }
                 let mut buf = dsp_requant::channels();
                 if let Some(table) = dsp_requant::PlainTable::new(stage.requant, &mut buf) {
                     // SAFETY: the caller guarantees `K`'s features.
@@ -828,6 +833,8 @@ unsafe fn drive_rows<K: MicroKernel, const NR1: usize>(
 mod dsp;
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp_requant;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod dsp_small_k;
 #[cfg(not(panoloc_arm_dsp))]
 mod portable;
 
