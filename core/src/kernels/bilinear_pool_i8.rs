@@ -6,7 +6,9 @@
 //! [`super::pool::bilinear_max_pool_row_i8`].
 
 use crate::error::{Error, Result};
-use crate::kernels::pool::{bilinear_row_width_i8, q15_weight};
+use crate::kernels::pool::bilinear_row_width_i8;
+#[cfg(test)]
+use crate::kernels::pool::q15_weight;
 use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
 /// One output row of the spherical bilinear max-pool on int8, same contract
@@ -54,7 +56,7 @@ pub fn bilinear_max_pool_row_i8_flat(
                     *cn = pixel(any)?;
                 } else {
                     *cn = pixel(i)?;
-                    *wq = q15_weight(w);
+                    *wq = q15_weight_trunc(w);
                 }
             }
             let [w0, w1, w2, w3] = weight;
@@ -76,6 +78,22 @@ pub fn bilinear_max_pool_row_i8_flat(
     Ok(())
 }
 
+/// [`q15_weight`] with `floorf` (a software routine on Cortex-M) only for
+/// negative `x = w * 2^15 + 1/2` (never for bilinear weights, which lie in
+/// `0 ..= 1`): for `x >= 0` `floor(x)` is the truncation, and `x as i32`
+/// saturates like `floorf(x) as i32`; NaN gives 0 both ways. The clamp is
+/// the same.
+#[inline(always)]
+fn q15_weight_trunc(w: f32) -> i32 {
+    let x = w * 32768.0 + 0.5;
+    let t = if x < 0.0 {
+        libm::floorf(x) as i32
+    } else {
+        x as i32
+    };
+    t.clamp(-32768, 32768)
+}
+
 #[cfg(test)]
 mod tests {
     extern crate std;
@@ -84,6 +102,54 @@ mod tests {
     use crate::kernels::test_rng::Rng;
     use std::vec;
     use std::vec::Vec;
+
+    /// The truncating Q15 weight against `q15_weight` on a spread of every
+    /// `f32` bit pattern (a stride coprime to 2^32), and the edges.
+    #[test]
+    fn q15_weight_trunc_equals_q15_weight() {
+        let edges = [
+            0.0f32,
+            -0.0,
+            1.0,
+            -1.0,
+            0.5,
+            -0.5,
+            1.0 / 65536.0,
+            -1.0 / 65536.0,
+            1.5 / 65536.0,
+            -1.5 / 65536.0,
+            65536.0,
+            -65536.0,
+            2.0e9,
+            -2.0e9,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+        ];
+        for w in edges {
+            assert_eq!(q15_weight_trunc(w), q15_weight(w), "{w}");
+        }
+        let mut bits = 0u32;
+        for _ in 0..(1u32 << 22) {
+            let w = f32::from_bits(bits);
+            assert_eq!(q15_weight_trunc(w), q15_weight(w), "{bits:#x}");
+            bits = bits.wrapping_add(1021);
+        }
+        // Every weight near the range's ends and around the half-way
+        // points.
+        for i in -70_000i32..=70_000 {
+            for d in [-1, 0, 1] {
+                let w = f32::from_bits(((i as f32) / 32768.0).to_bits().wrapping_add(d as u32));
+                assert_eq!(q15_weight_trunc(w), q15_weight(w), "{w}");
+                let h = (i as f32 + 0.5) / 32768.0;
+                assert_eq!(q15_weight_trunc(h), q15_weight(h), "{h}");
+            }
+        }
+    }
 
     #[test]
     fn flat_bilinear_pool_equals_reference() {
