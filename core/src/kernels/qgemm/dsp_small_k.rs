@@ -102,7 +102,7 @@ pub fn gemm_plain(
 ) -> bool {
     // The cheap tests first: every other GEMM passes through here.
     if !matches!(k, 8 | 16 | 32 | 64)
-        || n % 2 != 0
+        || !n.is_multiple_of(2)
         || n > TABLE_CHANNELS
         || stage.max != i8::MAX
         || stage.requant.len() != n
