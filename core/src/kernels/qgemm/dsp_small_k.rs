@@ -205,9 +205,9 @@ fn rows<const K: usize, const CLAMP: bool>(
         let (o1, _) = out1.as_chunks_mut::<2>();
         let blocks = b_pairs.iter().zip(pairs);
         for ((w, ch), (p0, p1)) in blocks.zip(o0.iter_mut().zip(o1.iter_mut())) {
-            let [v00, v01, v10, v11] = block::<K, CLAMP>(xq, w, ch).to_le_bytes();
-            *p0 = [v00 as i8, v01 as i8];
-            *p1 = [v10 as i8, v11 as i8];
+            let [r0, r1] = block::<K, CLAMP>(xq, w, ch);
+            *p0 = (r0 as u16).to_le_bytes().map(|x| x as i8);
+            *p1 = (r1 as u16).to_le_bytes().map(|x| x as i8);
         }
         rest = tail;
         i += 2;
@@ -218,19 +218,19 @@ fn rows<const K: usize, const CLAMP: bool>(
 /// One column pair against the expanded row pair `xq` (`K / 4` groups of 4
 /// words, [`expand_pair`]) and the weight rows `w`: the sums `acc[r][c] =
 /// bias[c] + a_r . w_c` (wrapping), each requantized (the module doc's
-/// output stage, then the lower clamp when `CLAMP`), returned as the bytes
-/// `[row 0 col 0, row 0 col 1, row 1 col 0, row 1 col 1]` of a word. One
-/// block of inline assembly: per 4 bytes 2 `LDRD`, 2 `LDR`, 4 `SXTB16`
-/// and 8 `SMLAD`; per output 6 instructions; 3 `BFI` to pack, and
-/// `SSUB8` + `SEL` for the clamp.
+/// output stage, then the lower clamp when `CLAMP`), returned per row in
+/// the low halfword of a word (`[col 0, col 1]` bytes; the upper halfword
+/// is not specified). One block of inline assembly: per 4 bytes 2 `LDRD`,
+/// 2 `LDR`, 4 `SXTB16` and 8 `SMLAD`; per output 6 instructions; 2 `BFI`
+/// to pack, and per row `SSUB8` + `SEL` for the clamp.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
 fn block<const K: usize, const CLAMP: bool>(
     xq: &[u32; K],
     w: &[[i8; K]; 2],
     ch: &ChannelPair,
-) -> u32 {
-    let v: u32;
+) -> [u32; 2] {
+    let (v0, v1): (u32, u32);
     /// One step of 4 bytes, the pointers post-incremented; `first` starts
     /// row 1's sums at row 0's (the biases).
     macro_rules! step {
@@ -314,8 +314,7 @@ fn block<const K: usize, const CLAMP: bool>(
                 out!("c01"),
                 out!("c11"),
                 "bfi {c00}, {c01}, #8, #8\n",
-                "bfi {c00}, {c10}, #16, #8\n",
-                "bfi {c00}, {c11}, #24, #8\n",
+                "bfi {c10}, {c11}, #8, #8\n",
             )
         };
     }
@@ -327,6 +326,8 @@ fn block<const K: usize, const CLAMP: bool>(
                 "ldr {t}, [{ch}, #32]\n",
                 "ssub8 {u}, {c00}, {t}\n",
                 "sel {c00}, {c00}, {t}\n",
+                "ssub8 {u}, {c10}, {t}\n",
+                "sel {c10}, {c10}, {t}\n",
             )
         };
     }
@@ -352,9 +353,9 @@ fn block<const K: usize, const CLAMP: bool>(
                     pb = inout(reg) w.as_ptr() => _,
                     ch = in(reg) core::ptr::from_ref(ch),
                     k = const K - 4,
-                    c00 = out(reg) v,
+                    c00 = out(reg) v0,
                     c01 = out(reg) _,
-                    c10 = out(reg) _,
+                    c10 = out(reg) v1,
                     c11 = out(reg) _,
                     xa = out(reg) _,
                     xb = out(reg) _,
@@ -407,9 +408,9 @@ fn block<const K: usize, const CLAMP: bool>(
             step!(next),
             step!(next),
         ),
-        _ => return 0,
+        _ => return [0; 2],
     }
-    v
+    [v0, v1]
 }
 
 /// Host model of [`block`] (same reads, same instruction semantics).
@@ -418,7 +419,7 @@ fn block<const K: usize, const CLAMP: bool>(
     xq: &[u32; K],
     w: &[[i8; K]; 2],
     ch: &ChannelPair,
-) -> u32 {
+) -> [u32; 2] {
     use super::dsp::{smlad, sxtb16, sxtb16_ror8};
     let word = |r: &[i8; K], s: usize| {
         let b = |p: usize| r.get(p).copied().unwrap_or(0) as u8;
@@ -445,7 +446,13 @@ fn block<const K: usize, const CLAMP: bool>(
     let v = [out(c[0], s0), out(c[1], s1), out(c[2], s0), out(c[3], s1)];
     // `SSUB8` + `SEL`: the bytewise signed max with the clamp.
     let lo = ch.lo4.to_ne_bytes()[0] as i8;
-    u32::from_le_bytes(v.map(|x| if CLAMP { x.max(lo) } else { x } as u8))
+    let v = v.map(|x| if CLAMP { x.max(lo) } else { x } as u8 as u32);
+    // The low halfwords hold the outputs (`BFI` into sign-extended values).
+    let ext = |x: u32| if x & 0x80 != 0 { x | 0xffff_ff00 } else { x };
+    [
+        ext(v[0]) & 0xffff_00ff | v[1] << 8,
+        ext(v[2]) & 0xffff_00ff | v[3] << 8,
+    ]
 }
 
 #[cfg(test)]
