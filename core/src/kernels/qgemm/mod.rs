@@ -47,7 +47,9 @@
 //!   instructions per 256 multiply-adds);
 //! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
 //!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
-//!   (the build selects a DSP kernel there at compile time, if any).
+//!   (the build selects a DSP kernel there at compile time, if any: on
+//!   ARMv7E-M `dsp`, with the fused kernel `dsp_small_k` for `k` of 8 to
+//!   64 and the plain output stage, the 1x1 convolutions).
 //!
 //! Every variant is bit-identical to the scalar references.
 //!
