@@ -47,7 +47,9 @@
 //!   instructions per 256 multiply-adds);
 //! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
 //!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
-//!   (the build selects a DSP kernel there at compile time, if any).
+//!   (the build selects a DSP kernel there at compile time, if any: on
+//!   ARMv7E-M `dsp`, with the fused kernel `dsp_small_k` for `k` of 8 to
+//!   64 and the plain output stage, the 1x1 convolutions).
 //!
 //! Every variant is bit-identical to the scalar references.
 //!
@@ -315,6 +317,11 @@ unsafe fn run<
             // the requantizations.
             #[cfg(panoloc_arm_dsp)]
             {
+                // The fused small-`k` kernel (1x1 convolutions), when it
+                // covers the GEMM.
+                if dsp_small_k::gemm_plain(m, k, n, a, b, stage, &mut *c) {
+                    return;
+                }
                 let mut buf = dsp_requant::channels();
                 if let Some(table) = dsp_requant::PlainTable::new(stage.requant, &mut buf) {
                     // SAFETY: the caller guarantees `K`'s features.
@@ -830,6 +837,8 @@ unsafe fn drive_rows<K: MicroKernel, const NR1: usize>(
 mod dsp;
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp_requant;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod dsp_small_k;
 #[cfg(not(panoloc_arm_dsp))]
 mod portable;
 
