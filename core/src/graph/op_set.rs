@@ -9,7 +9,7 @@
 //! built: int8 blobs use them too. A blob with an op (or f16 weights) this
 //! build leaves out fails to load with [`crate::Error::Unsupported`].
 
-use super::opcode;
+use super::record::opcode;
 
 /// Whether this build runs op `code` (unknown codes: true, so that the
 /// decoder reports them as malformed).

@@ -1,0 +1,310 @@
+//! Convolution (CONV, CONV_I8): spherical nearest gather or zero-padded
+//! im2col of each output row, then a GEMM with the bias (and residual) and
+//! the activation fused.
+
+use super::operands::{
+    align_up, f32_bytes, prod, regions, with_weights, Operands, Regions, Weights,
+};
+use super::qparams::Params;
+use super::record::{flag, word, OpRecord, NONE};
+use super::sampler::output_rows;
+use super::sampler::{geometry, taps_and_out_w, Sampler};
+use crate::arena::{carve, Region};
+use crate::error::{Error, Result};
+use crate::kernels::bytes::{cast, cast_mut};
+use crate::kernels::gather::{gather_int8_patches, gather_patches};
+use crate::kernels::gemm::{gemm, Act};
+use crate::kernels::isa::Kernels;
+use crate::kernels::qgemm::gemm_i8;
+use crate::kernels::requant::{OutputStage, Requant, Residual};
+use crate::kernels::rows::rows_mut;
+use crate::sphere::SphereGeom;
+
+/// A decoded CONV: f32 `[h][w][cin]` to f32 `[oh][ow][cout]`.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Conv<'a> {
+    src: Region,
+    dst: Region,
+    idx: Region,
+    patch: Region,
+    residual: Option<Region>,
+    geom: SphereGeom,
+    cin: usize,
+    cout: usize,
+    sampler: Sampler<'a>,
+    weight: Weights<'a>,
+    bias: &'a [f32],
+    act: Act,
+}
+
+/// A decoded CONV_I8: int8 `[h][w][cin]` to int8 `[oh][ow][cout]`.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct ConvI8<'a> {
+    src: Region,
+    dst: Region,
+    idx: Region,
+    patch: Region,
+    residual: Option<Region>,
+    geom: SphereGeom,
+    cin: usize,
+    cout: usize,
+    sampler: Sampler<'a>,
+    fill: Option<&'a [i8]>,
+    weight: &'a [i8],
+    bias: &'a [i32],
+    params: Params<'a>,
+}
+
+/// Scratch bytes of a CONV: the tap indices of one output row (aligned),
+/// then its f32 patches.
+pub(super) fn scratch_bytes(r: &OpRecord) -> Result<usize> {
+    let (taps, out_w) = taps_and_out_w(r)?;
+    Ok(align_up(f32_bytes(prod(&[taps, out_w])?)?) + f32_bytes(prod(&[out_w, taps, r.dim(2)?])?)?)
+}
+
+/// Scratch bytes of a CONV_I8: the tap indices of one output row
+/// (aligned), then its int8 patches.
+pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
+    let (taps, out_w) = taps_and_out_w(r)?;
+    Ok(align_up(prod(&[taps, out_w, 4])?) + prod(&[out_w, taps, r.dim(2)?])?)
+}
+
+impl<'a> Conv<'a> {
+    /// Decodes CONV record `r` (activation `act`).
+    pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
+        let [_, flags, src, dst, scratch, aux, ..] = r.0;
+        let geom = geometry(r)?;
+        let (cin, cout) = (r.dim(2)?, r.dim(3)?);
+        let sampler = Sampler::decode(g, r, geom, true)?;
+        let (oh, ow) = sampler.out_size(geom)?;
+        let taps = geom.taps();
+        let idx_bytes = align_up(f32_bytes(prod(&[taps, ow])?)?);
+        let scratch = g.region(scratch, scratch_bytes(r)?)?;
+        let patch_bytes = scratch.1 - idx_bytes;
+        let residual = if flags & flag::RESIDUAL != 0 {
+            Some(g.region(aux, f32_bytes(prod(&[oh, ow, cout])?)?)?)
+        } else if aux != NONE {
+            return Err(Error::BadGraph);
+        } else {
+            None
+        };
+        if act == Act::Sigmoid || flags & flag::NORMALIZE_INPUT != 0 {
+            return Err(Error::BadGraph);
+        }
+        Ok(Conv {
+            src: g.region(src, f32_bytes(prod(&[geom.h, geom.w, cin])?)?)?,
+            dst: g.region(dst, f32_bytes(prod(&[oh, ow, cout])?)?)?,
+            idx: (scratch.0, idx_bytes),
+            patch: (scratch.0 + idx_bytes, patch_bytes),
+            residual,
+            geom,
+            cin,
+            cout,
+            sampler,
+            weight: g.weights(r.0[word::S0], prod(&[taps, cin, cout])?)?,
+            bias: g.f32s(r.0[word::S1], cout)?,
+            act,
+        })
+    }
+
+    /// The main input and output.
+    pub(super) fn io(&self) -> (Region, Region) {
+        (self.src, self.dst)
+    }
+
+    /// The arena regions the op touches.
+    pub(super) fn regions(&self) -> Result<Regions> {
+        let Conv {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            ..
+        } = *self;
+        match residual {
+            Some(r) => regions(&[src, dst, idx, patch, r]),
+            None => regions(&[src, dst, idx, patch]),
+        }
+    }
+
+    /// Runs the op on `arena`.
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
+    pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+        let Conv {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            geom,
+            cin,
+            cout,
+            sampler,
+            weight,
+            bias,
+            act,
+        } = self;
+        let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
+        let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+        let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
+        let idx: &mut [u32] = cast_mut(idx)?;
+        let patch: &mut [f32] = cast_mut(patch)?;
+        let res: &[f32] = cast(res)?;
+        let taps = geom.taps();
+        let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
+        let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+        for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
+            sampler.conv_row(geom, ho, out_w, idx)?;
+            gather_patches(src, cin, idx, taps, patch)?;
+            let residual = match residual {
+                Some(_) => Some(
+                    res.get(ho * out_w * cout..(ho + 1) * out_w * cout)
+                        .ok_or(Error::BadGraph)?,
+                ),
+                None => None,
+            };
+            with_weights!(weight, w => gemm(kernels, out_w, taps * cin, cout, patch, w, Some(bias), residual, act, out_row))?;
+        }
+        Ok(())
+    }
+}
+
+impl<'a> ConvI8<'a> {
+    /// Decodes CONV_I8 record `r` (activation `act`).
+    pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
+        let [_, flags, src, dst, scratch, aux, ..] = r.0;
+        let geom = geometry(r)?;
+        let (cin, cout) = (r.dim(2)?, r.dim(3)?);
+        // A plain conv may name a per-channel padding fill in word 13.
+        let (fill, table_words) = if flags & flag::SPHERICAL == 0 && r.0[word::S2] != NONE {
+            let mut rec = *r;
+            rec.0[word::S2] = NONE;
+            (Some(g.i8s(r.0[word::S2], cin)?), rec)
+        } else {
+            (None, *r)
+        };
+        let sampler = Sampler::decode(g, &table_words, geom, true)?;
+        let (oh, ow) = sampler.out_size(geom)?;
+        let taps = geom.taps();
+        let idx_bytes = align_up(prod(&[taps, ow, 4])?);
+        let scratch = g.region(scratch, scratch_bytes_i8(r)?)?;
+        let residual = if flags & flag::RESIDUAL != 0 {
+            Some(g.region(aux, prod(&[oh, ow, cout])?)?)
+        } else if aux != NONE {
+            return Err(Error::BadGraph);
+        } else {
+            None
+        };
+        if act == Act::Sigmoid {
+            return Err(Error::BadGraph);
+        }
+        Ok(ConvI8 {
+            src: g.region(src, prod(&[geom.h, geom.w, cin])?)?,
+            dst: g.region(dst, prod(&[oh, ow, cout])?)?,
+            idx: (scratch.0, idx_bytes),
+            patch: (scratch.0 + idx_bytes, scratch.1 - idx_bytes),
+            residual,
+            geom,
+            cin,
+            cout,
+            sampler,
+            fill,
+            weight: g.i8s(r.0[word::S0], prod(&[taps, cin, cout])?)?,
+            bias: g.i32s(r.0[word::S1], cout)?,
+            params: {
+                let p = g.params(r.0[word::QPARAMS], cout)?;
+                p.check_int8_output(residual.is_some())?;
+                p
+            },
+        })
+    }
+
+    /// The main input and output.
+    pub(super) fn io(&self) -> (Region, Region) {
+        (self.src, self.dst)
+    }
+
+    /// The arena regions the op touches.
+    pub(super) fn regions(&self) -> Result<Regions> {
+        let ConvI8 {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            ..
+        } = *self;
+        match residual {
+            Some(r) => regions(&[src, dst, idx, patch, r]),
+            None => regions(&[src, dst, idx, patch]),
+        }
+    }
+
+    /// Runs the op on `arena`.
+    #[cfg_attr(target_arch = "x86_64", inline(always))]
+    pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
+        let ConvI8 {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+            geom,
+            cin,
+            cout,
+            sampler,
+            fill: channel_fill,
+            weight,
+            bias,
+            params,
+        } = self;
+        let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
+        let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+        let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
+        let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
+        let res: &[i8] = cast(res)?;
+        let taps = geom.taps();
+        let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
+        let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+        let (min, max) = params.clamp()?;
+        let stage = OutputStage {
+            bias,
+            requant: params.channels,
+            zero_point: params.zp(1)?,
+            min,
+            max,
+        };
+        let fill = params.zp(0)? as i8;
+        let res_requant = Requant {
+            multiplier: params.head[5],
+            shift: params.head[6],
+        };
+        for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
+            sampler.conv_row(geom, ho, out_w, idx)?;
+            gather_int8_patches(src, cin, idx, taps, channel_fill, fill, patch)?;
+            let residual = match residual {
+                Some(_) => Some(Residual {
+                    values: res
+                        .get(ho * out_w * cout..(ho + 1) * out_w * cout)
+                        .ok_or(Error::BadGraph)?,
+                    zero_point: params.zp(4)?,
+                    requant: res_requant,
+                }),
+                None => None,
+            };
+            gemm_i8(
+                kernels,
+                out_w,
+                taps * cin,
+                cout,
+                patch,
+                weight,
+                &stage,
+                residual,
+                out_row,
+            )?;
+        }
+        Ok(())
+    }
+}
