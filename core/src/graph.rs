@@ -272,6 +272,9 @@ impl<'a> Graph<'a> {
         if !op_set::enabled(code) {
             return Err(Error::Unsupported);
         }
+        // Each family's `decode` is `inline(always)`: merged into this one
+        // match, the decoders make a smaller Cortex-M image (about 1 KB of
+        // .text) than as functions of their own.
         let g = &Operands { blob: self.blob };
         let op = match code {
             opcode::CONV => Op::Conv(Conv::decode(g, &r, act)?),

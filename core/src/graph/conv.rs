@@ -71,6 +71,7 @@ pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
 
 impl<'a> Conv<'a> {
     /// Decodes CONV record `r` (activation `act`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
         let [_, flags, src, dst, scratch, aux, ..] = r.0;
         let geom = geometry(r)?;
@@ -172,6 +173,7 @@ impl<'a> Conv<'a> {
 
 impl<'a> ConvI8<'a> {
     /// Decodes CONV_I8 record `r` (activation `act`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
         let [_, flags, src, dst, scratch, aux, ..] = r.0;
         let geom = geometry(r)?;

@@ -56,6 +56,7 @@ pub(super) struct Transform {
 
 impl<'a> Dense<'a> {
     /// Decodes DENSE record `r` (activation `act`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
         let [_, _, src, dst, ..] = r.0;
         let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
@@ -102,6 +103,7 @@ impl<'a> Dense<'a> {
 
 impl<'a> DenseI8<'a> {
     /// Decodes DENSE_I8 record `r` (activation `act`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
         let [_, flags, src, dst, ..] = r.0;
         let (rows, inp, out) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
@@ -195,6 +197,7 @@ impl<'a> DenseI8<'a> {
 
 impl Transform {
     /// Decodes TRANSFORM record `r` (the matrix is the extra input).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'_>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, _, aux, ..] = r.0;
         let (rows, d) = (r.dim(0)?, r.dim(1)?);

@@ -53,6 +53,7 @@ pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
 
 impl<'a> Gating<'a> {
     /// Decodes GATING record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, scratch, ..] = r.0;
         let d = r.dim(0)?;
@@ -100,6 +101,7 @@ impl<'a> Gating<'a> {
 
 impl<'a> GatingI8<'a> {
     /// Decodes GATING_I8 record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, scratch, ..] = r.0;
         let d = r.dim(0)?;

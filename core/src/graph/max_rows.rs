@@ -19,6 +19,7 @@ pub(super) struct MaxRows {
 
 impl MaxRows {
     /// Decodes MAX_ROWS record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'_>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, ..] = r.0;
         let (rows, c) = (r.dim(0)?, r.dim(1)?);
@@ -30,6 +31,7 @@ impl MaxRows {
     }
 
     /// Decodes MAX_ROWS_I8 record `r`.
+    #[inline(always)]
     pub(super) fn decode_i8(g: &Operands<'_>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, ..] = r.0;
         let (rows, c) = (r.dim(0)?, r.dim(1)?);

@@ -54,6 +54,7 @@ pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
 
 impl<'a> NetVlad<'a> {
     /// Decodes NETVLAD record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, flags, src, dst, scratch, ..] = r.0;
         let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
@@ -114,6 +115,7 @@ impl<'a> NetVlad<'a> {
 impl<'a> NetVladI8<'a> {
     /// Decodes NETVLAD_I8 record `r` (no flags, `n <= VLAD_MAX_POINTS`; the
     /// extra input, if any, is the gates `[c]`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, flags, src, dst, scratch, aux, ..] = r.0;
         let (n, c, k) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);

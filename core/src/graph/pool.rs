@@ -67,6 +67,7 @@ fn decode_window<'a>(
 
 impl<'a> MaxPool<'a> {
     /// Decodes MAX_POOL record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, scratch, ..] = r.0;
         let c = r.dim(2)?;
@@ -120,6 +121,7 @@ impl<'a> MaxPool<'a> {
 
 impl<'a> MaxPoolI8<'a> {
     /// Decodes MAX_POOL_I8 record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, scratch, ..] = r.0;
         let c = r.dim(2)?;

@@ -21,6 +21,7 @@ pub(super) struct Quantization {
 
 impl Quantization {
     /// Decodes QUANTIZE (`to_int8`) or DEQUANTIZE record `r`.
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'_>, r: &OpRecord, to_int8: bool) -> Result<Self> {
         let [_, _, src, dst, ..] = r.0;
         let len = r.dim(0)?;

@@ -66,6 +66,7 @@ impl<'a> Sampler<'a> {
     /// The sampler of conv or pool record `r` over `geom`: plain, or the
     /// spherical tables of sections `s2` (rows) and `s3` (a conv's
     /// exceptions; `nearest`), checked against `geom`.
+    #[inline(always)]
     pub(super) fn decode(
         g: &Operands<'a>,
         r: &OpRecord,

@@ -53,6 +53,7 @@ pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
 
 impl<'a> SqueezeExcite<'a> {
     /// Decodes SQUEEZE_EXCITE record `r` (in place: source = destination).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, _, src, dst, scratch, ..] = r.0;
         let (rows, c, hidden) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
@@ -105,6 +106,7 @@ impl<'a> SqueezeExcite<'a> {
 impl<'a> SqueezeExciteI8<'a> {
     /// Decodes SQUEEZE_EXCITE_I8 record `r` (no flags, no extra input,
     /// `rows <= SE_MAX_ROWS`).
+    #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord) -> Result<Self> {
         let [_, flags, src, dst, scratch, aux, ..] = r.0;
         let (rows, c, hidden) = (r.dim(0)?, r.dim(1)?, r.dim(2)?);
