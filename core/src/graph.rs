@@ -357,15 +357,29 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
 /// loops (without a CPU's tuning) measured 2.8x slower than its 256-bit one.
 /// The results do not change (no float contraction; integer code exact).
 fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
-    match kernels.isa() {
+    match (kernels.isa(), op) {
+        #[cfg(all(target_arch = "x86_64", feature = "int8"))]
+        (Isa::Avx512 | Isa::Avx512Vnni, Op::Quantize(op)) => {
+            // SAFETY: both variants include AVX-512 F and BW.
+            unsafe { quantize_avx512(op, arena) }
+        }
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni => {
+        (Isa::Avx2Fma | Isa::Avx512 | Isa::Avx512Vnni, op) => {
             // SAFETY: `kernels` proves that the CPU supports AVX2 and FMA
             // (every one of these variants includes them).
             unsafe { run_op_avx2(op, kernels, arena) }
         }
-        _ => run_op_body(op, kernels, arena),
+        (_, op) => run_op_body(op, kernels, arena),
     }
+}
+
+/// A QUANTIZE compiled for AVX-512 (F and BW): its division and rounding
+/// loop runs 16 lanes wide, 0.127 -> 0.077 ms per 262 k values at paper
+/// size (the AVX2 form's other ops gained nothing or lost).
+#[cfg(all(target_arch = "x86_64", feature = "int8"))]
+#[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw")]
+fn quantize_avx512(op: Quantization, arena: &mut [u8]) -> Result<()> {
+    op.run_quantize(arena)
 }
 
 /// [`run_op_body`] compiled for AVX2 + FMA.
