@@ -15,6 +15,17 @@
 //! `|q|^2 - 2 s_q s_x <q_q, x_q> + s_x^2 <x_q, x_q>`, the two sums exact in
 //! `i32` ([`crate::kernels::distance::dot_norm_i8`]), rescaled in f32.
 //!
+//! Int8-refine databases (as faiss `IndexRefine`): the same int8 scan keeps
+//! a shortlist of the `max(K, R)` nearest entries by int8 distance
+//! ([`REFINE_SHORTLIST`] is `R` for [`Database::top_k`];
+//! [`Database::top_k_refined_within`] takes another), which
+//! [`Database::rerank`] re-orders by the exact f32 distance from the
+//! unquantized query to the entries' refined 16-bit values
+//! ([`crate::kernels::distance::squared_l2_i8_refined`]). The `K` first of
+//! the re-ranked shortlist are returned, with those exact distances (ties to
+//! the lower index). [`Database::for_each_distance`] (and so the sequence
+//! filter) gives the int8 scan's distances.
+//!
 //! # Confidence
 //!
 //! A match's confidence is `1 - sqrt(d / d_else)`, clamped to `[0, 1]`, where
@@ -27,14 +38,20 @@
 //! when none does and the database has more than `K` entries, the `K`-th
 //! distance is used, a lower bound of `d_else`, so the confidence is a lower
 //! bound too (never over-confident). With all entries among the candidates
-//! and none elsewhere, the confidence is 1.
+//! and none elsewhere, the confidence is 1. For int8-refine the candidates
+//! are the whole re-ranked shortlist (the bound then holds up to the int8
+//! scan's rounding of the entries left out).
 
 use heapless::Vec;
 
 use crate::error::{Error, Result};
 use crate::format::database::{DatabaseBlob, Descriptors, Header, Storage};
-use crate::kernels::distance::{dot_norm_i8, squared_l2, squared_l2_f16};
+use crate::kernels::distance::{dot_norm_i8, squared_l2, squared_l2_f16, squared_l2_i8_refined};
 use crate::kernels::isa::Kernels;
+
+/// Shortlist length `R` of int8-refine search in [`Database::top_k`]: the
+/// int8 scan keeps the `max(K, R)` nearest entries for the exact re-rank.
+pub const REFINE_SHORTLIST: usize = 32;
 
 /// A validated database, borrowing its blob (typically `&'static` flash).
 #[derive(Clone, Copy, Debug)]
@@ -116,10 +133,10 @@ impl<'a> Database<'a> {
     }
 
     /// Bytes of query scratch [`Database::top_k`] needs: the dimension for
-    /// int8 storage, else 0.
+    /// int8 and int8-refine storage, else 0.
     pub fn scratch_bytes(&self) -> usize {
         match self.storage() {
-            Storage::I8 => self.dim(),
+            Storage::I8 | Storage::I8Refine => self.dim(),
             Storage::F32 | Storage::F16 => 0,
         }
     }
@@ -153,7 +170,8 @@ impl<'a> Database<'a> {
     }
 
     /// Writes entry `index`'s descriptor, as stored (int8 values times their
-    /// scale), into `out` (`dim` floats, else `WrongOutputSize`).
+    /// scale; int8-refine values refined by their residuals), into `out`
+    /// (`dim` floats, else `WrongOutputSize`).
     pub fn descriptor(&self, index: usize, out: &mut [f32]) -> Result<()> {
         let d = self.dim();
         if out.len() != d {
@@ -176,7 +194,81 @@ impl<'a> Database<'a> {
                     .zip(v)
                     .for_each(|(o, &x)| *o = s * f32::from(x));
             }
+            Descriptors::I8Refine {
+                values,
+                scales,
+                residuals,
+            } => {
+                let v = values.get(range.clone()).ok_or(Error::InvalidArgument)?;
+                let r = residuals.get(range).ok_or(Error::InvalidArgument)?;
+                let s = *scales.get(index).ok_or(Error::InvalidArgument)?;
+                for (o, (&c, &r)) in out.iter_mut().zip(v.iter().zip(r)) {
+                    *o = crate::format::database::refined_value(s, c, r);
+                }
+            }
         }
+        Ok(())
+    }
+
+    /// The squared distance from `query` (f32, not quantized) to entry
+    /// `index` at the precision it is stored with: the f32, f16 or refined
+    /// int8-refine values, or int8 values times their scale. The re-rank
+    /// distance of int8-refine search. `WrongInputSize` if `query` is not
+    /// `dim` long, `InvalidArgument` past the end (the query's values are
+    /// not checked: [`Database::top_k`] checks them once).
+    pub fn exact_distance(&self, query: &[f32], index: usize) -> Result<f32> {
+        let d = self.dim();
+        if query.len() != d {
+            return Err(Error::WrongInputSize);
+        }
+        let range = index
+            .checked_mul(d)
+            .and_then(|s| Some(s..s.checked_add(d)?))
+            .ok_or(Error::InvalidArgument)?;
+        let scale = |scales: &[f32]| scales.get(index).copied().ok_or(Error::InvalidArgument);
+        let dist = match self.blob.descriptors {
+            Descriptors::F32(v) => squared_l2(query, v.get(range).ok_or(Error::InvalidArgument)?),
+            Descriptors::F16(v) => {
+                squared_l2_f16(query, v.get(range).ok_or(Error::InvalidArgument)?)
+            }
+            Descriptors::I8 { values, scales } => {
+                let v = values.get(range).ok_or(Error::InvalidArgument)?;
+                let s = scale(scales)?;
+                let mut acc = [0.0f32; 8];
+                for (i, (&q, &x)) in query.iter().zip(v).enumerate() {
+                    let e = q - s * f32::from(x);
+                    acc[i % 8] += e * e;
+                }
+                acc.iter().sum()
+            }
+            Descriptors::I8Refine {
+                values,
+                scales,
+                residuals,
+            } => {
+                let v = values.get(range.clone()).ok_or(Error::InvalidArgument)?;
+                let r = residuals.get(range).ok_or(Error::InvalidArgument)?;
+                squared_l2_i8_refined(query, v, r, scale(scales)?)
+            }
+        };
+        // Huge finite values can overflow to infinity, never to NaN (a sum
+        // of squares); keep the search's order total anyway.
+        Ok(if dist.is_nan() { f32::INFINITY } else { dist })
+    }
+
+    /// Replaces the distance of every `(index, distance)` candidate by
+    /// [`Database::exact_distance`] and sorts them nearest first, ties to
+    /// the lower index (the re-rank stage of int8-refine search; in place,
+    /// no allocation). Errors as [`Database::exact_distance`], and
+    /// `NonFiniteInput` for a non-finite query value.
+    pub fn rerank(&self, query: &[f32], candidates: &mut [(usize, f32)]) -> Result<()> {
+        if query.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFiniteInput);
+        }
+        for c in candidates.iter_mut() {
+            c.1 = self.exact_distance(query, c.0)?;
+        }
+        candidates.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         Ok(())
     }
 
@@ -190,7 +282,7 @@ impl<'a> Database<'a> {
         }
         match self.storage() {
             Storage::F32 | Storage::F16 => Ok(Prepared::Float(query)),
-            Storage::I8 => {
+            Storage::I8 | Storage::I8Refine => {
                 let q = scratch
                     .get_mut(..query.len())
                     .ok_or(Error::BufferTooSmall)?;
@@ -205,8 +297,9 @@ impl<'a> Database<'a> {
     }
 
     /// Calls `f(index, squared distance)` for every entry in index order:
-    /// the one pass that [`Database::top_k`] and sequence localization make.
-    /// `scratch` must hold [`Database::scratch_bytes`] bytes.
+    /// the one pass that [`Database::top_k`] and sequence localization make
+    /// (for int8-refine storage, the int8 scan's distances, before any
+    /// re-rank). `scratch` must hold [`Database::scratch_bytes`] bytes.
     pub fn for_each_distance(
         &self,
         query: &[f32],
@@ -225,7 +318,10 @@ impl<'a> Database<'a> {
                     f(i, squared_l2_f16(q, x));
                 }
             }
-            (Prepared::Int8 { q, scale, norm }, Descriptors::I8 { values, scales }) => {
+            (
+                Prepared::Int8 { q, scale, norm },
+                Descriptors::I8 { values, scales } | Descriptors::I8Refine { values, scales, .. },
+            ) => {
                 for (i, (x, &s)) in values.chunks_exact(d).zip(scales).enumerate() {
                     let (dot, xx) = dot_norm_i8(self.kernels, q, x);
                     let dist = norm + s * (s * xx as f32 - 2.0 * scale * dot as f32);
@@ -239,7 +335,9 @@ impl<'a> Database<'a> {
 
     /// The `K` entries nearest to `query` (fewer if the database is
     /// smaller), nearest first, with confidences for the database's positive
-    /// radius. `scratch` must hold [`Database::scratch_bytes`] bytes.
+    /// radius (int8-refine: a shortlist of `max(K, REFINE_SHORTLIST)`
+    /// re-ranked, see the [module docs](self)). `scratch` must hold
+    /// [`Database::scratch_bytes`] bytes.
     pub fn top_k<const K: usize>(
         &self,
         query: &[f32],
@@ -256,14 +354,45 @@ impl<'a> Database<'a> {
         scratch: &mut [i8],
         radius: f32,
     ) -> Result<Vec<Match, K>> {
+        self.top_k_refined_within::<K, REFINE_SHORTLIST>(query, scratch, radius)
+    }
+
+    /// [`Database::top_k_within`] with an int8-refine shortlist of
+    /// `max(K, R)` entries instead of `max(K, REFINE_SHORTLIST)` (`R` has no
+    /// effect on other storages).
+    pub fn top_k_refined_within<const K: usize, const R: usize>(
+        &self,
+        query: &[f32],
+        scratch: &mut [i8],
+        radius: f32,
+    ) -> Result<Vec<Match, K>> {
         if !(radius.is_finite() && radius > 0.0) {
             return Err(Error::InvalidArgument);
         }
-        let mut best: Vec<(usize, f32), K> = Vec::new();
+        match self.storage() {
+            Storage::I8Refine if R > K => self.search::<K, R>(query, scratch, radius, true),
+            Storage::I8Refine => self.search::<K, K>(query, scratch, radius, true),
+            _ => self.search::<K, K>(query, scratch, radius, false),
+        }
+    }
+
+    /// The scan keeping the `C` nearest, the re-rank if `refine`, and the
+    /// first `K` as matches (confidences from all `C` candidates).
+    fn search<const K: usize, const C: usize>(
+        &self,
+        query: &[f32],
+        scratch: &mut [i8],
+        radius: f32,
+        refine: bool,
+    ) -> Result<Vec<Match, K>> {
+        let mut best: Vec<(usize, f32), C> = Vec::new();
         self.for_each_distance(query, scratch, |i, d| insert(&mut best, i, d))?;
+        if refine {
+            self.rerank(query, &mut best)?;
+        }
         let exhaustive = best.len() == self.len();
         let mut out = Vec::new();
-        for (rank, &(index, distance)) in best.iter().enumerate() {
+        for (rank, &(index, distance)) in best.iter().enumerate().take(K) {
             let confidence = self.confidence(&best, rank, radius, exhaustive);
             let m = Match {
                 index,
@@ -271,7 +400,7 @@ impl<'a> Database<'a> {
                 distance,
                 confidence,
             };
-            // Cannot fail: `out` has the capacity of `best`.
+            // Cannot fail: at most `K` are pushed.
             out.push(m).map_err(|_| Error::BufferTooSmall)?;
         }
         Ok(out)
@@ -431,7 +560,7 @@ mod tests {
             std::vec![0, 1, 2, 3, 4],
             (0..10).map(|i| i as f32 * 10.0).collect(),
         );
-        for storage in [Storage::F32, Storage::F16, Storage::I8] {
+        for storage in [Storage::F32, Storage::F16, Storage::I8, Storage::I8Refine] {
             let b = blob(&data, dim, storage);
             let db = Database::from_blob(b.bytes()).unwrap();
             let mut scratch = [0i8; 4];
@@ -513,12 +642,14 @@ mod tests {
         let bf = blob(&data, dim, Storage::F32);
         let bi = blob(&data, dim, Storage::I8);
         let bh = blob(&data, dim, Storage::F16);
+        let br = blob(&data, dim, Storage::I8Refine);
         let f = Database::from_blob(bf.bytes()).unwrap();
         let i = Database::from_blob(bi.bytes()).unwrap();
         let h = Database::from_blob(bh.bytes()).unwrap();
+        let r = Database::from_blob(br.bytes()).unwrap();
         let mut rng = Rng(5);
         let mut scratch = std::vec![0i8; dim];
-        let (mut same_i8, mut same_f16, queries) = (0, 0, 200);
+        let (mut same_i8, mut same_f16, mut same_refine, queries) = (0, 0, 0, 200);
         let (mut worst_rel, mut sum_rel) = (0.0f32, 0.0f32);
         for _ in 0..queries {
             // Queries near an entry (as a revisit), with noise.
@@ -530,8 +661,21 @@ mod tests {
             let a = f.top_k::<1>(&q, &mut []).unwrap()[0];
             let b = i.top_k::<1>(&q, &mut scratch).unwrap()[0];
             let c = h.top_k::<1>(&q, &mut []).unwrap()[0];
+            let top_refine = r.top_k::<5>(&q, &mut scratch).unwrap();
+            let top_f32 = f.top_k::<5>(&q, &mut []).unwrap();
             same_i8 += usize::from(a.index == b.index);
             same_f16 += usize::from(a.index == c.index);
+            same_refine += usize::from(
+                top_refine
+                    .iter()
+                    .map(|m| m.index)
+                    .eq(top_f32.iter().map(|m| m.index)),
+            );
+            // The refined distances are within the 16-bit code's rounding
+            // of the f32 ones.
+            for (m, w) in top_refine.iter().zip(&top_f32) {
+                assert!((m.distance - w.distance).abs() <= 1e-3 * w.distance);
+            }
             // The int8 distance of the f32 winner is exactly the distance of
             // the dequantized vectors plus the query's own rounding energy.
             let mut d_i8 = 0.0;
@@ -568,6 +712,7 @@ mod tests {
             sum_rel / queries as f32
         );
         assert_eq!(same_f16, queries);
+        assert_eq!(same_refine, queries, "int8-refine top-5 = f32 top-5");
         assert!(
             same_i8 >= queries * 98 / 100,
             "int8 top-1 agreement {same_i8}/{queries}"
@@ -635,7 +780,7 @@ mod tests {
             std::vec![1, 2],
             std::vec![0.0; 4],
         );
-        for storage in [Storage::F32, Storage::I8] {
+        for storage in [Storage::F32, Storage::I8, Storage::I8Refine] {
             let b = blob(&data, dim, storage);
             let db = Database::from_blob(b.bytes()).unwrap();
             let mut scratch = [0i8; 4];
@@ -645,6 +790,177 @@ mod tests {
             .unwrap();
             let m = db.top_k::<2>(&[0.0, 0.0, 0.0, 1.0], &mut scratch).unwrap();
             assert_eq!(m[0].index, 1);
+        }
+    }
+
+    /// `n` entries of `dim` values that int8-refine storage holds exactly:
+    /// `2^-5 * (c + r / 256)` with `|c| <= 126`, and one value of each
+    /// entry `127 * 2^-5` (so the entry's scale is exactly `2^-5`).
+    fn refine_exact(n: usize, dim: usize, seed: u32) -> (Vec<f32>, Vec<u32>, Vec<f32>) {
+        let mut rng = Rng(seed);
+        let s = 1.0 / 32.0;
+        let mut desc = Vec::with_capacity(n * dim);
+        for e in 0..n {
+            for j in 0..dim {
+                let v = if j == e % dim {
+                    127.0 * s
+                } else {
+                    let c = (rng.below(253) as i32 - 126) as i8;
+                    let r = (rng.below(255) as i32 - 127) as i8;
+                    crate::format::database::refined_value(s, c, r)
+                };
+                desc.push(v);
+            }
+        }
+        let ids = (0..n as u32).collect();
+        let pos = (0..n).flat_map(|i| [100.0 * i as f32, 0.0]).collect();
+        (desc, ids, pos)
+    }
+
+    #[test]
+    fn refine_gives_the_f32_order_on_near_ties_where_int8_flips() {
+        let (dim, n) = (32, 300);
+        let data = refine_exact(n, dim, 41);
+        let bf = blob(&data, dim, Storage::F32);
+        let bi = blob(&data, dim, Storage::I8);
+        let br = blob(&data, dim, Storage::I8Refine);
+        let f = Database::from_blob(bf.bytes()).unwrap();
+        let i = Database::from_blob(bi.bytes()).unwrap();
+        let r = Database::from_blob(br.bytes()).unwrap();
+        // The refined values are the f32 ones, bit for bit.
+        let mut out = std::vec![0.0; dim];
+        for e in 0..n {
+            r.descriptor(e, &mut out).unwrap();
+            assert_eq!(&out[..], &data.0[e * dim..(e + 1) * dim]);
+        }
+        let mut rng = Rng(77);
+        let mut scratch = std::vec![0i8; dim];
+        let (mut flips, queries) = (0, 300);
+        for t in 0..queries {
+            // Between entries a and b, nearer to a by a hair: the f32
+            // top-1 is a near tie.
+            let a = rng.below(n);
+            let b = (a + 1 + rng.below(n - 1)) % n;
+            let (xa, xb) = (
+                &data.0[a * dim..(a + 1) * dim],
+                &data.0[b * dim..(b + 1) * dim],
+            );
+            let w = 0.5 - 1e-4 * (1 + t % 4) as f32;
+            let q: Vec<f32> = xa.iter().zip(xb).map(|(p, q)| p + w * (q - p)).collect();
+            let want = f.top_k::<5>(&q, &mut []).unwrap();
+            let got = r.top_k::<5>(&q, &mut scratch).unwrap();
+            // Same entries, same order, same distances (bit for bit: the
+            // refined values are the f32 ones, summed in the same order).
+            assert_eq!(got.len(), want.len());
+            for (g, w) in got.iter().zip(&want) {
+                assert_eq!(
+                    (g.index, g.distance.to_bits()),
+                    (w.index, w.distance.to_bits())
+                );
+                assert_eq!(g.entry, w.entry);
+            }
+            let plain = i.top_k::<1>(&q, &mut scratch).unwrap()[0].index;
+            flips += usize::from(plain != want[0].index);
+        }
+        // Plain int8 does flip such near ties (else the test shows nothing).
+        assert!(
+            flips >= queries / 20,
+            "plain int8 flipped {flips}/{queries}"
+        );
+        std::println!("near ties: plain int8 flipped {flips}/{queries}, int8-refine 0");
+    }
+
+    #[test]
+    fn refine_shortlist_lengths() {
+        let (dim, n) = (16, 100);
+        let data = refine_exact(n, dim, 43);
+        let bf = blob(&data, dim, Storage::F32);
+        let br = blob(&data, dim, Storage::I8Refine);
+        let f = Database::from_blob(bf.bytes()).unwrap();
+        let r = Database::from_blob(br.bytes()).unwrap();
+        let mut scratch = std::vec![0i8; dim];
+        let q = &data.0[5 * dim..6 * dim];
+        let want = f.top_k::<8>(q, &mut []).unwrap();
+        // R below, equal to and above K, and R = 0 (shortlist of K).
+        let a = r
+            .top_k_refined_within::<8, 0>(q, &mut scratch, 15.0)
+            .unwrap();
+        let b = r
+            .top_k_refined_within::<8, 8>(q, &mut scratch, 15.0)
+            .unwrap();
+        let c = r
+            .top_k_refined_within::<8, 64>(q, &mut scratch, 15.0)
+            .unwrap();
+        let d = r
+            .top_k_refined_within::<8, 200>(q, &mut scratch, 15.0)
+            .unwrap();
+        for got in [&a, &b, &c, &d] {
+            assert_eq!(got.len(), 8);
+            assert_eq!(got[0].index, 5);
+            assert_eq!(got[0].distance, 0.0);
+        }
+        assert!(d.iter().map(|m| m.index).eq(want.iter().map(|m| m.index)));
+        // Every entry in the shortlist: nothing else within 15 m, so sure.
+        assert_eq!(d[0].confidence, 1.0);
+        assert_eq!(c, r.top_k_within::<8>(q, &mut scratch, 15.0).unwrap());
+        // Fewer entries than K.
+        let all = r.top_k::<128>(q, &mut scratch).unwrap();
+        assert_eq!(all.len(), n);
+        assert!(all
+            .windows(2)
+            .all(|w| (w[0].distance, w[0].index) <= (w[1].distance, w[1].index)));
+        // R is ignored by the other storages.
+        assert_eq!(
+            f.top_k_refined_within::<8, 64>(q, &mut [], 15.0).unwrap(),
+            f.top_k_within::<8>(q, &mut [], 15.0).unwrap()
+        );
+    }
+
+    #[test]
+    fn exact_distance_and_rerank_errors() {
+        let dim = 8;
+        let data = random(10, dim, 5);
+        let br = blob(&data, dim, Storage::I8Refine);
+        let r = Database::from_blob(br.bytes()).unwrap();
+        let q = &data.0[..dim];
+        assert_eq!(r.scratch_bytes(), dim);
+        assert_eq!(r.exact_distance(&q[..7], 0), Err(Error::WrongInputSize));
+        assert_eq!(r.exact_distance(q, 10), Err(Error::InvalidArgument));
+        assert_eq!(r.exact_distance(q, usize::MAX), Err(Error::InvalidArgument));
+        let mut c = [(3, 0.0), (10, 0.0)];
+        assert_eq!(r.rerank(q, &mut c), Err(Error::InvalidArgument));
+        let mut c = [(3, 0.0), (0, 0.0)];
+        let mut nan = q.to_vec();
+        nan[1] = f32::NAN;
+        assert_eq!(r.rerank(&nan, &mut c), Err(Error::NonFiniteInput));
+        assert_eq!(r.rerank(&q[..7], &mut c), Err(Error::WrongInputSize));
+        let mut scratch = [0i8; 8];
+        assert_eq!(
+            r.top_k::<3>(q, &mut scratch[..7]).err(),
+            Some(Error::BufferTooSmall)
+        );
+        assert_eq!(
+            r.top_k::<3>(&nan, &mut scratch).err(),
+            Some(Error::NonFiniteInput)
+        );
+        r.rerank(q, &mut c).unwrap();
+        assert_eq!(c[0].0, 0);
+        assert!(c[0].1 < 1e-6 && c[0].1 < c[1].1);
+        // Every storage's exact distance is the f32 distance to its
+        // descriptor() values.
+        for storage in [Storage::F32, Storage::F16, Storage::I8, Storage::I8Refine] {
+            let b = blob(&data, dim, storage);
+            let db = Database::from_blob(b.bytes()).unwrap();
+            let mut x = std::vec![0.0; dim];
+            for e in 0..10 {
+                db.descriptor(e, &mut x).unwrap();
+                let want = crate::kernels::distance::squared_l2(q, &x);
+                let got = db.exact_distance(q, e).unwrap();
+                assert!(
+                    (got - want).abs() <= 1e-6 * want.max(1.0),
+                    "{storage:?} {e}"
+                );
+            }
         }
     }
 }

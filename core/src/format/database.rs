@@ -1,41 +1,54 @@
-//! Database blob format v1: the place database that `weights-tool db build`
+//! Database blob format v2: the place database that `weights-tool db build`
 //! writes and [`crate::matcher::Database::from_blob`] reads in place, in the
 //! container layout ([`super::container`]).
 //!
 //! ```text
 //! offset  size  field
 //! 0       8     magic  b"PANODB\0\0"
-//! 8       4     version (1)
+//! 8       4     version (1, or 2 for int8-refine storage; the writer
+//!               writes the oldest version that holds the storage)
 //! 12      4     total_bytes: length of the whole blob
 //! 16      4     crc32: CRC-32 (IEEE) of the whole blob with these 4 bytes read as zero
-//! 20      4     section_count (5)
+//! 20      4     section_count (5, or 6 for int8-refine storage)
 //! 24      4     entries N (>= 1)
 //! 28      4     dim D: descriptor length (1 ..= MAX_DIM)
-//! 32      4     storage: 0 = f32, 1 = f16, 2 = int8 with one scale per entry
+//! 32      4     storage: 0 = f32, 1 = f16, 2 = int8 with one scale per entry,
+//!               3 = int8-refine: int8 as 2 plus an int8 residual per value
+//!               (version >= 2)
 //! 36      4     flags: bit 0 headings present
 //! 40      4     positive_radius: f32 metres (finite, > 0), the radius within
 //!               which two entries count as the same place
 //! 44      20    reserved (0)
-//! 64      16*5  section table
+//! 64      16*n  section table (n = section_count)
 //! ...           sections (container rules: aligned, ordered, zero padding)
 //! ```
 //!
 //! | section | dtype | elems | content |
 //! | --- | --- | --- | --- |
 //! | 0 | F32 / F16 / I8 (as storage) | N * D | descriptors, entry-major |
-//! | 1 | F32 | N (int8) or 0 | per-entry scale: descriptor = scale * int8 values |
+//! | 1 | F32 | N (int8, int8-refine) or 0 | per-entry scale: descriptor = scale * int8 values |
 //! | 2 | U32 | N | place id of each entry |
 //! | 3 | F32 | 2 N | position x, y of each entry, metres |
 //! | 4 | F32 | N (flag bit 0) or 0 | heading of each entry, radians |
+//! | 5 | I8 | N * D (int8-refine only) | residuals, entry-major |
 //!
 //! Descriptors are stored as the network outputs them (not normalised: the
 //! reference searches raw vectors by Euclidean distance). Int8 storage keeps
 //! one symmetric scale per entry, `scale = max |x| / 127` (a zero vector gets
 //! scale 1), values `round(x / scale)` half away from zero.
 //!
+//! Int8-refine storage keeps the same int8 codes `c` and scales `s` (the
+//! search scans them as it scans int8 storage) and, in section 5, one
+//! residual `r = clamp(round((x / s - c) * 256), -128, 127)` per value (half
+//! away from zero), so that `x ~ s * (c + r / 256)` to `s / 512` (to
+//! `s / 256` for a value exactly half way below a code, whose residual
+//! saturates): a 16-bit code of which the top 8 bits are the int8 one. The matcher re-ranks a
+//! shortlist of the int8 scan by the exact distance to these refined values
+//! ([`crate::matcher`]). Every residual byte is a valid residual.
+//!
 //! Loading checks, in order: the container prefix (length, magic, version,
 //! declared length, CRC, alignment), every header field, the section table,
-//! each section's dtype and element count against N and D, then every value:
+//! each section's dtype and element count against N, D and the storage, then every value:
 //! scales finite and positive, positions and headings finite, float
 //! descriptors finite (one pass over them). Any failure is an [`Error`].
 
@@ -47,14 +60,18 @@ use crate::kernels::bytes::cast;
 
 /// The first eight bytes of every database blob.
 pub const MAGIC: [u8; 8] = *b"PANODB\0\0";
-/// The newest database format version this library reads and writes.
-pub const VERSION: u32 = 1;
+/// The newest database format version this library reads and writes
+/// (version 2 added int8-refine storage).
+pub const VERSION: u32 = 2;
 /// The oldest database format version this library reads.
 pub const MIN_VERSION: u32 = 1;
 /// Size of the fixed header.
 pub const HEADER_BYTES: usize = 64;
-/// Number of sections of a database blob.
+/// Number of sections of a database blob without refinement residuals
+/// (f32, f16 and int8 storage).
 pub const SECTION_COUNT: usize = 5;
+/// Number of sections of an int8-refine database blob (the residuals last).
+pub const REFINE_SECTION_COUNT: usize = 6;
 /// Largest descriptor length: int8 sums of `D` products of two int8 values
 /// stay below `2^31` (`65536 * 128 * 128 = 2^30`).
 pub const MAX_DIM: usize = 65536;
@@ -76,6 +93,8 @@ pub mod section {
     pub const POSITIONS: usize = 3;
     /// Headings.
     pub const HEADINGS: usize = 4;
+    /// Int8-refine residuals, `N * D` values.
+    pub const RESIDUALS: usize = 5;
 }
 
 /// Byte offsets of the header fields.
@@ -114,6 +133,10 @@ pub enum Storage {
     F16,
     /// Int8 with one scale per entry, searched with int8 dot products.
     I8,
+    /// Int8 as [`Storage::I8`] plus an int8 residual per value (16-bit
+    /// effective precision): searched with int8 dot products, a shortlist
+    /// re-ranked by the exact distance to the refined values.
+    I8Refine,
 }
 
 impl Storage {
@@ -123,6 +146,7 @@ impl Storage {
             Storage::F32 => 0,
             Storage::F16 => 1,
             Storage::I8 => 2,
+            Storage::I8Refine => 3,
         }
     }
     /// From the header code.
@@ -131,6 +155,7 @@ impl Storage {
             0 => Some(Storage::F32),
             1 => Some(Storage::F16),
             2 => Some(Storage::I8),
+            3 => Some(Storage::I8Refine),
             _ => None,
         }
     }
@@ -139,14 +164,40 @@ impl Storage {
         match self {
             Storage::F32 => DType::F32,
             Storage::F16 => DType::F16,
-            Storage::I8 => DType::I8,
+            Storage::I8 | Storage::I8Refine => DType::I8,
         }
     }
-    /// Bytes of one entry in a blob: descriptor, scale, id, position and
-    /// heading if present (section padding not counted).
+    /// Whether entries carry an int8 scale (section 1).
+    pub const fn has_scales(self) -> bool {
+        matches!(self, Storage::I8 | Storage::I8Refine)
+    }
+    /// Whether entries carry refinement residuals (section 5).
+    pub const fn has_residuals(self) -> bool {
+        matches!(self, Storage::I8Refine)
+    }
+    /// The number of sections of a blob with this storage.
+    pub const fn section_count(self) -> usize {
+        if self.has_residuals() {
+            REFINE_SECTION_COUNT
+        } else {
+            SECTION_COUNT
+        }
+    }
+    /// The oldest format version that holds this storage (the version the
+    /// writer writes).
+    pub const fn min_version(self) -> u32 {
+        if self.has_residuals() {
+            2
+        } else {
+            1
+        }
+    }
+    /// Bytes of one entry in a blob: descriptor, scale, residuals, id,
+    /// position and heading if present (section padding not counted).
     pub const fn bytes_per_entry(self, dim: usize, headings: bool) -> usize {
-        let scale = if matches!(self, Storage::I8) { 4 } else { 0 };
-        dim * self.dtype().size() + scale + 4 + 8 + if headings { 4 } else { 0 }
+        let scale = if self.has_scales() { 4 } else { 0 };
+        let residuals = if self.has_residuals() { dim } else { 0 };
+        dim * self.dtype().size() + scale + residuals + 4 + 8 + if headings { 4 } else { 0 }
     }
 }
 
@@ -181,6 +232,15 @@ pub enum Descriptors<'a> {
         /// One scale per entry.
         scales: &'a [f32],
     },
+    /// `N * D` int8 values, `N` scales and `N * D` residuals.
+    I8Refine {
+        /// The int8 codes, entry-major.
+        values: &'a [i8],
+        /// One scale per entry.
+        scales: &'a [f32],
+        /// One residual per value: value `s * (c + r / 256)`.
+        residuals: &'a [i8],
+    },
 }
 
 /// A database blob whose header, sections and values have been validated,
@@ -204,10 +264,10 @@ impl<'a> DatabaseBlob<'a> {
     pub fn parse(bytes: &'a [u8]) -> Result<Self> {
         let version = check_prefix(bytes, &KIND)?;
         let header = parse_header(bytes, version)?;
-        let table = SectionTable::parse(bytes, HEADER_BYTES, SECTION_COUNT)?;
+        let table = SectionTable::parse(bytes, HEADER_BYTES, header.storage.section_count())?;
         let n = header.entries;
         let nd = n.checked_mul(header.dim).ok_or(Error::BadHeader)?;
-        let scales_len = if header.storage == Storage::I8 { n } else { 0 };
+        let scales_len = if header.storage.has_scales() { n } else { 0 };
         let headings_len = if header.headings { n } else { 0 };
         let view = |index: usize, dtype: DType, elems: usize| {
             let s = table.get(index)?;
@@ -245,6 +305,11 @@ impl<'a> DatabaseBlob<'a> {
                 values: cast(desc)?,
                 scales,
             },
+            Storage::I8Refine => Descriptors::I8Refine {
+                values: cast(desc)?,
+                scales,
+                residuals: cast(view(section::RESIDUALS, DType::I8, nd)?)?,
+            },
         };
         Ok(DatabaseBlob {
             header,
@@ -265,7 +330,8 @@ fn parse_header(bytes: &[u8], version: u32) -> Result<Header> {
     let reserved = bytes
         .get(field::RESERVED..HEADER_BYTES)
         .ok_or(Error::Truncated)?;
-    if read_usize(bytes, field::SECTION_COUNT)? != SECTION_COUNT
+    if read_usize(bytes, field::SECTION_COUNT)? != storage.section_count()
+        || version < storage.min_version()
         || entries == 0
         || !(1..=MAX_DIM).contains(&dim)
         || flags & !FLAG_HEADINGS != 0
@@ -318,25 +384,36 @@ impl Entries<'_> {
         }
     }
 
-    /// `(dtype, elems)` of every section.
-    fn sections(&self, storage: Storage) -> Result<[(DType, usize); SECTION_COUNT]> {
+    /// `(dtype, elems)` of every section (the first
+    /// [`Storage::section_count`] of them are written).
+    fn sections(&self, storage: Storage) -> Result<[(DType, usize); REFINE_SECTION_COUNT]> {
         let n = self.count()?;
-        let i8_n = if storage == Storage::I8 { n } else { 0 };
+        let i8_n = if storage.has_scales() { n } else { 0 };
+        let residuals = if storage.has_residuals() {
+            n * self.dim
+        } else {
+            0
+        };
         Ok([
             (storage.dtype(), n * self.dim),
             (DType::F32, i8_n),
             (DType::U32, n),
             (DType::F32, 2 * n),
             (DType::F32, self.headings.map_or(0, |_| n)),
+            (DType::I8, residuals),
         ])
     }
 }
 
-/// `(offset, bytes)` of every section in the writer's layout, and the total.
-fn layout(sections: &[(DType, usize); SECTION_COUNT]) -> Result<([(usize, usize); 5], usize)> {
-    let mut cursor = HEADER_BYTES + SECTION_COUNT * container::SECTION_ENTRY_BYTES;
-    let mut out = [(0, 0); SECTION_COUNT];
-    for (slot, &(dtype, elems)) in out.iter_mut().zip(sections) {
+/// `(offset, bytes)` of the first `count` sections in the writer's layout
+/// (the others `(0, 0)`), and the total.
+fn layout(
+    sections: &[(DType, usize); REFINE_SECTION_COUNT],
+    count: usize,
+) -> Result<([(usize, usize); REFINE_SECTION_COUNT], usize)> {
+    let mut cursor = HEADER_BYTES + count * container::SECTION_ENTRY_BYTES;
+    let mut out = [(0, 0); REFINE_SECTION_COUNT];
+    for (slot, &(dtype, elems)) in out.iter_mut().zip(sections).take(count) {
         let offset = cursor.div_ceil(SECTION_ALIGN) * SECTION_ALIGN;
         let bytes = elems.checked_mul(dtype.size()).ok_or(Error::BadValue)?;
         *slot = (offset, bytes);
@@ -350,16 +427,18 @@ fn layout(sections: &[(DType, usize); SECTION_COUNT]) -> Result<([(usize, usize)
 
 /// Bytes of the blob [`write()`] makes of `entries` with `storage`.
 pub fn blob_bytes(entries: &Entries<'_>, storage: Storage) -> Result<usize> {
-    Ok(layout(&entries.sections(storage)?)?.1)
+    Ok(layout(&entries.sections(storage)?, storage.section_count())?.1)
 }
 
 /// Writes `entries` as a database blob with `storage` into the start of
 /// `out` (at least [`blob_bytes`] long, else `BufferTooSmall`), quantizing
-/// int8 descriptors with one scale per entry. Returns the blob's length.
+/// int8 descriptors with one scale per entry (and their residuals for
+/// int8-refine). Returns the blob's length.
 /// Non-finite values or inconsistent lengths are `BadValue`.
 pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<usize> {
     let sections = entries.sections(storage)?;
-    let (places, total) = layout(&sections)?;
+    let count = storage.section_count();
+    let (places, total) = layout(&sections, count)?;
     let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
     let valid = finite(entries.descriptors)
         && finite(entries.positions)
@@ -376,9 +455,9 @@ pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<
             b.copy_from_slice(&v.to_le_bytes());
         }
     };
-    put(out, 8, VERSION);
+    put(out, field::VERSION, storage.min_version());
     put(out, field::TOTAL_BYTES, total as u32);
-    put(out, field::SECTION_COUNT, SECTION_COUNT as u32);
+    put(out, field::SECTION_COUNT, count as u32);
     put(out, field::ENTRIES, entries.place_ids.len() as u32);
     put(out, field::DIM, entries.dim as u32);
     put(out, field::STORAGE, storage.code());
@@ -389,7 +468,8 @@ pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<
     };
     put(out, field::FLAGS, flags);
     put(out, field::RADIUS, entries.radius.to_bits());
-    for (i, (&(dtype, elems), &(offset, bytes))) in sections.iter().zip(&places).enumerate() {
+    let table = sections.iter().zip(&places).take(count);
+    for (i, (&(dtype, elems), &(offset, bytes))) in table.enumerate() {
         let at = HEADER_BYTES + i * container::SECTION_ENTRY_BYTES;
         put(out, at, dtype.code());
         put(out, at + 4, offset as u32);
@@ -421,9 +501,10 @@ pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<
                 d.copy_from_slice(&h.to_le_bytes());
             }
         }
-        Storage::I8 => {
+        Storage::I8 | Storage::I8Refine => {
             let (scale_at, _) = places[section::SCALES];
             let (desc_at, _) = places[section::DESCRIPTORS];
+            let (res_at, _) = places[section::RESIDUALS];
             for (e, x) in entries.descriptors.chunks_exact(dim).enumerate() {
                 let scale = entry_scale(x);
                 let dst = out
@@ -432,6 +513,14 @@ pub fn write(entries: &Entries<'_>, storage: Storage, out: &mut [u8]) -> Result<
                 // `as u8` keeps the int8 bits.
                 for (d, &v) in dst.iter_mut().zip(x) {
                     *d = quantize_value(v, scale) as u8;
+                }
+                if storage.has_residuals() {
+                    let dst = out
+                        .get_mut(res_at + e * dim..res_at + (e + 1) * dim)
+                        .ok_or(Error::BufferTooSmall)?;
+                    for (d, &v) in dst.iter_mut().zip(x) {
+                        *d = quantize_residual(v, scale) as u8;
+                    }
                 }
                 put(out, scale_at + 4 * e, scale.to_bits());
             }
@@ -463,13 +552,32 @@ pub fn entry_scale(x: &[f32]) -> f32 {
     }
 }
 
-/// `clamp(round(v / scale), -127, 127)`, half away from zero.
-pub fn quantize_value(v: f32, scale: f32) -> i8 {
-    let y = v / scale;
+/// `round(y)` half away from zero, saturating at the `i32` range.
+fn round_half_away(y: f32) -> i32 {
     let t = y as i32;
     let frac = y - t as f32;
-    let r = t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5));
-    r.clamp(-127, 127) as i8
+    t.saturating_add(i32::from(frac >= 0.5) - i32::from(frac <= -0.5))
+}
+
+/// `clamp(round(v / scale), -127, 127)`, half away from zero.
+pub fn quantize_value(v: f32, scale: f32) -> i8 {
+    round_half_away(v / scale).clamp(-127, 127) as i8
+}
+
+/// The int8-refine residual of `v` with `scale`:
+/// `clamp(round((v / scale - c) * 256), -128, 127)` half away from zero,
+/// where `c = quantize_value(v, scale)`.
+pub fn quantize_residual(v: f32, scale: f32) -> i8 {
+    let y = v / scale;
+    let c = f32::from(quantize_value(v, scale));
+    round_half_away((y - c) * 256.0).clamp(-128, 127) as i8
+}
+
+/// The value an int8-refine code stands for: `scale * (code + residual /
+/// 256)` (the sum is exact in f32, one rounding in the product).
+#[inline]
+pub fn refined_value(scale: f32, code: i8, residual: i8) -> f32 {
+    scale * (f32::from(code) + f32::from(residual) * (1.0 / 256.0))
 }
 
 /// Database blobs for the tests of this crate.
@@ -558,10 +666,18 @@ mod tests {
     #[test]
     fn round_trip_every_storage() {
         let s = sample();
-        for storage in [Storage::F32, Storage::F16, Storage::I8] {
+        for storage in [Storage::F32, Storage::F16, Storage::I8, Storage::I8Refine] {
             for headings in [false, true] {
                 let blob = build(&entries(&s, headings), storage);
                 let db = parse(&blob).unwrap();
+                // The oldest version that holds the storage: plain storages
+                // are written exactly as by format v1.
+                let version = if storage == Storage::I8Refine { 2 } else { 1 };
+                assert_eq!(db.header.version, version);
+                assert_eq!(
+                    read_usize(blob.bytes(), field::SECTION_COUNT).unwrap(),
+                    storage.section_count()
+                );
                 assert_eq!(db.header.entries, 3);
                 assert_eq!(db.header.dim, DIM);
                 assert_eq!(db.header.storage, storage);
@@ -571,8 +687,9 @@ mod tests {
                 assert_eq!(db.positions, &s.2[..]);
                 assert_eq!(db.headings, if headings { &s.3[..] } else { &[] });
                 // Every section starts on the writer's cache line.
-                let table = SectionTable::parse(blob.bytes(), HEADER_BYTES, SECTION_COUNT).unwrap();
-                for i in 0..SECTION_COUNT {
+                let count = storage.section_count();
+                let table = SectionTable::parse(blob.bytes(), HEADER_BYTES, count).unwrap();
+                for i in 0..count {
                     let sec = table.get(i).unwrap();
                     assert_eq!(
                         (sec.bytes.as_ptr() as usize - blob.bytes().as_ptr() as usize)
@@ -597,6 +714,26 @@ mod tests {
                         }
                         assert!(values.contains(&127) || values.contains(&-127));
                     }
+                    Descriptors::I8Refine {
+                        values,
+                        scales,
+                        residuals,
+                    } => {
+                        for (e, x) in s.0.chunks(DIM).enumerate() {
+                            let sc = scales[e];
+                            let at = e * DIM..(e + 1) * DIM;
+                            let codes = values[at.clone()].iter().zip(&residuals[at]);
+                            for ((&c, &r), &v) in codes.zip(x) {
+                                assert_eq!(c, quantize_value(v, sc));
+                                // 16-bit: within s / 512 (and f32 rounding),
+                                // s / 256 where the residual saturates.
+                                let err = (refined_value(sc, c, r) - v).abs();
+                                let half = v / sc - f32::from(c) == 0.5;
+                                let bound = if half { 256.0 } else { 512.0 };
+                                assert!(err <= sc / bound * 1.001, "{v} {c} {r} {sc}");
+                            }
+                        }
+                    }
                 }
                 assert_eq!(
                     blob.bytes().len(),
@@ -611,6 +748,101 @@ mod tests {
         assert_eq!(Storage::I8.bytes_per_entry(256, false), 256 + 4 + 4 + 8);
         assert_eq!(Storage::F16.bytes_per_entry(256, true), 512 + 4 + 8 + 4);
         assert_eq!(Storage::F32.bytes_per_entry(256, false), 1024 + 12);
+        assert_eq!(
+            Storage::I8Refine.bytes_per_entry(256, false),
+            256 + 256 + 4 + 4 + 8
+        );
+    }
+
+    #[test]
+    fn residuals_refine_the_int8_code() {
+        let scale = 0.5;
+        for (v, c, r) in [
+            (0.0, 0, 0),
+            (1.0, 2, 0),
+            // 1.3 / 0.5 = 2.6: code 3, residual round(-0.4 * 256) = -102.
+            (1.3, 3, -102),
+            (-1.3, -3, 102),
+            // Exactly half way: the code rounds away, the residual is -128.
+            (1.25, 3, -128),
+            // -2.5 rounds to -3, +0.5 * 256 = 128 saturates at 127.
+            (-1.25, -3, 127),
+            // Saturated codes keep their residual range.
+            (63.5, 127, 0),
+            (-63.5, -127, 0),
+        ] {
+            assert_eq!(quantize_value(v, scale), c, "{v}");
+            assert_eq!(quantize_residual(v, scale), r, "{v}");
+        }
+        assert_eq!(refined_value(0.5, 3, -128), 1.25);
+        assert_eq!(refined_value(0.5, -3, 127), -1.5 + 0.5 * 127.0 / 256.0);
+        assert_eq!(refined_value(2.0, -127, -128), -255.0);
+    }
+
+    #[test]
+    fn refine_header_and_section_errors() {
+        let s = sample();
+        let blob = build(&entries(&s, true), Storage::I8Refine);
+        // Version 1 has no int8-refine storage.
+        assert_eq!(mutated(&blob, field::VERSION, 1), Err(Error::BadHeader));
+        assert_eq!(
+            mutated(&blob, field::VERSION, 3),
+            Err(Error::UnsupportedVersion)
+        );
+        // The section count follows the storage.
+        assert_eq!(
+            mutated(&blob, field::SECTION_COUNT, 5),
+            Err(Error::BadHeader)
+        );
+        assert_eq!(
+            mutated(&blob, field::SECTION_COUNT, 7),
+            Err(Error::BadHeader)
+        );
+        assert_eq!(
+            mutated(&blob, field::STORAGE, Storage::I8.code()),
+            Err(Error::BadHeader)
+        );
+        assert_eq!(mutated(&blob, field::STORAGE, 4), Err(Error::BadHeader));
+        // A plain int8 blob relabelled int8-refine: 5 sections, not 6.
+        let plain = build(&entries(&s, true), Storage::I8);
+        assert_eq!(
+            mutated(&plain, field::STORAGE, Storage::I8Refine.code()),
+            Err(Error::BadHeader)
+        );
+        // ... and a v2 plain blob is fine (versions only bound from below).
+        assert!(mutated(&plain, field::VERSION, 2).is_ok());
+        // The residual section: dtype, element count, bytes, offset.
+        let entry = |i: usize, word: usize| HEADER_BYTES + i * 16 + 4 * word;
+        let r = section::RESIDUALS;
+        for (word, bits) in [
+            (0, DType::U16.code()),
+            (0, DType::F32.code()),
+            (0, 0),
+            (3, (DIM * 3 - 1) as u32),
+            (3, (DIM * 3 + 1) as u32),
+            (2, (DIM * 3 - 1) as u32),
+            (1, 0),
+            (1, u32::MAX),
+            (2, u32::MAX),
+        ] {
+            assert_eq!(
+                mutated(&blob, entry(r, word), bits),
+                Err(Error::BadSection),
+                "word {word} = {bits:#x}"
+            );
+        }
+        // The scales of int8-refine are checked as int8's.
+        let table = SectionTable::parse(blob.bytes(), HEADER_BYTES, REFINE_SECTION_COUNT).unwrap();
+        let scales = table.get(section::SCALES).unwrap().bytes.as_ptr() as usize
+            - blob.bytes().as_ptr() as usize;
+        assert_eq!(
+            mutated(&blob, scales, f32::NAN.to_bits()),
+            Err(Error::BadValue)
+        );
+        assert_eq!(mutated(&blob, scales + 8, 0), Err(Error::BadValue));
+        // Every residual byte is valid.
+        let res = table.get(r).unwrap().bytes.as_ptr() as usize - blob.bytes().as_ptr() as usize;
+        assert!(mutated(&blob, res, 0x8080_8080).is_ok());
     }
 
     #[test]
@@ -711,7 +943,7 @@ mod tests {
         model_magic.bytes_mut()[..8].copy_from_slice(b"PANOLOC\0");
         assert_eq!(parse(&model_magic).err(), Some(Error::BadMagic));
         assert_eq!(
-            mutated(&blob, field::VERSION, 2),
+            mutated(&blob, field::VERSION, 3),
             Err(Error::UnsupportedVersion)
         );
         assert_eq!(
@@ -830,11 +1062,13 @@ mod tests {
     #[test]
     fn truncations_never_panic() {
         let s = sample();
-        let blob = build(&entries(&s, true), Storage::I8);
-        for len in 0..blob.len {
-            let mut t = AlignedBlob::zeroed(len);
-            t.bytes_mut().copy_from_slice(&blob.bytes()[..len]);
-            assert!(parse(&t).is_err(), "{len}");
+        for storage in [Storage::I8, Storage::I8Refine] {
+            let blob = build(&entries(&s, true), storage);
+            for len in 0..blob.len {
+                let mut t = AlignedBlob::zeroed(len);
+                t.bytes_mut().copy_from_slice(&blob.bytes()[..len]);
+                assert!(parse(&t).is_err(), "{len}");
+            }
         }
     }
 

@@ -1,6 +1,6 @@
 //! Distances between a query and one database descriptor: squared Euclidean
-//! distance in f32 (f32 or f16 storage) and the int8 dot product with the
-//! stored vector's squared norm, exact in `i32`.
+//! distance in f32 (f32, f16 or int8-refine storage) and the int8 dot
+//! product with the stored vector's squared norm, exact in `i32`.
 //!
 //! Every function reads the common length of its two slices.
 
@@ -47,6 +47,34 @@ pub fn squared_l2_f16(a: &[f32], b: &[f16]) -> f32 {
     }
     for (l, (x, y)) in ar.iter().zip(br).enumerate() {
         let d = x - y.to_f32();
+        acc[l] += d * d;
+    }
+    acc.iter().sum()
+}
+
+/// [`squared_l2`] with the database vector stored as int8-refine codes:
+/// value `i` is `scale * (codes[i] + residuals[i] / 256)`
+/// ([`crate::format::database::refined_value`]), computed in f32 and summed
+/// in the same 8 partial sums, so the result is bit-identical to
+/// [`squared_l2`] of the query and the refined vector, on every target.
+/// The re-rank stage of int8-refine search (a shortlist of entries, so one
+/// portable variant).
+pub fn squared_l2_i8_refined(q: &[f32], codes: &[i8], residuals: &[i8], scale: f32) -> f32 {
+    use crate::format::database::refined_value;
+    let mut acc = [0.0f32; LANES];
+    let qc = q.chunks_exact(LANES);
+    let cc = codes.chunks_exact(LANES);
+    let rc = residuals.chunks_exact(LANES);
+    let (qr, cr, rr) = (qc.remainder(), cc.remainder(), rc.remainder());
+    for ((x, c), r) in qc.zip(cc).zip(rc) {
+        let lanes = acc.iter_mut().zip(x.iter().zip(c.iter().zip(r)));
+        for (acc, (x, (&c, &r))) in lanes {
+            let d = x - refined_value(scale, c, r);
+            *acc += d * d;
+        }
+    }
+    for (l, (x, (&c, &r))) in qr.iter().zip(cr.iter().zip(rr)).enumerate() {
+        let d = x - refined_value(scale, c, r);
         acc[l] += d * d;
     }
     acc.iter().sum()
@@ -285,6 +313,28 @@ mod tests {
             let b16: Vec<f16> = b.iter().map(|&v| f16::from_f32(v)).collect();
             let b_back: Vec<f32> = b16.iter().map(|v| v.to_f32()).collect();
             assert_eq!(squared_l2_f16(&a, &b16), squared_l2(&a, &b_back), "{len}");
+        }
+    }
+
+    #[test]
+    fn refined_l2_is_squared_l2_of_the_refined_vector() {
+        let mut rng = Rng(13);
+        for len in [0, 1, 7, 8, 9, 64, 255, 256] {
+            let mut q = std::vec![0.0; len];
+            rng.fill(&mut q);
+            let codes = rng.i8s(len);
+            let residuals = rng.i8s(len);
+            let scale = 0.037;
+            let x: Vec<f32> = codes
+                .iter()
+                .zip(&residuals)
+                .map(|(&c, &r)| crate::format::database::refined_value(scale, c, r))
+                .collect();
+            assert_eq!(
+                squared_l2_i8_refined(&q, &codes, &residuals, scale).to_bits(),
+                squared_l2(&q, &x).to_bits(),
+                "{len}"
+            );
         }
     }
 
