@@ -1,6 +1,7 @@
 //! Brute-force search of `panoloc::matcher::Database`: time per query and
 //! bytes per entry at N = 1 000, 10 000 and 100 000 random 256-D entries,
-//! f32 vs int8 storage, and the top-1 agreement of int8 with f32.
+//! f32 vs int8 vs int8-refine storage (shortlist `REFINE_SHORTLIST` and 16),
+//! and the top-1 agreement of int8 and int8-refine with f32.
 //!
 //! `cargo bench -p panoloc --bench matcher` (add
 //! the fastest kernel variant this CPU has).
@@ -70,15 +71,19 @@ fn main() {
             headings: None,
             radius: 20.0,
         };
-        let (mut bf, mut bi) = (Vec::new(), Vec::new());
+        let (mut bf, mut bi, mut br) = (Vec::new(), Vec::new(), Vec::new());
         let lf = blob_bytes(&e, Storage::F32).unwrap();
         let li = blob_bytes(&e, Storage::I8).unwrap();
+        let lr = blob_bytes(&e, Storage::I8Refine).unwrap();
         let f_bytes = aligned(&mut bf, lf);
         write(&e, Storage::F32, f_bytes).unwrap();
         let i_bytes = aligned(&mut bi, li);
         write(&e, Storage::I8, i_bytes).unwrap();
+        let r_bytes = aligned(&mut br, lr);
+        write(&e, Storage::I8Refine, r_bytes).unwrap();
         let f = Database::from_blob(f_bytes).unwrap();
         let i = Database::from_blob(i_bytes).unwrap();
+        let r = Database::from_blob(r_bytes).unwrap();
         let mut scratch = vec![0i8; DIM];
 
         let mut revisit = Vec::new();
@@ -93,23 +98,34 @@ fn main() {
             );
             random.push((0..DIM).map(|_| 2.0 * rng.f32()).collect::<Vec<f32>>());
         }
-        let agree = |qs: &[Vec<f32>], scratch: &mut [i8]| {
+        let agree = |db: &Database<'_>, qs: &[Vec<f32>], scratch: &mut [i8]| {
             qs.iter()
                 .filter(|q| {
                     let a = f.top_k::<1>(q, &mut []).unwrap()[0].index;
-                    let b = i.top_k::<1>(q, scratch).unwrap()[0].index;
+                    let b = db.top_k::<1>(q, scratch).unwrap()[0].index;
                     a == b
                 })
                 .count()
         };
-        let agree_revisit = agree(&revisit, &mut scratch);
-        let agree_random = agree(&random, &mut scratch);
+        let agree_revisit = agree(&i, &revisit, &mut scratch);
+        let agree_random = agree(&i, &random, &mut scratch);
+        let refine_revisit = agree(&r, &revisit, &mut scratch);
+        let refine_random = agree(&r, &random, &mut scratch);
         let q = &revisit[0];
         let tf = time(|| {
             black_box(f.top_k::<10>(black_box(q), &mut []).unwrap());
         });
         let ti = time(|| {
             black_box(i.top_k::<10>(black_box(q), &mut scratch).unwrap());
+        });
+        let tr = time(|| {
+            black_box(r.top_k::<10>(black_box(q), &mut scratch).unwrap());
+        });
+        let tr16 = time(|| {
+            black_box(
+                r.top_k_refined_within::<10, 16>(black_box(q), &mut scratch, 20.0)
+                    .unwrap(),
+            );
         });
         println!(
             "N={n:<6} f32: {:>9.1} us/query {:>5} B/entry | int8: {:>9.1} us/query {:>4} B/entry ({:.2}x) | int8 top-1 = f32: revisit {agree_revisit}/{QUERIES}, random {agree_random}/{QUERIES}",
@@ -118,6 +134,14 @@ fn main() {
             ti * 1e6,
             Storage::I8.bytes_per_entry(DIM, false),
             tf / ti,
+        );
+        println!(
+            "         int8-refine R={}: {:>9.1} us/query, R=16: {:>9.1} us/query {:>4} B/entry ({:.2}x f32) | int8-refine top-1 = f32: revisit {refine_revisit}/{QUERIES}, random {refine_random}/{QUERIES}",
+            panoloc::matcher::REFINE_SHORTLIST,
+            tr * 1e6,
+            tr16 * 1e6,
+            Storage::I8Refine.bytes_per_entry(DIM, false),
+            tf / tr,
         );
     }
 }

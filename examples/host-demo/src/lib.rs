@@ -185,7 +185,22 @@ pub fn build_database(
     point_checkpoint: &Path,
     calibration_stride: u32,
 ) -> Result<DemoDatabase> {
-    let config = world.config();
+    let (point_blob, entries) = database_entries(world, point_checkpoint, calibration_stride)?;
+    let radius = world.config().positive_radius_m;
+    let db_blob = build_blob(&entries, Storage::I8, radius)?;
+    Ok(DemoDatabase {
+        point_blob,
+        blob: db_blob,
+    })
+}
+
+/// The point blob and the f32 database entries [`build_database`] stores
+/// (the descriptors as the int8 point blob outputs them, before storage).
+pub fn database_entries(
+    world: &World,
+    point_checkpoint: &Path,
+    calibration_stride: u32,
+) -> Result<(AlignedBytes, DatabaseEntries)> {
     let map = held_out(world, Traversal::Map);
     let calib = calibration_poses(world, calibration_stride);
     let submaps = |poses: &[Pose]| -> Vec<Vec<f32>> {
@@ -224,12 +239,7 @@ pub fn build_database(
         positions: map.iter().map(|p| [p.x, p.y]).collect(),
         headings: Some(map.iter().map(|p| p.heading).collect()),
     };
-    let radius = config.positive_radius_m;
-    let db_blob = build_blob(&entries, Storage::I8, radius)?;
-    Ok(DemoDatabase {
-        point_blob,
-        blob: db_blob,
-    })
+    Ok((point_blob, entries))
 }
 
 /// Runs the main job.
