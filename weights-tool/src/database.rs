@@ -72,8 +72,11 @@ pub struct DatabaseReport {
     pub entries: usize,
     /// Descriptor length.
     pub dim: usize,
-    /// `f32`, `f16` or `int8`.
+    /// `f32`, `f16`, `int8` or `int8-refine`.
     pub precision: String,
+    /// The shortlist `R` an int8-refine search re-ranks (`max(k, R)`
+    /// entries), else none.
+    pub refine_shortlist: Option<usize>,
     /// Whether entries carry headings.
     pub headings: bool,
     /// The positive radius (metres).
@@ -96,6 +99,7 @@ pub fn storage_name(storage: Storage) -> &'static str {
         Storage::F32 => "f32",
         Storage::F16 => "f16",
         Storage::I8 => "int8",
+        Storage::I8Refine => "int8-refine",
     }
 }
 
@@ -117,6 +121,10 @@ pub fn inspect(bytes: &[u8]) -> Result<DatabaseReport> {
         entries: h.entries,
         dim: h.dim,
         precision: storage_name(h.storage).into(),
+        refine_shortlist: h
+            .storage
+            .has_residuals()
+            .then_some(panoloc::matcher::REFINE_SHORTLIST),
         headings: h.headings,
         radius_m: h.radius,
         bytes_per_entry: h.storage.bytes_per_entry(h.dim, h.headings),
@@ -129,27 +137,33 @@ pub fn inspect(bytes: &[u8]) -> Result<DatabaseReport> {
 
 /// The text `db inspect` prints.
 pub fn render(r: &DatabaseReport) -> String {
-    format!(
-        "database v{}: {} entries of {} values ({}{})\n\
+    let refine = r.refine_shortlist.map_or(String::new(), |n| {
+        format!(
+            "search: int8 scan, the nearest max(k, {n}) re-ranked by exact distance to the 16-bit values\n"
+        )
+    });
+    refine
+        + &format!(
+            "database v{}: {} entries of {} values ({}{})\n\
          bytes per entry {}, total {} bytes\n\
          positive radius {} m\n\
          place ids {} ..= {}\n\
          x {} ..= {} m, y {} ..= {} m\n",
-        r.version,
-        r.entries,
-        r.dim,
-        r.precision,
-        if r.headings { ", with headings" } else { "" },
-        r.bytes_per_entry,
-        r.total_bytes,
-        r.radius_m,
-        r.place_id_range[0],
-        r.place_id_range[1],
-        r.x_range[0],
-        r.x_range[1],
-        r.y_range[0],
-        r.y_range[1]
-    )
+            r.version,
+            r.entries,
+            r.dim,
+            r.precision,
+            if r.headings { ", with headings" } else { "" },
+            r.bytes_per_entry,
+            r.total_bytes,
+            r.radius_m,
+            r.place_id_range[0],
+            r.place_id_range[1],
+            r.x_range[0],
+            r.x_range[1],
+            r.y_range[0],
+            r.y_range[1]
+        )
 }
 
 #[cfg(test)]
@@ -165,7 +179,12 @@ mod tests {
             positions: vec![[1.0, -2.0], [4.0, 8.0]],
             headings: None,
         };
-        for (storage, bpe) in [(Storage::F32, 24), (Storage::F16, 18), (Storage::I8, 19)] {
+        for (storage, bpe) in [
+            (Storage::F32, 24),
+            (Storage::F16, 18),
+            (Storage::I8, 19),
+            (Storage::I8Refine, 22),
+        ] {
             let blob = build_blob(&entries, storage, 20.0).unwrap();
             let r = inspect(blob.bytes()).unwrap();
             assert_eq!(r.entries, 2);
@@ -177,6 +196,10 @@ mod tests {
             assert_eq!(r.y_range, [-2.0, 8.0]);
             assert_eq!(r.radius_m, 20.0);
             assert_eq!(r.total_bytes, blob.bytes().len());
+            let text = render(&r);
+            assert!(text.contains(storage_name(storage)), "{text}");
+            assert_eq!(r.refine_shortlist.is_some(), storage == Storage::I8Refine);
+            assert_eq!(text.contains("re-ranked"), storage == Storage::I8Refine);
         }
         let bad = DatabaseEntries {
             positions: vec![[0.0, 0.0]],

@@ -184,7 +184,8 @@ pub struct QueryResult {
 
 /// `db query`: the `k` nearest entries of `db_blob` for each input, with
 /// confidences for the database's radius computed from these `k` candidates
-/// (as `Database::top_k` with `K = k` does on a device).
+/// (from the whole re-ranked shortlist of `max(k, REFINE_SHORTLIST)` for
+/// int8-refine storage), as `Database::top_k` with `K = k` does on a device.
 pub fn query(
     model: &Path,
     db_blob: &AlignedBytes,
@@ -202,10 +203,16 @@ pub fn query(
     let desc = model.embed_paths(paths, "embedding queries")?;
     let mut results = Vec::new();
     for (path, q) in paths.iter().zip(desc.chunks_exact(model.dim)) {
-        let best = eval::nearest(&db, q, k)?;
+        let candidates = if db.storage().has_residuals() {
+            k.max(panoloc::matcher::REFINE_SHORTLIST)
+        } else {
+            k
+        };
+        let best = eval::nearest(&db, q, candidates)?;
         let exhaustive = best.len() == db.len();
         let hits = best
             .iter()
+            .take(k)
             .enumerate()
             .map(|(rank, &(index, distance))| {
                 let e = db.entry(index).map_err(|e| anyhow!("{e}"))?;

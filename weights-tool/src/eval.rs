@@ -54,19 +54,48 @@ pub fn one_percent_n(n_db: usize) -> usize {
 }
 
 /// Indices of the database entries nearest to `query`, nearest first (ties
-/// to the lower index), at most `n` of them.
+/// to the lower index), at most `n` of them, as `Database::top_k` with
+/// `K = n` finds them: for int8-refine storage, the nearest
+/// `max(n, REFINE_SHORTLIST)` of the int8 scan re-ranked by exact distance.
 pub fn nearest(db: &Database<'_>, query: &[f32], n: usize) -> Result<Vec<(usize, f32)>> {
+    let shortlist = if db.storage().has_residuals() {
+        n.max(panoloc::matcher::REFINE_SHORTLIST)
+    } else {
+        n
+    };
+    nearest_refined(db, query, n, shortlist)
+}
+
+/// [`nearest`] with an int8-refine shortlist of `shortlist` entries (at
+/// least `n`; ignored by other storages).
+pub fn nearest_refined(
+    db: &Database<'_>,
+    query: &[f32],
+    n: usize,
+    shortlist: usize,
+) -> Result<Vec<(usize, f32)>> {
     let mut scratch = vec![0i8; db.scratch_bytes()];
     let mut all = Vec::with_capacity(db.len());
     db.for_each_distance(query, &mut scratch, |i, d| all.push((i, d)))
         .map_err(|e| anyhow!("search failed: {e}"))?;
     let order = |a: &(usize, f32), b: &(usize, f32)| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0));
-    let n = n.min(all.len());
-    if n > 0 && n < all.len() {
-        all.select_nth_unstable_by(n - 1, order);
+    let keep = if db.storage().has_residuals() {
+        shortlist.max(n)
+    } else {
+        n
+    }
+    .min(all.len());
+    if keep > 0 && keep < all.len() {
+        all.select_nth_unstable_by(keep - 1, order);
+    }
+    all.truncate(keep);
+    if db.storage().has_residuals() {
+        db.rerank(query, &mut all)
+            .map_err(|e| anyhow!("re-rank failed: {e}"))?;
+    } else {
+        all.sort_by(order);
     }
     all.truncate(n);
-    all.sort_by(order);
     Ok(all)
 }
 
@@ -198,5 +227,46 @@ mod tests {
                 .collect::<Vec<_>>(),
             [7, 8, 6]
         );
+    }
+
+    #[test]
+    fn nearest_is_the_core_search_for_every_storage() {
+        // 200 entries of 16 pseudo-random values, queries between entries.
+        let (n, dim) = (200usize, 16usize);
+        let mut state = 0x9e37_79b9u32;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+        };
+        let descriptors: Vec<f32> = (0..n * dim).map(|_| next()).collect();
+        let entries = DatabaseEntries {
+            dim,
+            descriptors: descriptors.clone(),
+            place_ids: (0..n as u32).collect(),
+            positions: (0..n).map(|i| [10.0 * i as f32, 0.0]).collect(),
+            headings: None,
+        };
+        for storage in [Storage::F32, Storage::F16, Storage::I8, Storage::I8Refine] {
+            let blob = build_blob(&entries, storage, 4.0).unwrap();
+            let db = Database::from_blob(blob.bytes()).unwrap();
+            let mut scratch = vec![0i8; db.scratch_bytes()];
+            for t in 0..20 {
+                let (a, b) = (t * 7 % n, t * 13 % n + 1);
+                let q: Vec<f32> = (0..dim)
+                    .map(|j| 0.5 * (descriptors[a * dim + j] + descriptors[b * dim + j]))
+                    .collect();
+                let want = db.top_k::<10>(&q, &mut scratch).unwrap();
+                let got = nearest(&db, &q, 10).unwrap();
+                let want: Vec<(usize, f32)> = want.iter().map(|m| (m.index, m.distance)).collect();
+                assert_eq!(got, want, "{storage:?} {t}");
+                let want = db
+                    .top_k_refined_within::<3, 8>(&q, &mut scratch, 4.0)
+                    .unwrap();
+                let want: Vec<(usize, f32)> = want.iter().map(|m| (m.index, m.distance)).collect();
+                assert_eq!(nearest_refined(&db, &q, 3, 8).unwrap(), want);
+            }
+        }
     }
 }

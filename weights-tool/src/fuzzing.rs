@@ -102,6 +102,8 @@ fn run_database(bytes: &[u8]) {
     let query = vec![1.0f32; db.dim()];
     let mut scratch = vec![0i8; db.scratch_bytes()];
     let _ = db.top_k::<8>(&query, &mut scratch);
+    let _ = db.top_k_refined_within::<2, 4>(&query, &mut scratch, 1.0);
+    let _ = db.exact_distance(&query, db.len() - 1);
     let mut buffer = vec![0.0f32; panoloc::sequence::Localizer::buffer_len(db.len())];
     let config = panoloc::sequence::FilterConfig {
         temperature: 0.5,

@@ -200,6 +200,9 @@ enum DbPrecisionArg {
     F16,
     /// Int8 with one scale per entry.
     Int8,
+    /// Int8 plus an int8 residual per value (16-bit): searched in int8, a
+    /// shortlist re-ranked by exact distance (as faiss IndexRefine).
+    Int8Refine,
 }
 
 impl DbPrecisionArg {
@@ -209,6 +212,7 @@ impl DbPrecisionArg {
             DbPrecisionArg::F32 => Storage::F32,
             DbPrecisionArg::F16 => Storage::F16,
             DbPrecisionArg::Int8 => Storage::I8,
+            DbPrecisionArg::Int8Refine => Storage::I8Refine,
         }
     }
 }

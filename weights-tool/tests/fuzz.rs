@@ -365,7 +365,7 @@ fn fuzz_database_loader() {
         headings: Some((0..n).map(|i| i as f32 * 0.5).collect()),
         ..entries.clone()
     };
-    let seeds: Vec<Vec<u8>> = [Storage::F32, Storage::F16, Storage::I8]
+    let seeds: Vec<Vec<u8>> = [Storage::F32, Storage::F16, Storage::I8, Storage::I8Refine]
         .iter()
         .flat_map(|&s| {
             [&entries, &with_headings].map(|e| build_blob(e, s, 20.0).unwrap().bytes().to_vec())
