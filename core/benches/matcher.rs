@@ -1,6 +1,6 @@
 //! Brute-force search of `panoloc::matcher::Database`: time per query and
 //! bytes per entry at N = 1 000, 10 000 and 100 000 random 256-D entries,
-//! f32 vs int8 vs int8-refine storage (shortlist `REFINE_SHORTLIST` and 16),
+//! f32 vs int8 vs int8-refine storage (shortlist `REFINE_SHORTLIST` and 32),
 //! and the top-1 agreement of int8 and int8-refine with f32.
 //!
 //! `cargo bench -p panoloc --bench matcher` (add
@@ -121,9 +121,9 @@ fn main() {
         let tr = time(|| {
             black_box(r.top_k::<10>(black_box(q), &mut scratch).unwrap());
         });
-        let tr16 = time(|| {
+        let tr32 = time(|| {
             black_box(
-                r.top_k_refined_within::<10, 16>(black_box(q), &mut scratch, 20.0)
+                r.top_k_refined_within::<10, 32>(black_box(q), &mut scratch, 20.0)
                     .unwrap(),
             );
         });
@@ -136,10 +136,10 @@ fn main() {
             tf / ti,
         );
         println!(
-            "         int8-refine R={}: {:>9.1} us/query, R=16: {:>9.1} us/query {:>4} B/entry ({:.2}x f32) | int8-refine top-1 = f32: revisit {refine_revisit}/{QUERIES}, random {refine_random}/{QUERIES}",
+            "         int8-refine R={}: {:>9.1} us/query, R=32: {:>9.1} us/query {:>4} B/entry ({:.2}x f32) | int8-refine top-1 = f32: revisit {refine_revisit}/{QUERIES}, random {refine_random}/{QUERIES}",
             panoloc::matcher::REFINE_SHORTLIST,
             tr * 1e6,
-            tr16 * 1e6,
+            tr32 * 1e6,
             Storage::I8Refine.bytes_per_entry(DIM, false),
             tf / tr,
         );

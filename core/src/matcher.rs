@@ -51,7 +51,7 @@ use crate::kernels::isa::Kernels;
 
 /// Shortlist length `R` of int8-refine search in [`Database::top_k`]: the
 /// int8 scan keeps the `max(K, R)` nearest entries for the exact re-rank.
-pub const REFINE_SHORTLIST: usize = 32;
+pub const REFINE_SHORTLIST: usize = 16;
 
 /// A validated database, borrowing its blob (typically `&'static` flash).
 #[derive(Clone, Copy, Debug)]

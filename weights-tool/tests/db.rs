@@ -211,12 +211,24 @@ fn brute(db: &[Vec<f32>], q: &[f32]) -> (Vec<f64>, Vec<usize>) {
 fn build_and_inspect_every_precision() {
     let f = fixture();
     let dim = f.map_points[0].len();
-    for (precision, elem, scale) in [("f32", 4, 0), ("f16", 2, 0), ("int8", 1, 4)] {
+    // int8-refine: an int8 code and an int8 residual per value.
+    for (precision, elem, scale) in [
+        ("f32", 4, 0),
+        ("f16", 2, 0),
+        ("int8", 1, 4),
+        ("int8-refine", 2, 4),
+    ] {
         let db = build_db(f, precision);
         let r = json(&["db", "inspect", s(&db), "--json"]);
         assert_eq!(r["entries"], PLACES, "{r}");
         assert_eq!(r["dim"], dim);
         assert_eq!(r["precision"], precision);
+        assert_eq!(r["version"], if precision == "int8-refine" { 2 } else { 1 });
+        assert_eq!(
+            r["refine_shortlist"].is_null(),
+            precision != "int8-refine",
+            "{r}"
+        );
         assert_eq!(r["headings"], true);
         assert_eq!(r["radius_m"], 20.0);
         // descriptor, scale, id, x y, heading
@@ -348,6 +360,33 @@ fn query_matches_brute_force_on_embed_output() {
         "--json",
     ]);
     assert_eq!(r[0]["hits"][0]["place_id"], 7);
+    // Int8-refine: the brute-force order of the cross-modal query, with its
+    // distances to the 16-bit values' precision.
+    let refine = build_db(f, "int8-refine");
+    let r = json(&[
+        "db",
+        "query",
+        "--model",
+        s(&f.image_blob),
+        "--db",
+        s(&refine),
+        s(&q),
+        "--top-k",
+        "5",
+        "--json",
+    ]);
+    let hits = r[0]["hits"].as_array().unwrap();
+    assert_eq!(hits.len(), 5);
+    for (rank, h) in hits.iter().enumerate() {
+        let i = order[rank];
+        assert_eq!(h["index"], i, "rank {rank}");
+        let got = h["distance"].as_f64().unwrap();
+        assert!(
+            (got - dist[i]).abs() <= 1e-3 * dist[i],
+            "{got} vs {}",
+            dist[i]
+        );
+    }
 }
 
 /// recall@n of the 2D->3D task by brute force on `embed` descriptors.
@@ -411,6 +450,25 @@ fn eval_reports_every_task() {
             brute_recall(f, *n),
             "R@{n}"
         );
+    }
+    // int8-refine: 12 entries, all in the shortlist, re-ranked by their
+    // 16-bit values: the f32 table.
+    let refine = json(&[
+        "db",
+        "eval",
+        "--image-model",
+        s(&f.image_blob),
+        "--point-model",
+        s(&f.point_blob),
+        "--data",
+        s(f.data()),
+        "--precision",
+        "int8-refine",
+        "--json",
+    ]);
+    assert_eq!(refine["precision"], "int8-refine");
+    for (a, b) in refine["tasks"].as_array().unwrap().iter().zip(tasks) {
+        assert_eq!(a["recall_at"], b["recall_at"], "{}", a["task"]);
     }
     // Text table, one model only, int8 databases, radius override.
     let text = run_ok(&[

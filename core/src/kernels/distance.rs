@@ -62,15 +62,18 @@ pub fn squared_l2_f16(a: &[f32], b: &[f16]) -> f32 {
 pub fn squared_l2_i8_refined(q: &[f32], codes: &[i8], residuals: &[i8], scale: f32) -> f32 {
     use crate::format::database::refined_value;
     let mut acc = [0.0f32; LANES];
-    let qc = q.chunks_exact(LANES);
-    let cc = codes.chunks_exact(LANES);
-    let rc = residuals.chunks_exact(LANES);
-    let (qr, cr, rr) = (qc.remainder(), cc.remainder(), rc.remainder());
-    for ((x, c), r) in qc.zip(cc).zip(rc) {
-        let lanes = acc.iter_mut().zip(x.iter().zip(c.iter().zip(r)));
-        for (acc, (x, (&c, &r))) in lanes {
-            let d = x - refined_value(scale, c, r);
-            *acc += d * d;
+    let (qc, qr) = q.as_chunks::<LANES>();
+    let (cc, cr) = codes.as_chunks::<LANES>();
+    let (rc, rr) = residuals.as_chunks::<LANES>();
+    for ((x, c), r) in qc.iter().zip(cc).zip(rc) {
+        // Fixed-size arrays: the lanes vectorize, the results are those of
+        // the plain per-element loop.
+        let mut d = [0.0f32; LANES];
+        for l in 0..LANES {
+            d[l] = x[l] - refined_value(scale, c[l], r[l]);
+        }
+        for l in 0..LANES {
+            acc[l] += d[l] * d[l];
         }
     }
     for (l, (x, (&c, &r))) in qr.iter().zip(cr.iter().zip(rr)).enumerate() {
