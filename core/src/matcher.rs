@@ -237,7 +237,9 @@ impl<'a> Database<'a> {
                 let mut acc = [0.0f32; 8];
                 for (i, (&q, &x)) in query.iter().zip(v).enumerate() {
                     let e = q - s * f32::from(x);
-                    acc[i % 8] += e * e;
+                    if let Some(a) = acc.get_mut(i % 8) {
+                        *a += e * e;
+                    }
                 }
                 acc.iter().sum()
             }
@@ -259,7 +261,8 @@ impl<'a> Database<'a> {
     /// Replaces the distance of every `(index, distance)` candidate by
     /// [`Database::exact_distance`] and sorts them nearest first, ties to
     /// the lower index (the re-rank stage of int8-refine search; in place,
-    /// no allocation). Errors as [`Database::exact_distance`], and
+    /// no allocation, no panic path: an insertion sort, quadratic, for
+    /// shortlists). Errors as [`Database::exact_distance`], and
     /// `NonFiniteInput` for a non-finite query value.
     pub fn rerank(&self, query: &[f32], candidates: &mut [(usize, f32)]) -> Result<()> {
         if query.iter().any(|v| !v.is_finite()) {
@@ -268,7 +271,21 @@ impl<'a> Database<'a> {
         for c in candidates.iter_mut() {
             c.1 = self.exact_distance(query, c.0)?;
         }
-        candidates.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        let before = |a: &(usize, f32), b: &(usize, f32)| {
+            a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)) == core::cmp::Ordering::Less
+        };
+        for end in 2..=candidates.len() {
+            // Moves the last element of candidates[..end] down into the
+            // sorted prefix (slice patterns: no bounds checks).
+            let mut len = end;
+            while let Some([.., a, b]) = candidates.get_mut(..len) {
+                if !before(b, a) {
+                    break;
+                }
+                core::mem::swap(a, b);
+                len -= 1;
+            }
+        }
         Ok(())
     }
 
@@ -307,6 +324,11 @@ impl<'a> Database<'a> {
         mut f: impl FnMut(usize, f32),
     ) -> Result<()> {
         let d = self.dim();
+        if d == 0 {
+            // Never: the header is validated (dim >= 1). Checked here so
+            // that `chunks_exact(d)` has no panic path left.
+            return Err(Error::BadHeader);
+        }
         match (self.prepare(query, scratch)?, self.blob.descriptors) {
             (Prepared::Float(q), Descriptors::F32(v)) => {
                 for (i, x) in v.chunks_exact(d).enumerate() {

@@ -211,3 +211,80 @@ fn normalisation_section_errors() {
         Err(Error::BadHeader)
     );
 }
+
+/// The database loader's variants for an int8-refine blob (format v2):
+/// each new field's error through the public API.
+#[test]
+fn int8_refine_database_errors() {
+    use panoloc::format::database::{self as db, field as dbf, section, Storage};
+    use weights_tool::database::{build_blob, DatabaseEntries};
+    let (n, dim) = (4, 8);
+    let entries = DatabaseEntries {
+        dim,
+        descriptors: (0..n * dim).map(|i| (i % 5) as f32 - 2.25).collect(),
+        place_ids: (0..n as u32).collect(),
+        positions: (0..n).map(|i| [i as f32, 0.0]).collect(),
+        headings: None,
+    };
+    let b = build_blob(&entries, Storage::I8Refine, 20.0)
+        .unwrap()
+        .bytes()
+        .to_vec();
+    let open = |b: &[u8]| {
+        panoloc::Database::from_blob(AlignedBytes::new(b).bytes())
+            .map(|d| (d.storage(), d.header().version))
+    };
+    let patch = |b: Vec<u8>, at: usize, v: u32| {
+        let mut b = b;
+        b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+        let crc = format::crc32_skipping(&b, dbf::CRC);
+        b[dbf::CRC..dbf::CRC + 4].copy_from_slice(&crc.to_le_bytes());
+        b
+    };
+    assert_eq!(open(&b), Ok((Storage::I8Refine, 2)));
+    // Version 1 has no int8-refine; versions past 2 are unknown.
+    assert_eq!(
+        open(&patch(b.clone(), dbf::VERSION, 1)),
+        Err(Error::BadHeader)
+    );
+    assert_eq!(
+        open(&patch(b.clone(), dbf::VERSION, db::VERSION + 1)),
+        Err(Error::UnsupportedVersion)
+    );
+    // Six sections for int8-refine, five otherwise.
+    assert_eq!(
+        open(&patch(b.clone(), dbf::SECTION_COUNT, 5)),
+        Err(Error::BadHeader)
+    );
+    assert_eq!(
+        open(&patch(b.clone(), dbf::STORAGE, Storage::I8.code())),
+        Err(Error::BadHeader)
+    );
+    // The residual section: element count and dtype.
+    let entry = db::HEADER_BYTES + section::RESIDUALS * 16;
+    assert_eq!(
+        open(&patch(b.clone(), entry + 12, (n * dim - 1) as u32)),
+        Err(Error::BadSection)
+    );
+    assert_eq!(
+        open(&patch(b.clone(), entry, format::DType::U16.code())),
+        Err(Error::BadSection)
+    );
+    // Truncated and corrupt blobs.
+    assert_eq!(open(&b[..b.len() - 1]), Err(Error::Truncated));
+    let mut flipped = b.clone();
+    *flipped.last_mut().unwrap() ^= 1;
+    assert_eq!(open(&flipped), Err(Error::BadChecksum));
+    // A query of the wrong length, and a re-rank past the end.
+    let blob = AlignedBytes::new(&b);
+    let d = panoloc::Database::from_blob(blob.bytes()).unwrap();
+    let mut scratch = vec![0i8; d.scratch_bytes()];
+    assert_eq!(
+        d.top_k::<2>(&[0.0; 7], &mut scratch).err(),
+        Some(Error::WrongInputSize)
+    );
+    assert_eq!(
+        d.rerank(&[0.0; 8], &mut [(n, 0.0)]),
+        Err(Error::InvalidArgument)
+    );
+}

@@ -90,11 +90,15 @@ pub fn nearest_refined(
     }
     all.truncate(keep);
     if db.storage().has_residuals() {
-        db.rerank(query, &mut all)
-            .map_err(|e| anyhow!("re-rank failed: {e}"))?;
-    } else {
-        all.sort_by(order);
+        // `Database::rerank`'s distances and order, sorted in O(n log n)
+        // here (the core's insertion sort is for short lists).
+        for c in all.iter_mut() {
+            c.1 = db
+                .exact_distance(query, c.0)
+                .map_err(|e| anyhow!("re-rank failed: {e}"))?;
+        }
     }
+    all.sort_by(order);
     all.truncate(n);
     Ok(all)
 }

@@ -76,9 +76,9 @@ pub fn squared_l2_i8_refined(q: &[f32], codes: &[i8], residuals: &[i8], scale: f
             acc[l] += d[l] * d[l];
         }
     }
-    for (l, (x, (&c, &r))) in qr.iter().zip(cr.iter().zip(rr)).enumerate() {
+    for (a, (x, (&c, &r))) in acc.iter_mut().zip(qr.iter().zip(cr.iter().zip(rr))) {
         let d = x - refined_value(scale, c, r);
-        acc[l] += d * d;
+        *a += d * d;
     }
     acc.iter().sum()
 }

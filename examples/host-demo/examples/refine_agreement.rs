@@ -66,7 +66,15 @@ fn main() -> Result<()> {
         let mut refine_f16 = [0usize; SHORTLISTS.len()];
         let mut refine_top5 = 0;
         let mut gaps = Vec::new();
-        for q in &desc {
+        // Single-shot recall@1 (2D->3D, the world's radius) per storage:
+        // f32, int8, int8-refine.
+        let mut found = [0usize; 3];
+        for (q, pose) in desc.iter().zip(&queries) {
+            for (f, db) in found.iter_mut().zip([&f32_db, &i8_db, &refine_db]) {
+                let e = db.entry(top1(db, q)?).map_err(|e| anyhow!("{e}"))?;
+                let (dx, dy) = (e.position[0] - pose.x, e.position[1] - pose.y);
+                *f += usize::from(dx.hypot(dy) <= radius);
+            }
             let exact = nearest(&f32_db, q, 5)?;
             let want = exact[0].0;
             gaps.push((exact[1].1 - exact[0].1) / exact[0].1);
@@ -109,6 +117,12 @@ fn main() -> Result<()> {
             "  int8-refine R={} top-5 order = f32: {refine_top5}/{n} ({:.2} %)",
             panoloc::matcher::REFINE_SHORTLIST,
             pct(refine_top5)
+        );
+        println!(
+            "  recall@1 (2D->3D, {radius} m): f32 {:.2} %, int8 {:.2} %, int8-refine {:.2} %",
+            pct(found[0]),
+            pct(found[1]),
+            pct(found[2])
         );
     }
     Ok(())
