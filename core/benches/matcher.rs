@@ -71,7 +71,11 @@ fn main() {
             headings: None,
             radius: 20.0,
         };
-        let (mut bf, mut bi, mut br) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut bf, mut bi, mut br, mut bh) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let lh = blob_bytes(&e, Storage::F16).unwrap();
+        let h_bytes = aligned(&mut bh, lh);
+        write(&e, Storage::F16, h_bytes).unwrap();
+        let h = Database::from_blob(h_bytes).unwrap();
         let lf = blob_bytes(&e, Storage::F32).unwrap();
         let li = blob_bytes(&e, Storage::I8).unwrap();
         let lr = blob_bytes(&e, Storage::I8Refine).unwrap();
@@ -121,6 +125,9 @@ fn main() {
         let tr = time(|| {
             black_box(r.top_k::<10>(black_box(q), &mut scratch).unwrap());
         });
+        let th = time(|| {
+            black_box(h.top_k::<10>(black_box(q), &mut []).unwrap());
+        });
         let tr32 = time(|| {
             black_box(
                 r.top_k_refined_within::<10, 32>(black_box(q), &mut scratch, 20.0)
@@ -136,12 +143,14 @@ fn main() {
             tf / ti,
         );
         println!(
-            "         int8-refine R={}: {:>9.1} us/query, R=32: {:>9.1} us/query {:>4} B/entry ({:.2}x f32) | int8-refine top-1 = f32: revisit {refine_revisit}/{QUERIES}, random {refine_random}/{QUERIES}",
+            "         int8-refine R={}: {:>9.1} us/query, R=32: {:>9.1} us/query {:>4} B/entry ({:.2}x f32) | int8-refine top-1 = f32: revisit {refine_revisit}/{QUERIES}, random {refine_random}/{QUERIES} | f16: {:>9.1} us/query {:>4} B/entry",
             panoloc::matcher::REFINE_SHORTLIST,
             tr * 1e6,
             tr32 * 1e6,
             Storage::I8Refine.bytes_per_entry(DIM, false),
             tf / tr,
+            th * 1e6,
+            Storage::F16.bytes_per_entry(DIM, false),
         );
     }
 }
