@@ -295,10 +295,13 @@ pub fn squeeze_excite_gates_i8(
         // Blocks of SE_BLOCK_ROWS rows summed in `i16` (in `mean`'s
         // scratch, before the means), twice the lanes of `i32`:
         // |block sum| <= 128 * SE_BLOCK_ROWS = 2^15, exact (-2^15 fits).
+        // The rows are taken SE_BLOCK_ROWS at a time from one iterator
+        // (no block length to compute, so no chunk size that could be 0).
         let partial: &mut [i16] = cast_mut(mean.get_mut(..c * 2).ok_or(Error::BadGraph)?)?;
-        for block in q.chunks(SE_BLOCK_ROWS * c) {
+        let mut q_rows = q.chunks_exact(c);
+        while q_rows.len() > 0 {
             partial.fill(0);
-            for row in block.chunks_exact(c) {
+            for row in q_rows.by_ref().take(SE_BLOCK_ROWS) {
                 for (p, &v) in partial.iter_mut().zip(row) {
                     *p = p.wrapping_add(i16::from(v));
                 }
