@@ -14,8 +14,8 @@ use crate::kernels::taps::{BilinearTap, OUTSIDE};
 /// One output row of the spherical bilinear max-pool on int8, same contract
 /// and results as [`super::pool::bilinear_max_pool_row_i8`]: tap value
 /// `clamp(z + floor((sum_n w_n * (q_n - z) + 2^14) / 2^15), -128, 127)` with
-/// the Q15 weights of [`q15_weight`](crate::kernels::pool::q15_weight) and [`OUTSIDE`] neighbours contributing
-/// 0; the output is the max over the taps.
+/// the Q15 weights of [`q15_weight`](crate::kernels::pool::q15_weight) and
+/// [`OUTSIDE`] neighbours contributing 0; the output is the max over the taps.
 ///
 /// Computed as `sum_n w_n * q_n - z * sum_n w_n` (exact in `i32`: `|w_n| <=
 /// 2^15`), with an outside neighbour read from an inside one at weight 0 (or,
