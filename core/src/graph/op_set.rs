@@ -13,6 +13,9 @@ use super::record::opcode;
 
 /// Whether this build runs op `code` (unknown codes: true, so that the
 /// decoder reports them as malformed).
+// With no features every arm but the last is `false`, which clippy reads as
+// a `matches!`; the match is the table of what each feature turns on.
+#[allow(clippy::match_like_matches_macro)]
 pub(super) const fn enabled(code: u32) -> bool {
     match code {
         opcode::CONV | opcode::MAX_POOL | opcode::DENSE => cfg!(feature = "f32"),
