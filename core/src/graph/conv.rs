@@ -15,7 +15,7 @@ use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::gather::{gather_int8_patches, gather_patches};
 use crate::kernels::gemm::{gemm, Act};
 use crate::kernels::isa::Kernels;
-use crate::kernels::qgemm::gemm_i8;
+use crate::kernels::qgemm::{gemm_i8, FusedGemm, FusedScratch};
 use crate::kernels::requant::{OutputStage, Requant, Residual};
 use crate::kernels::rows::rows_mut;
 use crate::sphere::SphereGeom;
@@ -255,20 +255,17 @@ impl<'a> ConvI8<'a> {
             geom,
             cin,
             cout,
-            sampler,
-            fill: channel_fill,
             weight,
             bias,
             params,
+            ..
         } = self;
         let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
         let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
         let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
         let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
         let res: &[i8] = cast(res)?;
-        let taps = geom.taps();
-        let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
-        let idx = idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+        let k = geom.taps() * cin;
         let (min, max) = params.clamp()?;
         let stage = OutputStage {
             bias,
@@ -277,36 +274,110 @@ impl<'a> ConvI8<'a> {
             min,
             max,
         };
-        let fill = params.zp(0)? as i8;
+        let mut rows = Rows {
+            conv: &self,
+            src,
+            idx,
+            patch,
+        };
+        if residual.is_none() {
+            if rows.run_fused(k, &stage, &mut *dst)? {
+                return Ok(());
+            }
+            return rows.each(dst, &mut |_, m, patch, out_row| {
+                gemm_i8(kernels, m, k, cout, patch, weight, &stage, None, out_row)
+            });
+        }
         let res_requant = Requant {
             multiplier: params.head[5],
             shift: params.head[6],
         };
-        for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
-            sampler.conv_row(geom, ho, out_w, idx)?;
-            gather_int8_patches(src, cin, idx, taps, channel_fill, fill, patch)?;
-            let residual = match residual {
-                Some(_) => Some(Residual {
-                    values: res
-                        .get(ho * out_w * cout..(ho + 1) * out_w * cout)
-                        .ok_or(Error::BadGraph)?,
-                    zero_point: params.zp(4)?,
-                    requant: res_requant,
-                }),
-                None => None,
+        let zero_point = params.zp(4)?;
+        rows.each(dst, &mut |ho, m, patch, out_row| {
+            let residual = Residual {
+                values: res
+                    .get(ho * m * cout..(ho + 1) * m * cout)
+                    .ok_or(Error::BadGraph)?,
+                zero_point,
+                requant: res_requant,
             };
             gemm_i8(
                 kernels,
-                out_w,
-                taps * cin,
+                m,
+                k,
                 cout,
                 patch,
                 weight,
                 &stage,
-                residual,
+                Some(residual),
                 out_row,
-            )?;
+            )
+        })
+    }
+}
+
+/// The GEMM of one output row: `(ho, m, patches, row)`, `m` the output
+/// width.
+type RowGemm<'g> = dyn FnMut(usize, usize, &[i8], &mut [i8]) -> Result<()> + 'g;
+
+/// A CONV_I8's input and scratch, carved from the arena: its output rows,
+/// each gathered, then a GEMM.
+struct Rows<'c, 'a, 'r> {
+    /// The op.
+    conv: &'c ConvI8<'a>,
+    /// `[h][w][cin]` input.
+    src: &'r [i8],
+    /// The tap indices of one output row.
+    idx: &'r mut [u32],
+    /// The patches of one output row.
+    patch: &'r mut [i8],
+}
+
+impl Rows<'_, '_, '_> {
+    /// For each output row `ho` of `dst`: its tap indices, its `[m][taps
+    /// cin]` patches (spherical nearest or zero-padded im2col), then `gemm(ho,
+    /// m, patches, row)`, `m` the output width. One copy of the loop for
+    /// every kind of GEMM (on Cortex-M its own function: a copy per caller
+    /// made LLVM outline the index walk, 2 % slower on the stem).
+    #[cfg_attr(not(target_arch = "x86_64"), inline(never))]
+    fn each(&mut self, dst: &mut [i8], gemm: &mut RowGemm<'_>) -> Result<()> {
+        let ConvI8 {
+            geom,
+            cin,
+            cout,
+            sampler,
+            fill: channel_fill,
+            params,
+            ..
+        } = *self.conv;
+        let taps = geom.taps();
+        let (out_w, row_width) = output_rows(dst.len(), cout, sampler.out_size(geom)?.0)?;
+        let idx = self.idx.get_mut(..taps * out_w).ok_or(Error::BadGraph)?;
+        let fill = params.zp(0)? as i8;
+        for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
+            sampler.conv_row(geom, ho, out_w, idx)?;
+            gather_int8_patches(self.src, cin, idx, taps, channel_fill, fill, self.patch)?;
+            gemm(ho, out_w, self.patch, out_row)?;
         }
         Ok(())
+    }
+
+    /// [`Rows::each`] through a [`FusedGemm`] (its stage's constants worked
+    /// out once for every row), if the fused kernel covers the GEMM of
+    /// depth `k` and `stage`; `Ok(false)`, with `dst` untouched, otherwise.
+    /// Its own function, so that only the fused path holds the scratch on
+    /// the stack.
+    #[cfg_attr(panoloc_arm_dsp, inline(never))]
+    #[cfg_attr(not(panoloc_arm_dsp), inline(always))]
+    fn run_fused(&mut self, k: usize, stage: &OutputStage<'_>, dst: &mut [i8]) -> Result<bool> {
+        let mut scratch = FusedScratch::new();
+        let (cout, weight) = (self.conv.cout, self.conv.weight);
+        let Some(fused) = FusedGemm::new(k, cout, weight, stage, &mut scratch) else {
+            return Ok(false);
+        };
+        self.each(dst, &mut |_, m, patch, out_row| {
+            fused.run(m, patch, out_row)
+        })?;
+        Ok(true)
     }
 }

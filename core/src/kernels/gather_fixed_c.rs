@@ -14,7 +14,9 @@ use crate::kernels::taps::OUTSIDE;
 /// [`OUTSIDE`]: `channel_fill[ch]` if given (`c` values), else `fill`.
 /// `src` is `[pixels][c]`, `idx` `[taps][out_w]`, `patch` `[out_w][taps *
 /// c]`. Inconsistent lengths or an index past `src` are
-/// [`Error::BadGraph`].
+/// [`Error::BadGraph`]. Never inlined: inlined into a conv's row loop,
+/// its copies for each `c` made the stem 7 % slower.
+#[inline(never)]
 pub fn gather_patches_i8_fixed(
     src: &[i8],
     c: usize,

@@ -170,6 +170,91 @@ pub fn gemm_i8_i32(
     Ok(())
 }
 
+/// Scratch of a [`FusedGemm`]: the fused kernel's per-channel constants
+/// (2.3 KB on ARMv7E-M, nothing elsewhere).
+pub struct FusedScratch {
+    /// The column pairs' constants.
+    #[cfg(panoloc_arm_dsp)]
+    pairs: dsp_small_k::PairBuf,
+}
+
+impl FusedScratch {
+    /// Scratch for one [`FusedGemm`] (not zeroed).
+    pub const fn new() -> Self {
+        FusedScratch {
+            #[cfg(panoloc_arm_dsp)]
+            pairs: dsp_small_k::pair_buf(),
+        }
+    }
+}
+
+impl Default for FusedScratch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// An int8 GEMM `c = stage(bias + a b^T)` with `k`, `n`, the weights `b`
+/// and the plain output stage fixed, which the fused small-`k` kernel of
+/// ARMv7E-M covers (`k` of 8, 16, 32 or 64: the 1x1 convolutions): the
+/// stage checked and its per-channel constants worked out once, for many
+/// calls with different `a` (a convolution's, one per output row).
+#[derive(Clone, Copy, Debug)]
+pub struct FusedGemm<'t> {
+    /// `[n][k]` int8 weights.
+    b: &'t [i8],
+    /// The fused kernel's constants.
+    #[cfg(panoloc_arm_dsp)]
+    prepared: dsp_small_k::Prepared<'t>,
+    /// Off ARMv7E-M there is no fused kernel, so no value.
+    #[cfg(not(panoloc_arm_dsp))]
+    none: core::convert::Infallible,
+}
+
+impl<'t> FusedGemm<'t> {
+    /// The GEMM with `k`, `n`, the `[n][k]` weights `b` and the output stage
+    /// `stage` (no residual), its constants written to `scratch`; `None`
+    /// if the fused kernel does not cover it (`k` not 8, 16, 32 or 64, `n`
+    /// odd or above 128, a shift outside `-22 ..= -2`, `stage.max` below
+    /// 127, a length or another value [`gemm_i8`] rejects), and always off
+    /// ARMv7E-M: [`gemm_i8`] is the path then.
+    #[inline(always)]
+    pub fn new(
+        k: usize,
+        n: usize,
+        b: &'t [i8],
+        stage: &OutputStage<'_>,
+        scratch: &'t mut FusedScratch,
+    ) -> Option<Self> {
+        #[cfg(panoloc_arm_dsp)]
+        return dsp_small_k::Prepared::new(k, n, stage, &mut scratch.pairs)
+            .map(|prepared| FusedGemm { b, prepared });
+        #[cfg(not(panoloc_arm_dsp))]
+        {
+            let _ = (k, n, b, stage, scratch);
+            None
+        }
+    }
+
+    /// `c = stage(bias + a b^T)` for `[m][k]` `a` and `[m][n]` `c`,
+    /// bit-identical to [`gemm_i8_reference`] (and [`gemm_i8`]) with the
+    /// same operands. Returns [`Error::BadGraph`], with `c` untouched, if a
+    /// length does not match.
+    #[inline(always)]
+    pub fn run(&self, m: usize, a: &[i8], c: &mut [i8]) -> Result<()> {
+        #[cfg(panoloc_arm_dsp)]
+        return match self.prepared.run(m, a, self.b, c) {
+            true => Ok(()),
+            false => Err(Error::BadGraph),
+        };
+        #[cfg(not(panoloc_arm_dsp))]
+        {
+            let _ = (m, a, c, self.b);
+            match self.none {}
+        }
+    }
+}
+
 /// The checked operands of a GEMM (`m, n > 0`).
 #[derive(Clone, Copy)]
 struct Gemm<'a> {
@@ -1074,6 +1159,29 @@ mod tests {
         // Second: -10 * 0.25 + (-131) * 0.5 = -68 -> -58.
         assert_eq!(c, [23, -58]);
     }
+    }
+
+    /// Off ARMv7E-M there is no fused kernel: [`FusedGemm::new`] declines
+    /// even a GEMM it would cover there, so convolutions take [`gemm_i8`].
+    #[cfg(not(panoloc_arm_dsp))]
+    #[test]
+    fn fused_gemm_declines_off_arm_dsp() {
+        let (bias, rq) = (
+            [0i32; 4],
+            [Requant {
+                multiplier: 1 << 30,
+                shift: -5,
+            }; 4],
+        );
+        let stage = OutputStage {
+            bias: &bias,
+            requant: &rq,
+            zero_point: 0,
+            min: i8::MIN,
+            max: i8::MAX,
+        };
+        let b = [1i8; 4 * 16];
+        assert!(FusedGemm::new(16, 4, &b, &stage, &mut FusedScratch::new()).is_none());
     }
 
     #[test]
