@@ -69,16 +69,23 @@ fn gather<const C: usize>(
     let Some(taps_nz) = core::num::NonZeroUsize::new(taps) else {
         return Err(Error::BadGraph);
     };
-    for (wo, row) in rows_mut(cells, taps_nz).enumerate() {
-        let tap_idx = idx.get(wo..).unwrap_or(&[]);
-        let mut at = 0;
+    // Fewer than `OUTSIDE` pixels (all of them but on 64-bit hosts), so that
+    // one bounds check covers both tests below.
+    let pixels = pixels.get(..OUTSIDE as usize).unwrap_or(pixels);
+    for (wo, row) in rows_mut(cells, taps_nz).enumerate().take(out_w) {
+        let mut at = wo;
         for cell in row.iter_mut() {
-            let i = *tap_idx.get(at).ok_or(Error::BadGraph)?;
+            debug_assert!(at < idx.len());
+            // SAFETY: `row` is the `wo`-th of the `out_w` rows of `taps`
+            // cells (`cells.len() == out_w taps`, `wo < out_w`), and
+            // `at = wo + t out_w` for its cell `t < taps`, so `at <= out_w
+            // - 1 + (taps - 1) out_w < taps out_w = idx.len()`.
+            let i = unsafe { *idx.get_unchecked(at) };
             at += out_w;
-            *cell = if i == OUTSIDE {
-                fill
-            } else {
-                *pixels.get(i as usize).ok_or(Error::BadGraph)?
+            *cell = match pixels.get(i as usize) {
+                Some(p) => *p,
+                None if i == OUTSIDE => fill,
+                None => return Err(Error::BadGraph),
             };
         }
     }
