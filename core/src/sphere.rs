@@ -364,6 +364,11 @@ impl<'a> NearestTable<'a> {
             prod.checked_div(period).ok_or(Error::BadTable)?,
             prod.checked_rem(period).ok_or(Error::BadTable)?,
         );
+        // A power-of-two period up to 2^24 (`w` a power of two up to 256):
+        // `q 2^shift + r` fits a word wherever the columns are written (`q <=
+        // m < 2^(32 - shift)` there), so the walk is one add per column.
+        let shift =
+            (period.is_power_of_two() && period <= 1 << 24).then(|| period.trailing_zeros());
         let base = ho * taps;
         for (t, dst) in out.chunks_exact_mut(out_w.max(1)).enumerate().take(taps) {
             let rec = (base + t) * NEAREST_ROW_WORDS;
@@ -409,6 +414,34 @@ impl<'a> NearestTable<'a> {
             // tracking; between runs `p * m` drops by `period * m`.
             let mut p = p;
             let mut rest = dst;
+            if let Some(shift) = shift {
+                // `acc = q 2^shift + r` modulo 2^32: adding `dq 2^shift + dr`
+                // carries `r + dr >= period` into `q`, and `q` is exact
+                // whenever it is at most `m`, as it is where a column is
+                // written (`p < period`).
+                let mask = (1u32 << shift) - 1;
+                let d = (dq << shift).wrapping_add(dr);
+                let mut acc = (q << shift).wrapping_add(r);
+                while !rest.is_empty() {
+                    let run = (period - 1 - p)
+                        .checked_div(step)
+                        .map_or(rest.len(), |d| (d as usize).saturating_add(1))
+                        .min(rest.len());
+                    let (now, later) = rest.split_at_mut(run);
+                    for o in now.iter_mut() {
+                        let q = acc >> shift;
+                        let tie = u32::from(acc & mask == 0) & q;
+                        *o = row_base.wrapping_add(q.wrapping_sub(tie & 1));
+                        acc = acc.wrapping_add(d);
+                    }
+                    p = p
+                        .wrapping_add((run as u32).wrapping_mul(step))
+                        .wrapping_sub(period);
+                    acc = acc.wrapping_sub(m << shift);
+                    rest = later;
+                }
+                continue;
+            }
             while !rest.is_empty() {
                 // Columns before `p` reaches `period`: `p + (run - 1) *
                 // step < period`.
@@ -709,6 +742,15 @@ mod tests {
             (7, 6),
             (2, 1),
             (3, 2),
+            // Powers of two up to 256: the one-add walk.
+            (4, 3),
+            (8, 1),
+            (32, 3),
+            (64, 1),
+            (128, 2),
+            (256, 2),
+            (256, 255),
+            (512, 2),
         ] {
             let g = geom(1, w, 3, s);
             let (taps, out_w) = (g.taps(), g.out_w());
