@@ -11,6 +11,9 @@ use crate::kernels::pool::bilinear_row_width_i8;
 use crate::kernels::pool::q15_weight;
 use crate::kernels::taps::{BilinearTap, OUTSIDE};
 
+/// Channels per block of [`tap_max_two_pass`].
+const BLOCK: usize = 32;
+
 /// One output row of the spherical bilinear max-pool on int8, same contract
 /// and results as [`super::pool::bilinear_max_pool_row_i8`]: tap value
 /// `clamp(z + floor((sum_n w_n * (q_n - z) + 2^14) / 2^15), -128, 127)` with
@@ -35,6 +38,9 @@ pub fn bilinear_max_pool_row_i8_flat(
         src.get(start..start + c).ok_or(Error::BadGraph)
     };
     let z = zero_point;
+    // Cortex-M: the first two corners' sums of a block of channels.
+    #[cfg(target_arch = "arm")]
+    let mut sums = [0i32; BLOCK];
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(i8::MIN);
         for t in 0..taps {
@@ -59,23 +65,73 @@ pub fn bilinear_max_pool_row_i8_flat(
                     *wq = q15_weight_trunc(w);
                 }
             }
-            let [w0, w1, w2, w3] = weight;
-            // |w_n| <= 2^15, |z| <= 128: no overflow.
-            let offset = (1 << 14) - z * (w0 + w1 + w2 + w3);
-            let [c0, c1, c2, c3] = corner;
-            let cells = dst.iter_mut().zip(c0).zip(c1).zip(c2).zip(c3);
-            for ((((o, &q0), &q1), &q2), &q3) in cells {
-                let s = w0 * i32::from(q0)
-                    + w1 * i32::from(q1)
-                    + w2 * i32::from(q2)
-                    + w3 * i32::from(q3)
-                    + offset;
-                let v = (z + (s >> 15)).clamp(-128, 127) as i8;
-                *o = (*o).max(v);
-            }
+            #[cfg(target_arch = "arm")]
+            tap_max_two_pass(dst, corner, weight, z, &mut sums);
+            #[cfg(not(target_arch = "arm"))]
+            tap_max(dst, corner, weight, z);
         }
     }
     Ok(())
+}
+
+/// `dst[ch] = max(dst[ch], v[ch])` for the tap values `v[ch] = clamp(z +
+/// floor((sum_n weight[n] * (corner[n][ch] - z) + 2^14) / 2^15), -128, 127)`,
+/// computed as `sum_n weight[n] * corner[n][ch] - z * sum_n weight[n]`
+/// (exact in `i32`: `|weight[n]| <= 2^15`, `|z| <= 128`); channels past the
+/// shortest slice are left alone. One pass over the channels (LLVM
+/// vectorises it on x86-64).
+#[cfg_attr(target_arch = "arm", allow(dead_code))]
+#[inline(always)]
+fn tap_max(dst: &mut [i8], corner: [&[i8]; 4], weight: [i32; 4], z: i32) {
+    let [w0, w1, w2, w3] = weight;
+    // |w_n| <= 2^15, |z| <= 128: no overflow.
+    let offset = (1 << 14) - z * (w0 + w1 + w2 + w3);
+    let [c0, c1, c2, c3] = corner;
+    let cells = dst.iter_mut().zip(c0).zip(c1).zip(c2).zip(c3);
+    for ((((o, &q0), &q1), &q2), &q3) in cells {
+        let s = w0 * i32::from(q0)
+            + w1 * i32::from(q1)
+            + w2 * i32::from(q2)
+            + w3 * i32::from(q3)
+            + offset;
+        let v = (z + (s >> 15)).clamp(-128, 127) as i8;
+        *o = (*o).max(v);
+    }
+}
+
+/// [`tap_max`] in two passes of two corners over blocks of [`BLOCK`]
+/// channels (the first pass's sums in `sums`): few enough live values for
+/// the registers of a Cortex-M, where it is 4 % faster on the demo model's
+/// pool (and slower than the one pass on x86-64). The zero point joins the
+/// offset: `z + floor(s / 2^15) = floor((s + z 2^15) / 2^15)`.
+#[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
+#[inline(always)]
+fn tap_max_two_pass(
+    dst: &mut [i8],
+    corner: [&[i8]; 4],
+    weight: [i32; 4],
+    z: i32,
+    sums: &mut [i32; BLOCK],
+) {
+    let [w0, w1, w2, w3] = weight;
+    // |w_n| <= 2^15, |z| <= 128: no overflow.
+    let offset = (1 << 14) - z * (w0 + w1 + w2 + w3) + (z << 15);
+    let [c0, c1, c2, c3] = corner;
+    let blocks = dst
+        .chunks_mut(BLOCK)
+        .zip(c0.chunks(BLOCK))
+        .zip(c1.chunks(BLOCK));
+    for (((d, q0), q1), (q2, q3)) in blocks.zip(c2.chunks(BLOCK).zip(c3.chunks(BLOCK))) {
+        for ((s, &a), &b) in sums.iter_mut().zip(q0).zip(q1) {
+            *s = offset + w0 * i32::from(a) + w1 * i32::from(b);
+        }
+        // The sums the first pass wrote.
+        let first = sums.get(..q0.len().min(q1.len())).unwrap_or(&[]);
+        for (((o, &s), &a), &b) in d.iter_mut().zip(first).zip(q2).zip(q3) {
+            let v = ((s + w2 * i32::from(a) + w3 * i32::from(b)) >> 15).clamp(-128, 127);
+            *o = (*o).max(v as i8);
+        }
+    }
 }
 
 /// [`q15_weight`] with `floorf` (a software routine on Cortex-M) only for
@@ -151,10 +207,47 @@ mod tests {
         }
     }
 
+    /// The two-pass tap (Cortex-M's) against the one pass: several
+    /// blocks, short tails, extreme weights and zero points, corners of
+    /// unequal length.
+    #[test]
+    fn two_pass_tap_equals_one_pass() {
+        let mut rng = Rng(0x7a9_2a55);
+        let mut sums = [0i32; BLOCK];
+        for i in 0..600usize {
+            let c = [1, 3, 4, 8, 16, 31, 32, 33, 64, 70, 100][i % 11];
+            let corner: Vec<Vec<i8>> = (0..4)
+                .map(|n| match (i + n) % 9 {
+                    0 => vec![i8::MIN; c],
+                    1 => vec![i8::MAX; c],
+                    2 if i % 5 == 0 => rng.i8s(c / 2),
+                    _ => rng.i8s(c),
+                })
+                .collect();
+            let weight: [i32; 4] = core::array::from_fn(|n| match (i + 2 * n) % 7 {
+                0 => 32768,
+                1 => -32768,
+                2 => 0,
+                _ => rng.range(-32768, 32768),
+            });
+            let z = match i % 4 {
+                0 => -128,
+                1 => 127,
+                _ => rng.range(-128, 127),
+            };
+            let start = rng.i8s(c);
+            let corners = [&corner[0][..], &corner[1], &corner[2], &corner[3]];
+            let (mut want, mut got) = (start.clone(), start);
+            tap_max(&mut want, corners, weight, z);
+            tap_max_two_pass(&mut got, corners, weight, z, &mut sums);
+            assert_eq!(got, want, "c {c} {weight:?} z {z}");
+        }
+    }
+
     #[test]
     fn flat_bilinear_pool_equals_reference() {
         let mut rng = Rng(0x600d_f00d);
-        for c in [1, 3, 8, 16, 17] {
+        for c in [1, 3, 8, 16, 17, 32, 33, 70] {
             let (pixels, taps, out_w) = (30, 9, 6);
             let src = rng.i8s(pixels * c);
             let taps_row: Vec<BilinearTap> = (0..taps * out_w)
