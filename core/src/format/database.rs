@@ -573,12 +573,9 @@ pub fn quantize_residual(v: f32, scale: f32) -> i8 {
     round_half_away((y - c) * 256.0).clamp(-128, 127) as i8
 }
 
-/// The value an int8-refine code stands for: `scale * (code + residual /
-/// 256)` (the sum is exact in f32, one rounding in the product).
-#[inline]
-pub fn refined_value(scale: f32, code: i8, residual: i8) -> f32 {
-    scale * (f32::from(code) + f32::from(residual) * (1.0 / 256.0))
-}
+/// The value an int8-refine code stands for (defined beside the re-rank
+/// kernel that computes it).
+pub use crate::kernels::distance::refined_value;
 
 /// Database blobs for the tests of this crate.
 #[cfg(test)]

@@ -52,15 +52,21 @@ pub fn squared_l2_f16(a: &[f32], b: &[f16]) -> f32 {
     acc.iter().sum()
 }
 
+/// The value an int8-refine code stands for: `scale * (code + residual /
+/// 256)` (the sum is exact in f32, one rounding in the product).
+#[inline]
+pub fn refined_value(scale: f32, code: i8, residual: i8) -> f32 {
+    scale * (f32::from(code) + f32::from(residual) * (1.0 / 256.0))
+}
+
 /// [`squared_l2`] with the database vector stored as int8-refine codes:
 /// value `i` is `scale * (codes[i] + residuals[i] / 256)`
-/// ([`crate::format::database::refined_value`]), computed in f32 and summed
+/// ([`refined_value`]), computed in f32 and summed
 /// in the same 8 partial sums, so the result is bit-identical to
 /// [`squared_l2`] of the query and the refined vector, on every target.
 /// The re-rank stage of int8-refine search (a shortlist of entries, so one
 /// portable variant).
 pub fn squared_l2_i8_refined(q: &[f32], codes: &[i8], residuals: &[i8], scale: f32) -> f32 {
-    use crate::format::database::refined_value;
     let mut acc = [0.0f32; LANES];
     let (qc, qr) = q.as_chunks::<LANES>();
     let (cc, cr) = codes.as_chunks::<LANES>();
@@ -331,7 +337,7 @@ mod tests {
             let x: Vec<f32> = codes
                 .iter()
                 .zip(&residuals)
-                .map(|(&c, &r)| crate::format::database::refined_value(scale, c, r))
+                .map(|(&c, &r)| refined_value(scale, c, r))
                 .collect();
             assert_eq!(
                 squared_l2_i8_refined(&q, &codes, &residuals, scale).to_bits(),
