@@ -20,14 +20,84 @@ use crate::kernels::requant::{OutputStage, Requant, Residual};
 use crate::kernels::rows::rows_mut;
 use crate::sphere::SphereGeom;
 
-/// A decoded CONV: f32 `[h][w][cin]` to f32 `[oh][ow][cout]`.
+/// The arena regions of a convolution: its input and output, the scratch
+/// of one output row (tap indices, then patches) and the residual input.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Conv<'a> {
+struct ConvRegions {
     src: Region,
     dst: Region,
     idx: Region,
     patch: Region,
     residual: Option<Region>,
+}
+
+impl ConvRegions {
+    /// The regions of convolution record `r` from `[h][w][cin]` to `[oh][ow]
+    /// [cout]` values of `elem` bytes; its scratch of `scratch_bytes` starts
+    /// with the `u32` tap indices of an output row (aligned).
+    fn decode(
+        g: &Operands<'_>,
+        r: &OpRecord,
+        geom: SphereGeom,
+        (oh, ow): (usize, usize),
+        (cin, cout): (usize, usize),
+        elem: usize,
+        scratch_bytes: usize,
+    ) -> Result<Self> {
+        let [_, flags, src, dst, scratch, aux, ..] = r.0;
+        let idx_bytes = align_up(prod(&[geom.taps(), ow, 4])?);
+        let scratch = g.region(scratch, scratch_bytes)?;
+        let patch_bytes = scratch.1.checked_sub(idx_bytes).ok_or(Error::BadGraph)?;
+        let residual = if flags & flag::RESIDUAL != 0 {
+            Some(g.region(aux, prod(&[oh, ow, cout, elem])?)?)
+        } else if aux != NONE {
+            return Err(Error::BadGraph);
+        } else {
+            None
+        };
+        Ok(ConvRegions {
+            src: g.region(src, prod(&[geom.h, geom.w, cin, elem])?)?,
+            dst: g.region(dst, prod(&[oh, ow, cout, elem])?)?,
+            idx: (scratch.0, idx_bytes),
+            patch: (scratch.0 + idx_bytes, patch_bytes),
+            residual,
+        })
+    }
+
+    /// The arena regions the op touches.
+    fn regions(&self) -> Result<Regions> {
+        let ConvRegions {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+        } = *self;
+        match residual {
+            Some(r) => regions(&[src, dst, idx, patch, r]),
+            None => regions(&[src, dst, idx, patch]),
+        }
+    }
+
+    /// `[src, dst, idx, patch, residual]` carved from `arena` (the residual
+    /// empty without one).
+    fn carve<'x>(&self, arena: &'x mut [u8]) -> Result<[&'x mut [u8]; 5]> {
+        let ConvRegions {
+            src,
+            dst,
+            idx,
+            patch,
+            residual,
+        } = *self;
+        let res = residual.unwrap_or((patch.0 + patch.1, 0));
+        carve(arena, [src, dst, idx, patch, res])
+    }
+}
+
+/// A decoded CONV: f32 `[h][w][cin]` to f32 `[oh][ow][cout]`.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Conv<'a> {
+    regions: ConvRegions,
     geom: SphereGeom,
     cin: usize,
     cout: usize,
@@ -40,11 +110,7 @@ pub(super) struct Conv<'a> {
 /// A decoded CONV_I8: int8 `[h][w][cin]` to int8 `[oh][ow][cout]`.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct ConvI8<'a> {
-    src: Region,
-    dst: Region,
-    idx: Region,
-    patch: Region,
-    residual: Option<Region>,
+    regions: ConvRegions,
     geom: SphereGeom,
     cin: usize,
     cout: usize,
@@ -73,31 +139,17 @@ impl<'a> Conv<'a> {
     /// Decodes CONV record `r` (activation `act`).
     #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
-        let [_, flags, src, dst, scratch, aux, ..] = r.0;
         let geom = geometry(r)?;
         let (cin, cout) = (r.dim(2)?, r.dim(3)?);
         let sampler = Sampler::decode(g, r, geom, true)?;
-        let (oh, ow) = sampler.out_size(geom)?;
+        let out = sampler.out_size(geom)?;
         let taps = geom.taps();
-        let idx_bytes = align_up(f32_bytes(prod(&[taps, ow])?)?);
-        let scratch = g.region(scratch, scratch_bytes(r)?)?;
-        let patch_bytes = scratch.1 - idx_bytes;
-        let residual = if flags & flag::RESIDUAL != 0 {
-            Some(g.region(aux, f32_bytes(prod(&[oh, ow, cout])?)?)?)
-        } else if aux != NONE {
-            return Err(Error::BadGraph);
-        } else {
-            None
-        };
-        if act == Act::Sigmoid || flags & flag::NORMALIZE_INPUT != 0 {
+        let regions = ConvRegions::decode(g, r, geom, out, (cin, cout), 4, scratch_bytes(r)?)?;
+        if act == Act::Sigmoid || r.0[word::FLAGS] & flag::NORMALIZE_INPUT != 0 {
             return Err(Error::BadGraph);
         }
         Ok(Conv {
-            src: g.region(src, f32_bytes(prod(&[geom.h, geom.w, cin])?)?)?,
-            dst: g.region(dst, f32_bytes(prod(&[oh, ow, cout])?)?)?,
-            idx: (scratch.0, idx_bytes),
-            patch: (scratch.0 + idx_bytes, patch_bytes),
-            residual,
+            regions,
             geom,
             cin,
             cout,
@@ -110,34 +162,19 @@ impl<'a> Conv<'a> {
 
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
-        (self.src, self.dst)
+        (self.regions.src, self.regions.dst)
     }
 
     /// The arena regions the op touches.
     pub(super) fn regions(&self) -> Result<Regions> {
-        let Conv {
-            src,
-            dst,
-            idx,
-            patch,
-            residual,
-            ..
-        } = *self;
-        match residual {
-            Some(r) => regions(&[src, dst, idx, patch, r]),
-            None => regions(&[src, dst, idx, patch]),
-        }
+        self.regions.regions()
     }
 
     /// Runs the op on `arena`.
     #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         let Conv {
-            src,
-            dst,
-            idx,
-            patch,
-            residual,
+            regions,
             geom,
             cin,
             cout,
@@ -146,8 +183,8 @@ impl<'a> Conv<'a> {
             bias,
             act,
         } = self;
-        let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
-        let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+        let residual = regions.residual;
+        let [src, dst, idx, patch, res] = regions.carve(arena)?;
         let (src, dst): (&[f32], &mut [f32]) = (cast(src)?, cast_mut(dst)?);
         let idx: &mut [u32] = cast_mut(idx)?;
         let patch: &mut [f32] = cast_mut(patch)?;
@@ -175,7 +212,7 @@ impl<'a> ConvI8<'a> {
     /// Decodes CONV_I8 record `r` (activation `act`).
     #[inline(always)]
     pub(super) fn decode(g: &Operands<'a>, r: &OpRecord, act: Act) -> Result<Self> {
-        let [_, flags, src, dst, scratch, aux, ..] = r.0;
+        let flags = r.0[word::FLAGS];
         let geom = geometry(r)?;
         let (cin, cout) = (r.dim(2)?, r.dim(3)?);
         // A plain conv may name a per-channel padding fill in word 13.
@@ -187,26 +224,14 @@ impl<'a> ConvI8<'a> {
             (None, *r)
         };
         let sampler = Sampler::decode(g, &table_words, geom, true)?;
-        let (oh, ow) = sampler.out_size(geom)?;
+        let out = sampler.out_size(geom)?;
         let taps = geom.taps();
-        let idx_bytes = align_up(prod(&[taps, ow, 4])?);
-        let scratch = g.region(scratch, scratch_bytes_i8(r)?)?;
-        let residual = if flags & flag::RESIDUAL != 0 {
-            Some(g.region(aux, prod(&[oh, ow, cout])?)?)
-        } else if aux != NONE {
-            return Err(Error::BadGraph);
-        } else {
-            None
-        };
+        let regions = ConvRegions::decode(g, r, geom, out, (cin, cout), 1, scratch_bytes_i8(r)?)?;
         if act == Act::Sigmoid {
             return Err(Error::BadGraph);
         }
         Ok(ConvI8 {
-            src: g.region(src, prod(&[geom.h, geom.w, cin])?)?,
-            dst: g.region(dst, prod(&[oh, ow, cout])?)?,
-            idx: (scratch.0, idx_bytes),
-            patch: (scratch.0 + idx_bytes, scratch.1 - idx_bytes),
-            residual,
+            regions,
             geom,
             cin,
             cout,
@@ -216,7 +241,7 @@ impl<'a> ConvI8<'a> {
             bias: g.i32s(r.0[word::S1], cout)?,
             params: {
                 let p = g.params(r.0[word::QPARAMS], cout)?;
-                p.check_int8_output(residual.is_some())?;
+                p.check_int8_output(regions.residual.is_some())?;
                 p
             },
         })
@@ -224,34 +249,19 @@ impl<'a> ConvI8<'a> {
 
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
-        (self.src, self.dst)
+        (self.regions.src, self.regions.dst)
     }
 
     /// The arena regions the op touches.
     pub(super) fn regions(&self) -> Result<Regions> {
-        let ConvI8 {
-            src,
-            dst,
-            idx,
-            patch,
-            residual,
-            ..
-        } = *self;
-        match residual {
-            Some(r) => regions(&[src, dst, idx, patch, r]),
-            None => regions(&[src, dst, idx, patch]),
-        }
+        self.regions.regions()
     }
 
     /// Runs the op on `arena`.
     #[cfg_attr(target_arch = "x86_64", inline(always))]
     pub(super) fn run(self, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         let ConvI8 {
-            src,
-            dst,
-            idx,
-            patch,
-            residual,
+            regions,
             geom,
             cin,
             cout,
@@ -260,8 +270,8 @@ impl<'a> ConvI8<'a> {
             params,
             ..
         } = self;
-        let res_region = residual.unwrap_or((patch.0 + patch.1, 0));
-        let [src, dst, idx, patch, res] = carve(arena, [src, dst, idx, patch, res_region])?;
+        let residual = regions.residual;
+        let [src, dst, idx, patch, res] = regions.carve(arena)?;
         let (src, dst): (&[i8], &mut [i8]) = (cast(src)?, cast_mut(dst)?);
         let (idx, patch): (&mut [u32], &mut [i8]) = (cast_mut(idx)?, cast_mut(patch)?);
         let res: &[i8] = cast(res)?;
