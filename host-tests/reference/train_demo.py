@@ -59,6 +59,7 @@ RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spheri
 TRAIN = {"pretrain_steps": 1500, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
          "steps": 500, "batch": 4, "n_neg": 5, "margin": 0.1, "joint_lr": 1e-4, "weight_decay": 1e-4,
          "neg_dist_m": 25.0, "mine_every": 100, "mine_pool": 300, "train_points": 512}
+TRAIN_THREADS = 2  # the thread count of the committed run (see --threads)
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
 
@@ -438,7 +439,10 @@ def main():
     ap.add_argument("--steps", type=int, default=TRAIN["steps"])
     ap.add_argument("--pretrain-steps", type=int, default=TRAIN["pretrain_steps"])
     ap.add_argument("--runs", default=",".join(r[0] for r in RUNS))
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    # The committed models were trained with 2 threads. torch's float sums depend on the thread
+    # count, and a 1-thread run gives other models (held-out 2D->3D recall@1 30.5 against 50.4
+    # after pretraining), so the default stays 2 on any machine.
+    ap.add_argument("--threads", type=int, default=TRAIN_THREADS)
     args = ap.parse_args()
     data = args.data or os.path.join(REPO, "target", "demo-world")
     if not os.path.exists(os.path.join(data, "poses.csv")):
