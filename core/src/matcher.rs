@@ -46,12 +46,31 @@ use heapless::Vec;
 
 use crate::error::{Error, Result};
 use crate::format::database::{DatabaseBlob, Descriptors, Header, Storage};
-use crate::kernels::distance::{dot_norm_i8, squared_l2, squared_l2_f16, squared_l2_i8_refined};
+use crate::kernels::distance::{
+    dot_norm_i8, refined_value, squared_l2, squared_l2_f16, squared_l2_i8_refined,
+};
 use crate::kernels::isa::Kernels;
 
 /// Shortlist length `R` of int8-refine search in [`Database::top_k`]: the
 /// int8 scan keeps the `max(K, R)` nearest entries for the exact re-rank.
 pub const REFINE_SHORTLIST: usize = 16;
+
+/// One entry's stored descriptor, a view of the database's sections.
+#[derive(Clone, Copy)]
+enum Stored<'a> {
+    /// `D` floats.
+    F32(&'a [f32]),
+    /// `D` halves.
+    F16(&'a [half::f16]),
+    /// `D` int8 values and their scale.
+    I8 { values: &'a [i8], scale: f32 },
+    /// `D` int8 codes, their residuals and their scale.
+    I8Refine {
+        values: &'a [i8],
+        residuals: &'a [i8],
+        scale: f32,
+    },
+}
 
 /// A validated database, borrowing its blob (typically `&'static` flash).
 #[derive(Clone, Copy, Debug)]
@@ -169,41 +188,55 @@ impl<'a> Database<'a> {
         }
     }
 
-    /// Writes entry `index`'s descriptor, as stored (int8 values times their
-    /// scale; int8-refine values refined by their residuals), into `out`
-    /// (`dim` floats, else `WrongOutputSize`).
-    pub fn descriptor(&self, index: usize, out: &mut [f32]) -> Result<()> {
+    /// Entry `index`'s stored descriptor (`InvalidArgument` past the end).
+    fn stored(&self, index: usize) -> Result<Stored<'a>> {
         let d = self.dim();
-        if out.len() != d {
-            return Err(Error::WrongOutputSize);
-        }
         let range = index
             .checked_mul(d)
             .and_then(|s| Some(s..s.checked_add(d)?))
             .ok_or(Error::InvalidArgument)?;
-        match self.blob.descriptors {
-            Descriptors::F32(v) => out.copy_from_slice(v.get(range).ok_or(Error::InvalidArgument)?),
-            Descriptors::F16(v) => {
-                let v = v.get(range).ok_or(Error::InvalidArgument)?;
-                out.iter_mut().zip(v).for_each(|(o, x)| *o = x.to_f32());
-            }
-            Descriptors::I8 { values, scales } => {
-                let v = values.get(range).ok_or(Error::InvalidArgument)?;
-                let s = *scales.get(index).ok_or(Error::InvalidArgument)?;
-                out.iter_mut()
-                    .zip(v)
-                    .for_each(|(o, &x)| *o = s * f32::from(x));
-            }
+        let scale = |scales: &[f32]| scales.get(index).copied().ok_or(Error::InvalidArgument);
+        let part = |v: &'a [i8]| v.get(range.clone()).ok_or(Error::InvalidArgument);
+        Ok(match self.blob.descriptors {
+            Descriptors::F32(v) => Stored::F32(v.get(range).ok_or(Error::InvalidArgument)?),
+            Descriptors::F16(v) => Stored::F16(v.get(range).ok_or(Error::InvalidArgument)?),
+            Descriptors::I8 { values, scales } => Stored::I8 {
+                values: part(values)?,
+                scale: scale(scales)?,
+            },
             Descriptors::I8Refine {
                 values,
                 scales,
                 residuals,
+            } => Stored::I8Refine {
+                values: part(values)?,
+                residuals: part(residuals)?,
+                scale: scale(scales)?,
+            },
+        })
+    }
+
+    /// Writes entry `index`'s descriptor, as stored (int8 values times their
+    /// scale; int8-refine values refined by their residuals), into `out`
+    /// (`dim` floats, else `WrongOutputSize`).
+    pub fn descriptor(&self, index: usize, out: &mut [f32]) -> Result<()> {
+        if out.len() != self.dim() {
+            return Err(Error::WrongOutputSize);
+        }
+        match self.stored(index)? {
+            Stored::F32(v) => out.copy_from_slice(v),
+            Stored::F16(v) => out.iter_mut().zip(v).for_each(|(o, x)| *o = x.to_f32()),
+            Stored::I8 { values, scale } => out
+                .iter_mut()
+                .zip(values)
+                .for_each(|(o, &x)| *o = scale * f32::from(x)),
+            Stored::I8Refine {
+                values,
+                residuals,
+                scale,
             } => {
-                let v = values.get(range.clone()).ok_or(Error::InvalidArgument)?;
-                let r = residuals.get(range).ok_or(Error::InvalidArgument)?;
-                let s = *scales.get(index).ok_or(Error::InvalidArgument)?;
-                for (o, (&c, &r)) in out.iter_mut().zip(v.iter().zip(r)) {
-                    *o = crate::format::database::refined_value(s, c, r);
+                for (o, (&c, &r)) in out.iter_mut().zip(values.iter().zip(residuals)) {
+                    *o = refined_value(scale, c, r);
                 }
             }
         }
@@ -217,41 +250,27 @@ impl<'a> Database<'a> {
     /// `dim` long, `InvalidArgument` past the end (the query's values are
     /// not checked: [`Database::top_k`] checks them once).
     pub fn exact_distance(&self, query: &[f32], index: usize) -> Result<f32> {
-        let d = self.dim();
-        if query.len() != d {
+        if query.len() != self.dim() {
             return Err(Error::WrongInputSize);
         }
-        let range = index
-            .checked_mul(d)
-            .and_then(|s| Some(s..s.checked_add(d)?))
-            .ok_or(Error::InvalidArgument)?;
-        let scale = |scales: &[f32]| scales.get(index).copied().ok_or(Error::InvalidArgument);
-        let dist = match self.blob.descriptors {
-            Descriptors::F32(v) => squared_l2(query, v.get(range).ok_or(Error::InvalidArgument)?),
-            Descriptors::F16(v) => {
-                squared_l2_f16(query, v.get(range).ok_or(Error::InvalidArgument)?)
-            }
-            Descriptors::I8 { values, scales } => {
-                let v = values.get(range).ok_or(Error::InvalidArgument)?;
-                let s = scale(scales)?;
+        let dist = match self.stored(index)? {
+            Stored::F32(v) => squared_l2(query, v),
+            Stored::F16(v) => squared_l2_f16(query, v),
+            Stored::I8 { values, scale } => {
                 let mut acc = [0.0f32; 8];
-                for (i, (&q, &x)) in query.iter().zip(v).enumerate() {
-                    let e = q - s * f32::from(x);
+                for (i, (&q, &x)) in query.iter().zip(values).enumerate() {
+                    let e = q - scale * f32::from(x);
                     if let Some(a) = acc.get_mut(i % 8) {
                         *a += e * e;
                     }
                 }
                 acc.iter().sum()
             }
-            Descriptors::I8Refine {
+            Stored::I8Refine {
                 values,
-                scales,
                 residuals,
-            } => {
-                let v = values.get(range.clone()).ok_or(Error::InvalidArgument)?;
-                let r = residuals.get(range).ok_or(Error::InvalidArgument)?;
-                squared_l2_i8_refined(query, v, r, scale(scales)?)
-            }
+                scale,
+            } => squared_l2_i8_refined(query, values, residuals, scale),
         };
         // Huge finite values can overflow to infinity, never to NaN (a sum
         // of squares); keep the search's order total anyway.
