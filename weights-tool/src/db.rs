@@ -203,12 +203,7 @@ pub fn query(
     let desc = model.embed_paths(paths, "embedding queries")?;
     let mut results = Vec::new();
     for (path, q) in paths.iter().zip(desc.chunks_exact(model.dim)) {
-        let candidates = if db.storage().has_residuals() {
-            k.max(panoloc::matcher::REFINE_SHORTLIST)
-        } else {
-            k
-        };
-        let best = eval::nearest(&db, q, candidates)?;
+        let best = eval::nearest(&db, q, eval::candidates(&db, k))?;
         let exhaustive = best.len() == db.len();
         let hits = best
             .iter()

@@ -58,12 +58,18 @@ pub fn one_percent_n(n_db: usize) -> usize {
 /// `K = n` finds them: for int8-refine storage, the nearest
 /// `max(n, REFINE_SHORTLIST)` of the int8 scan re-ranked by exact distance.
 pub fn nearest(db: &Database<'_>, query: &[f32], n: usize) -> Result<Vec<(usize, f32)>> {
-    let shortlist = if db.storage().has_residuals() {
+    nearest_refined(db, query, n, candidates(db, n))
+}
+
+/// How many entries `Database::top_k` with `K = n` ranks by their final
+/// distance: `max(n, REFINE_SHORTLIST)` for int8-refine storage (its
+/// re-ranked shortlist, which its confidences see), else `n`.
+pub fn candidates(db: &Database<'_>, n: usize) -> usize {
+    if db.storage().has_residuals() {
         n.max(panoloc::matcher::REFINE_SHORTLIST)
     } else {
         n
-    };
-    nearest_refined(db, query, n, shortlist)
+    }
 }
 
 /// [`nearest`] with an int8-refine shortlist of `shortlist` entries (at
