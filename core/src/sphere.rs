@@ -588,6 +588,55 @@ impl<'a> BilinearTable<'a> {
         }
         Ok(())
     }
+
+    /// The (row, tap) record of output row `ho` and tap `t` decoded for a
+    /// walk over the output columns ([`BilinearSpan`]); [`Error::BadTable`]
+    /// for `ho >= out_h` or `t >= taps`. The values [`Self::fill_row`]
+    /// writes for column `wo` follow from it: see [`BilinearSpan`].
+    #[inline]
+    pub fn span(&self, ho: usize, t: usize) -> Result<BilinearSpan> {
+        let g = &self.geom;
+        let taps = g.taps();
+        if ho >= g.out_h() || t >= taps {
+            return Err(Error::BadTable);
+        }
+        let rec = (ho * taps + t) * BILINEAR_ROW_WORDS;
+        let r = self
+            .rows
+            .get(rec..rec + BILINEAR_ROW_WORDS)
+            .ok_or(Error::BadTable)?;
+        let off_q = r[2];
+        let (x0, wx) = split_x(u64::from(off_q));
+        let col = off_q >> SPHERE_Q;
+        Ok(BilinearSpan {
+            y0: r[0] as i32,
+            wy: f32::from_bits(r[1]),
+            wx,
+            col,
+            lag: col.wrapping_sub(x0 as u32),
+        })
+    }
+}
+
+/// One (row, tap) of a [`BilinearTable`] for a walk over the output
+/// columns. The column step `(s mod w) << Q` is a whole number of columns,
+/// so the fraction of `p`, hence `wx`, is the same in every output column,
+/// and `x0` moves by whole columns: in output column `wo`, with `P = (col +
+/// wo (s mod w)) mod w`, `x0 = P - lag`; the neighbours and weights are
+/// those of the module docs for this `x0`, `y0`, `wx` and `wy`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BilinearSpan {
+    /// `y0 = floor(iy)`, in `-1 ..= h - 1`.
+    pub y0: i32,
+    /// `wy = iy - y0`, in `[0, 1)`.
+    pub wy: f32,
+    /// `wx`, in `[0, 1)`, the same in every output column.
+    pub wx: f32,
+    /// `floor(p / 2^Q)` in output column 0, below `w`.
+    pub col: u32,
+    /// 1 when `x0 = floor(p / 2^Q) - 1` (the fraction of `p` is below
+    /// one half), else 0.
+    pub lag: u32,
 }
 
 #[cfg(test)]
@@ -935,6 +984,71 @@ mod tests {
         assert!(BilinearTable::new(g, &bad).is_err());
         assert!(t.fill_row(2, &mut out).is_err());
         assert!(t.fill_row(0, &mut out[..3]).is_err());
+    }
+
+    /// The column walk of [`BilinearTable::span`] gives the neighbours and
+    /// weights of [`BilinearTable::fill_row`], across widths, strides and
+    /// the wrap seam.
+    #[test]
+    fn bilinear_span_walk_equals_fill_row() {
+        extern crate std;
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (h, w, k, stride) in [
+            (1, 1, 1, 1),
+            (3, 5, 3, 2),
+            (4, 8, 3, 3),
+            (5, 16, 1, 1),
+            (2, 3, 3, 7),
+        ] {
+            let g = geom(h, w, k, stride);
+            let period = (w as u32) << SPHERE_Q;
+            let mut rows = std::vec::Vec::new();
+            for r in 0..g.out_h() * g.taps() {
+                let y0 = (next() % (h as u64 + 1)) as i32 - 1;
+                let wy = (next() % 1000) as f32 / 1000.0;
+                let off_q = match r % 4 {
+                    0 => next() as u32 % period,
+                    1 => period - 1 - next() as u32 % 3,
+                    2 => next() as u32 % 3,
+                    _ => (next() as u32 % w as u32) << SPHERE_Q | 1 << (SPHERE_Q - 1),
+                };
+                rows.extend([y0 as u32, wy.to_bits(), off_q]);
+            }
+            let t = BilinearTable::new(g, &rows).unwrap();
+            let mut taps = std::vec![BilinearTap::default(); g.taps() * g.out_w()];
+            for ho in 0..g.out_h() {
+                t.fill_row(ho, &mut taps).unwrap();
+                for tap in 0..g.taps() {
+                    let span = t.span(ho, tap).unwrap();
+                    let mut p = span.col;
+                    for wo in 0..g.out_w() {
+                        let x0 = p as i64 - i64::from(span.lag);
+                        let (wxs, wys) = ([1.0 - span.wx, span.wx], [1.0 - span.wy, span.wy]);
+                        let mut want = BilinearTap::default();
+                        for n in 0..4 {
+                            let (x, y) =
+                                (x0 + (n & 1) as i64, i64::from(span.y0) + (n >> 1) as i64);
+                            if (0..w as i64).contains(&x) && (0..h as i64).contains(&y) {
+                                want.idx[n] = (y * w as i64 + x) as u32;
+                                want.weight[n] = wxs[n & 1] * wys[n >> 1];
+                            } else {
+                                want.idx[n] = OUTSIDE;
+                            }
+                        }
+                        assert_eq!(taps[tap * g.out_w() + wo], want, "{g:?} {ho} {tap} {wo}");
+                        p = (p + (stride % w) as u32) % w as u32;
+                    }
+                }
+            }
+            assert!(t.span(g.out_h(), 0).is_err());
+            assert!(t.span(0, g.taps()).is_err());
+        }
     }
 
     /// Random tables and geometries never panic (overflow checks are on in tests).

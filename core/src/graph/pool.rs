@@ -7,7 +7,7 @@ use super::sampler::output_rows;
 use super::sampler::{geometry, taps_and_out_w, PoolTaps, Sampler};
 use crate::arena::{carve, Region};
 use crate::error::{Error, Result};
-use crate::kernels::bilinear_pool_i8::bilinear_max_pool_row_i8_flat;
+use crate::kernels::bilinear_pool_i8::bilinear_max_pool_table_row_i8;
 use crate::kernels::bytes::{cast, cast_mut};
 use crate::kernels::pool::{bilinear_max_pool_row, max_pool_row, max_pool_row_i8};
 use crate::kernels::rows::rows_mut;
@@ -164,11 +164,14 @@ impl<'a> MaxPoolI8<'a> {
         let taps = geom.taps();
         let (out_w, row_width) = output_rows(dst.len(), c, sampler.out_size(geom)?.0)?;
         for (ho, out_row) in rows_mut(dst, row_width).enumerate() {
+            // The bilinear pool reads its table itself (no taps in scratch).
+            if let Sampler::Bilinear(table) = sampler {
+                bilinear_max_pool_table_row_i8(src, c, zero_point, &table, ho, out_row)?;
+                continue;
+            }
             match sampler.pool_row(geom, ho, out_w, scratch)? {
                 PoolTaps::Plain(idx) => max_pool_row_i8(src, c, idx, taps, out_row)?,
-                PoolTaps::Bilinear(samples) => {
-                    bilinear_max_pool_row_i8_flat(src, c, zero_point, samples, taps, out_row)?
-                }
+                PoolTaps::Bilinear(_) => return Err(Error::BadGraph),
             }
         }
         Ok(())

@@ -10,6 +10,7 @@ use crate::kernels::pool::bilinear_row_width_i8;
 #[cfg(test)]
 use crate::kernels::pool::q15_weight;
 use crate::kernels::taps::{BilinearTap, OUTSIDE};
+use crate::sphere::BilinearTable;
 
 /// Channels per block of [`tap_max_two_pass`].
 const BLOCK: usize = 32;
@@ -72,6 +73,104 @@ pub fn bilinear_max_pool_row_i8_flat(
         }
     }
     Ok(())
+}
+
+/// Output row `ho` of the spherical bilinear max-pool on int8 straight
+/// from its table: the results of [`bilinear_max_pool_row_i8_flat`] on the
+/// taps [`BilinearTable::fill_row`] writes, without writing them. Per (row,
+/// tap) once ([`BilinearTable::span`]): the four Q15 weights, from the same
+/// `f32` products `wxs[dx] * wys[dy]` (`wx` is the same in every column),
+/// and the two input rows (an outside row reads the other at weight 0); per
+/// output column a step of the column and one test for a neighbour column
+/// outside the map (then it reads the other at weight 0). At least one row
+/// and one column of the four neighbours lie inside, so a tap is never all
+/// outside. `src` is the `[h][w][c]` input (at least `h w c` values), `out`
+/// the `[out_w][c]` row, else [`Error::BadGraph`]; a bad `ho`,
+/// [`Error::BadTable`].
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+pub fn bilinear_max_pool_table_row_i8(
+    src: &[i8],
+    c: usize,
+    zero_point: i32,
+    table: &BilinearTable,
+    ho: usize,
+    out: &mut [i8],
+) -> Result<()> {
+    let g = table.geom();
+    let (h, out_w) = (g.h, g.out_w());
+    if c == 0 || !(-128..=127).contains(&zero_point) || Some(out.len()) != out_w.checked_mul(c) {
+        return Err(Error::BadGraph);
+    }
+    // The table checked 0 < w < 32768.
+    let w = g.w as u32;
+    let step = (g.stride % g.w.max(1)) as u32;
+    let row_len = g.w.checked_mul(c).ok_or(Error::BadGraph)?;
+    if Some(src.len()) < h.checked_mul(row_len) {
+        return Err(Error::BadGraph);
+    }
+    let row = |y: usize| -> Result<&[i8]> {
+        let start = y.checked_mul(row_len).ok_or(Error::BadGraph)?;
+        src.get(start..start + row_len).ok_or(Error::BadGraph)
+    };
+    let z = zero_point;
+    // Cortex-M: the first two corners' sums of a block of channels.
+    #[cfg(target_arch = "arm")]
+    let mut sums = [0i32; BLOCK];
+    out.fill(i8::MIN);
+    for t in 0..g.taps() {
+        let span = table.span(ho, t)?;
+        let wys = [1.0 - span.wy, span.wy];
+        let wxs = [1.0 - span.wx, span.wx];
+        // `y0` in `-1 ..= h - 1`: row `y0 + 1 >= 0`, and one of the two is
+        // inside.
+        let y1 = span.y0.wrapping_add(1) as u32 as usize;
+        let inside = [span.y0 >= 0, y1 < h];
+        let rows = match inside {
+            [true, true] => [row(y1 - 1)?, row(y1)?],
+            [true, false] => [row(y1 - 1)?; 2],
+            [false, _] => [row(y1)?; 2],
+        };
+        let q = |n: usize| match inside[n >> 1] {
+            true => q15_weight_trunc(wxs[n & 1] * wys[n >> 1]),
+            false => 0,
+        };
+        let wq = [q(0), q(1), q(2), q(3)];
+        let mut col = span.col;
+        for dst in out.chunks_exact_mut(c) {
+            // `x0` in `-1 ..= w - 1` (-1 wraps to `u32::MAX`).
+            let x = col.wrapping_sub(span.lag);
+            let (xa, xb, weight) = if x < w - 1 {
+                (x, x + 1, wq)
+            } else if x == u32::MAX {
+                (0, 0, [0, wq[1], 0, wq[3]])
+            } else {
+                (x, x, [wq[0], 0, wq[2], 0])
+            };
+            let [r0, r1] = rows;
+            let corner = [
+                pixel_of(r0, xa, c)?,
+                pixel_of(r0, xb, c)?,
+                pixel_of(r1, xa, c)?,
+                pixel_of(r1, xb, c)?,
+            ];
+            #[cfg(target_arch = "arm")]
+            tap_max_two_pass(dst, corner, weight, z, &mut sums);
+            #[cfg(not(target_arch = "arm"))]
+            tap_max(dst, corner, weight, z);
+            col += step;
+            if col >= w {
+                col -= w;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The `c` values of pixel `x` of input row `row`, or [`Error::BadGraph`].
+#[inline(always)]
+fn pixel_of(row: &[i8], x: u32, c: usize) -> Result<&[i8]> {
+    let start = x as usize * c;
+    row.get(start..start + c).ok_or(Error::BadGraph)
 }
 
 /// `dst[ch] = max(dst[ch], v[ch])` for the tap values `v[ch] = clamp(z +
@@ -156,6 +255,7 @@ mod tests {
     use super::*;
     use crate::kernels::pool::bilinear_max_pool_row_i8;
     use crate::kernels::test_rng::Rng;
+    use crate::sphere::{SphereGeom, SPHERE_Q};
     use std::vec;
     use std::vec::Vec;
 
@@ -241,6 +341,89 @@ mod tests {
             tap_max(&mut want, corners, weight, z);
             tap_max_two_pass(&mut got, corners, weight, z, &mut sums);
             assert_eq!(got, want, "c {c} {weight:?} z {z}");
+        }
+    }
+
+    /// A random valid bilinear table of `geom` (records `[y0, wy, off_q]`),
+    /// biased towards the edge rows, zero weights, the seam and the half
+    /// columns (`wx = 0`, Q15 weight 32768).
+    fn random_table(rng: &mut Rng, geom: SphereGeom) -> Vec<u32> {
+        let (h, w) = (geom.h as i32, geom.w as u32);
+        let period = w << SPHERE_Q;
+        let half = 1u32 << (SPHERE_Q - 1);
+        let records = geom.out_h() * geom.taps();
+        let mut rows = Vec::new();
+        for _ in 0..records {
+            let y0 = match rng.below(5) {
+                0 => -1,
+                1 => h - 1,
+                _ => rng.range(-1, h - 1),
+            };
+            let wy = match rng.below(5) {
+                0 => 0.0f32,
+                1 => 1.0 - f32::EPSILON / 2.0,
+                _ => rng.f32().abs().min(0.999),
+            };
+            let off_q = match rng.below(7) {
+                0 => 0,
+                1 => period - 1,
+                2 => half,
+                3 => half - 1,
+                4 => (rng.below(w as usize) as u32) << SPHERE_Q | half,
+                5 => (w - 1) << SPHERE_Q | rng.below(1 << SPHERE_Q) as u32,
+                _ => rng.next() % period,
+            };
+            rows.extend([y0 as u32, wy.to_bits(), off_q]);
+        }
+        rows
+    }
+
+    /// The pool straight from the table against the reference on the taps
+    /// `fill_row` writes: geometries with odd and power-of-two widths,
+    /// strides 1 to 3 and wider than the map, kernels 1 to 5, every row
+    /// (both edge rows), zero points at the ends.
+    #[test]
+    fn table_bilinear_pool_equals_reference() {
+        let mut rng = Rng(0x5eed_7ab1);
+        let geoms = [
+            (1, 1, 1, 1),
+            (1, 2, 3, 1),
+            (2, 3, 3, 2),
+            (4, 8, 3, 2),
+            (5, 7, 3, 2),
+            (6, 9, 5, 3),
+            (3, 4, 3, 5),
+            (8, 16, 3, 1),
+            (32, 64, 3, 2),
+        ];
+        for (i, &(h, w, k, stride)) in geoms.iter().cycle().take(3 * geoms.len()).enumerate() {
+            let geom = SphereGeom { h, w, k, stride };
+            let rows = random_table(&mut rng, geom);
+            let table = BilinearTable::new(geom, &rows).unwrap();
+            let (out_w, taps) = (geom.out_w(), geom.taps());
+            let mut taps_row = vec![BilinearTap::default(); out_w * taps];
+            for c in [1, 3, 8, 16, 33] {
+                let src = rng.i8s(h * w * c);
+                let z = [-128, 127, 0, rng.range(-128, 127)][(i + c) % 4];
+                for ho in 0..geom.out_h() {
+                    table.fill_row(ho, &mut taps_row).unwrap();
+                    let mut want = vec![0i8; out_w * c];
+                    let mut got = vec![0i8; out_w * c];
+                    bilinear_max_pool_row_i8(&src, c, z, &taps_row, taps, &mut want).unwrap();
+                    bilinear_max_pool_table_row_i8(&src, c, z, &table, ho, &mut got).unwrap();
+                    assert_eq!(got, want, "{geom:?} c {c} z {z} ho {ho}");
+                }
+                let mut out = vec![0i8; out_w * c];
+                let ho = geom.out_h();
+                let run = |src: &[i8], z, ho, out: &mut [i8]| {
+                    bilinear_max_pool_table_row_i8(src, c, z, &table, ho, out)
+                };
+                assert_eq!(run(&src, z, ho, &mut out), Err(Error::BadTable));
+                assert_eq!(run(&src, 128, 0, &mut out), Err(Error::BadGraph));
+                assert_eq!(run(&src, z, 0, &mut out[1..]), Err(Error::BadGraph));
+                let short = &src[..src.len() - 1];
+                assert_eq!(run(short, z, 0, &mut out), Err(Error::BadGraph));
+            }
         }
     }
 
