@@ -78,15 +78,12 @@ pub fn bilinear_max_pool_row_i8_flat(
 /// Output row `ho` of the spherical bilinear max-pool on int8 straight
 /// from its table: the results of [`bilinear_max_pool_row_i8_flat`] on the
 /// taps [`BilinearTable::fill_row`] writes, without writing them. Per (row,
-/// tap) once ([`BilinearTable::span`]): the four Q15 weights, from the same
-/// `f32` products `wxs[dx] * wys[dy]` (`wx` is the same in every column),
-/// and the two input rows (an outside row reads the other at weight 0); per
-/// output column a step of the column and one test for a neighbour column
-/// outside the map (then it reads the other at weight 0). At least one row
-/// and one column of the four neighbours lie inside, so a tap is never all
-/// outside. `src` is the `[h][w][c]` input (at least `h w c` values), `out`
-/// the `[out_w][c]` row, else [`Error::BadGraph`]; a bad `ho`,
-/// [`Error::BadTable`].
+/// tap) once ([`TapRows`]): the four Q15 weights and the two input rows;
+/// per output column a step of the column and one test for a neighbour
+/// column outside the map (then it reads the other at weight 0). `src` is
+/// the `[h][w][c]` input (at least `h w c` values), `out` the `[out_w][c]`
+/// row, else [`Error::BadGraph`]; a bad `ho`, [`Error::BadTable`]. On
+/// Cortex-M 8 and 16 channels take [`table_row_fixed`].
 #[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn bilinear_max_pool_table_row_i8(
     src: &[i8],
@@ -96,57 +93,24 @@ pub fn bilinear_max_pool_table_row_i8(
     ho: usize,
     out: &mut [i8],
 ) -> Result<()> {
-    let g = table.geom();
-    let (h, out_w) = (g.h, g.out_w());
-    if c == 0 || !(-128..=127).contains(&zero_point) || Some(out.len()) != out_w.checked_mul(c) {
-        return Err(Error::BadGraph);
+    #[cfg(target_arch = "arm")]
+    match c {
+        8 => return table_row_fixed::<8>(src, zero_point, table, ho, out),
+        16 => return table_row_fixed::<16>(src, zero_point, table, ho, out),
+        _ => {}
     }
-    // The table checked 0 < w < 32768.
-    let w = g.w as u32;
-    let step = (g.stride % g.w.max(1)) as u32;
-    let row_len = g.w.checked_mul(c).ok_or(Error::BadGraph)?;
-    if Some(src.len()) < h.checked_mul(row_len) {
-        return Err(Error::BadGraph);
-    }
-    let row = |y: usize| -> Result<&[i8]> {
-        let start = y.checked_mul(row_len).ok_or(Error::BadGraph)?;
-        src.get(start..start + row_len).ok_or(Error::BadGraph)
-    };
+    check_row(src, c, zero_point, table, out)?;
     let z = zero_point;
     // Cortex-M: the first two corners' sums of a block of channels.
     #[cfg(target_arch = "arm")]
     let mut sums = [0i32; BLOCK];
     out.fill(i8::MIN);
-    for t in 0..g.taps() {
-        let span = table.span(ho, t)?;
-        let wys = [1.0 - span.wy, span.wy];
-        let wxs = [1.0 - span.wx, span.wx];
-        // `y0` in `-1 ..= h - 1`: row `y0 + 1 >= 0`, and one of the two is
-        // inside.
-        let y1 = span.y0.wrapping_add(1) as u32 as usize;
-        let inside = [span.y0 >= 0, y1 < h];
-        let rows = match inside {
-            [true, true] => [row(y1 - 1)?, row(y1)?],
-            [true, false] => [row(y1 - 1)?; 2],
-            [false, _] => [row(y1)?; 2],
-        };
-        let q = |n: usize| match inside[n >> 1] {
-            true => q15_weight_trunc(wxs[n & 1] * wys[n >> 1]),
-            false => 0,
-        };
-        let wq = [q(0), q(1), q(2), q(3)];
-        let mut col = span.col;
+    for t in 0..table.geom().taps() {
+        let tap = TapRows::new(src, c, table, ho, t)?;
+        let mut col = tap.col;
         for dst in out.chunks_exact_mut(c) {
-            // `x0` in `-1 ..= w - 1` (-1 wraps to `u32::MAX`).
-            let x = col.wrapping_sub(span.lag);
-            let (xa, xb, weight) = if x < w - 1 {
-                (x, x + 1, wq)
-            } else if x == u32::MAX {
-                (0, 0, [0, wq[1], 0, wq[3]])
-            } else {
-                (x, x, [wq[0], 0, wq[2], 0])
-            };
-            let [r0, r1] = rows;
+            let ([xa, xb], weight) = tap.columns(col);
+            let [r0, r1] = tap.rows;
             let corner = [
                 pixel_of(r0, xa, c)?,
                 pixel_of(r0, xb, c)?,
@@ -157,13 +121,170 @@ pub fn bilinear_max_pool_table_row_i8(
             tap_max_two_pass(dst, corner, weight, z, &mut sums);
             #[cfg(not(target_arch = "arm"))]
             tap_max(dst, corner, weight, z);
-            col += step;
-            if col >= w {
-                col -= w;
-            }
+            col = tap.next(col);
         }
     }
     Ok(())
+}
+
+/// [`bilinear_max_pool_table_row_i8`] for `C` channels: each pixel an
+/// array (one bounds test per neighbour) and the tap in one pass of
+/// [`tap_max_fixed`], its values in registers.
+#[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
+#[inline(always)]
+fn table_row_fixed<const C: usize>(
+    src: &[i8],
+    zero_point: i32,
+    table: &BilinearTable,
+    ho: usize,
+    out: &mut [i8],
+) -> Result<()> {
+    check_row(src, C, zero_point, table, out)?;
+    out.fill(i8::MIN);
+    let (dst, _) = out.as_chunks_mut::<C>();
+    for t in 0..table.geom().taps() {
+        let tap = TapRows::new(src, C, table, ho, t)?;
+        let [r0, r1] = tap.rows.map(|r| r.as_chunks::<C>().0);
+        let mut col = tap.col;
+        for d in dst.iter_mut() {
+            let ([xa, xb], weight) = tap.columns(col);
+            let (xa, xb) = (xa as usize, xb as usize);
+            let (Some(a0), Some(b0), Some(a1), Some(b1)) =
+                (r0.get(xa), r0.get(xb), r1.get(xa), r1.get(xb))
+            else {
+                return Err(Error::BadGraph);
+            };
+            if !C.is_multiple_of(8) {
+                tap_max_fixed(d, [a0, b0, a1, b1], weight, zero_point);
+                col = tap.next(col);
+                continue;
+            }
+            // In blocks of 8 channels (16 at once spill registers).
+            let blocks = d.as_chunks_mut::<8>().0.iter_mut().zip(
+                a0.as_chunks::<8>()
+                    .0
+                    .iter()
+                    .zip(b0.as_chunks::<8>().0)
+                    .zip(a1.as_chunks::<8>().0.iter().zip(b1.as_chunks::<8>().0)),
+            );
+            for (d, ((a0, b0), (a1, b1))) in blocks {
+                tap_max_fixed(d, [a0, b0, a1, b1], weight, zero_point);
+            }
+            col = tap.next(col);
+        }
+    }
+    Ok(())
+}
+
+/// The argument checks of [`bilinear_max_pool_table_row_i8`]: `c` and
+/// the zero point, `out.len() == out_w c`, `src.len() >= h w c`.
+#[inline(always)]
+fn check_row(
+    src: &[i8],
+    c: usize,
+    zero_point: i32,
+    table: &BilinearTable,
+    out: &[i8],
+) -> Result<()> {
+    let g = table.geom();
+    let ok = c != 0
+        && (-128..=127).contains(&zero_point)
+        && Some(out.len()) == g.out_w().checked_mul(c)
+        && Some(src.len()) >= g.h.checked_mul(g.w).and_then(|n| n.checked_mul(c));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::BadGraph)
+    }
+}
+
+/// One (row, tap) of a bilinear pool, decoded once for all output
+/// columns ([`BilinearTable::span`]).
+struct TapRows<'a> {
+    /// Input rows `y0` and `y0 + 1` (`w c` values each); an outside row is
+    /// the other one, at weight 0 (`y0` is in `-1 ..= h - 1`, so one of
+    /// the two is inside).
+    rows: [&'a [i8]; 2],
+    /// Q15 weights of the neighbours `(x0, y0), (x0 + 1, y0), (x0, y0 +
+    /// 1), (x0 + 1, y0 + 1)`: [`q15_weight_trunc`] of the `f32` product
+    /// `wxs[dx] * wys[dy]` that [`BilinearTable::fill_row`] writes (`wx`
+    /// is the same in every column), 0 for an outside row.
+    weight: [i32; 4],
+    /// `floor(p / 2^Q)` in output column 0.
+    col: u32,
+    /// `x0 = col - lag` (see [`crate::sphere::BilinearSpan`]).
+    lag: u32,
+    /// Column step `s mod w`.
+    step: u32,
+    /// Input width `w` (`0 < w < 32768`).
+    w: u32,
+}
+
+impl<'a> TapRows<'a> {
+    /// Decodes tap `t` of output row `ho`; `src` must hold `h w c` values
+    /// (else [`Error::BadGraph`]).
+    #[inline(always)]
+    fn new(src: &'a [i8], c: usize, table: &BilinearTable, ho: usize, t: usize) -> Result<Self> {
+        let g = table.geom();
+        let span = table.span(ho, t)?;
+        let row_len = g.w.checked_mul(c).ok_or(Error::BadGraph)?;
+        let row = |y: usize| -> Result<&'a [i8]> {
+            let start = y.checked_mul(row_len).ok_or(Error::BadGraph)?;
+            src.get(start..start.checked_add(row_len).ok_or(Error::BadGraph)?)
+                .ok_or(Error::BadGraph)
+        };
+        let wys = [1.0 - span.wy, span.wy];
+        let wxs = [1.0 - span.wx, span.wx];
+        let y1 = span.y0.wrapping_add(1) as u32 as usize;
+        let inside = [span.y0 >= 0, y1 < g.h];
+        let rows = match inside {
+            [true, true] => [row(y1 - 1)?, row(y1)?],
+            [true, false] => [row(y1 - 1)?; 2],
+            [false, _] => [row(y1)?; 2],
+        };
+        let q = |n: usize| match inside[n >> 1] {
+            true => q15_weight_trunc(wxs[n & 1] * wys[n >> 1]),
+            false => 0,
+        };
+        Ok(TapRows {
+            rows,
+            weight: [q(0), q(1), q(2), q(3)],
+            col: span.col,
+            lag: span.lag,
+            // The table checked 0 < w < 32768.
+            step: (g.stride % g.w.max(1)) as u32,
+            w: g.w as u32,
+        })
+    }
+
+    /// The pixel columns `[x0, x0 + 1]` read at column position `col` and
+    /// their weights: an outside column (`x0 = -1` or `x0 + 1 = w`) reads
+    /// the inside one at weight 0.
+    #[inline(always)]
+    fn columns(&self, col: u32) -> ([u32; 2], [i32; 4]) {
+        // `x0` in `-1 ..= w - 1` (-1 wraps to `u32::MAX`).
+        let x = col.wrapping_sub(self.lag);
+        let [w0, w1, w2, w3] = self.weight;
+        if x < self.w - 1 {
+            ([x, x + 1], self.weight)
+        } else if x == u32::MAX {
+            ([0, 0], [0, w1, 0, w3])
+        } else {
+            ([x, x], [w0, 0, w2, 0])
+        }
+    }
+
+    /// The column position of the next output column.
+    #[inline(always)]
+    fn next(&self, col: u32) -> u32 {
+        // col < w and step < w < 2^15: no overflow.
+        let n = col + self.step;
+        if n >= self.w {
+            n - self.w
+        } else {
+            n
+        }
+    }
 }
 
 /// The `c` values of pixel `x` of input row `row`, or [`Error::BadGraph`].
@@ -171,6 +292,32 @@ pub fn bilinear_max_pool_table_row_i8(
 fn pixel_of(row: &[i8], x: u32, c: usize) -> Result<&[i8]> {
     let start = x as usize * c;
     row.get(start..start + c).ok_or(Error::BadGraph)
+}
+
+/// [`tap_max`] for `C` channels in one pass (`C` small enough that the
+/// compiler keeps the values in registers), the zero point in the offset
+/// as in [`tap_max_two_pass`].
+#[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
+#[inline(always)]
+fn tap_max_fixed<const C: usize>(
+    dst: &mut [i8; C],
+    corner: [&[i8; C]; 4],
+    weight: [i32; 4],
+    z: i32,
+) {
+    let [w0, w1, w2, w3] = weight;
+    // |w_n| <= 2^15, |z| <= 128: no overflow.
+    let offset = (1 << 14) - z * (w0 + w1 + w2 + w3) + (z << 15);
+    let [c0, c1, c2, c3] = corner;
+    for ch in 0..C {
+        let s = offset
+            + w0 * i32::from(c0[ch])
+            + w1 * i32::from(c1[ch])
+            + w2 * i32::from(c2[ch])
+            + w3 * i32::from(c3[ch]);
+        // The max in `i32` (the clamp's result is already sign-extended).
+        dst[ch] = i32::from(dst[ch]).max((s >> 15).clamp(-128, 127)) as i8;
+    }
 }
 
 /// `dst[ch] = max(dst[ch], v[ch])` for the tap values `v[ch] = clamp(z +
@@ -412,6 +559,17 @@ mod tests {
                     bilinear_max_pool_row_i8(&src, c, z, &taps_row, taps, &mut want).unwrap();
                     bilinear_max_pool_table_row_i8(&src, c, z, &table, ho, &mut got).unwrap();
                     assert_eq!(got, want, "{geom:?} c {c} z {z} ho {ho}");
+                    // Cortex-M's fixed-channel form.
+                    got.fill(0);
+                    let fixed = match c {
+                        1 => table_row_fixed::<1>,
+                        3 => table_row_fixed::<3>,
+                        8 => table_row_fixed::<8>,
+                        16 => table_row_fixed::<16>,
+                        _ => table_row_fixed::<33>,
+                    };
+                    fixed(&src, z, &table, ho, &mut got).unwrap();
+                    assert_eq!(got, want, "fixed {geom:?} c {c} z {z} ho {ho}");
                 }
                 let mut out = vec![0i8; out_w * c];
                 let ho = geom.out_h();
@@ -423,6 +581,15 @@ mod tests {
                 assert_eq!(run(&src, z, 0, &mut out[1..]), Err(Error::BadGraph));
                 let short = &src[..src.len() - 1];
                 assert_eq!(run(short, z, 0, &mut out), Err(Error::BadGraph));
+                if c == 8 {
+                    let fixed = table_row_fixed::<8>;
+                    assert_eq!(fixed(&src, z, &table, ho, &mut out), Err(Error::BadTable));
+                    assert_eq!(fixed(short, z, &table, 0, &mut out), Err(Error::BadGraph));
+                    assert_eq!(
+                        fixed(&src, z, &table, 0, &mut out[1..]),
+                        Err(Error::BadGraph)
+                    );
+                }
             }
         }
     }
