@@ -99,6 +99,19 @@ pub fn bilinear_max_pool_table_row_i8(
         16 => return table_row_fixed::<16>(src, zero_point, table, ho, out),
         _ => {}
     }
+    table_row_any(src, c, zero_point, table, ho, out)
+}
+
+/// [`bilinear_max_pool_table_row_i8`] for any number of channels.
+#[cfg_attr(target_arch = "x86_64", inline(always))]
+fn table_row_any(
+    src: &[i8],
+    c: usize,
+    zero_point: i32,
+    table: &BilinearTable,
+    ho: usize,
+    out: &mut [i8],
+) -> Result<()> {
     check_row(src, c, zero_point, table, out)?;
     let z = zero_point;
     // Cortex-M: the first two corners' sums of a block of channels.
@@ -128,8 +141,10 @@ pub fn bilinear_max_pool_table_row_i8(
 }
 
 /// [`bilinear_max_pool_table_row_i8`] for `C` channels: each pixel an
-/// array (one bounds test per neighbour) and the tap in one pass of
-/// [`tap_max_fixed`], its values in registers.
+/// array, the two neighbour columns always adjacent ([`TapRows::pair`],
+/// one bounds test per row) and the tap in one pass of [`tap_max_fixed`]
+/// over blocks of 8 channels, its values in registers. A map 1 pixel wide
+/// takes [`table_row_any`].
 #[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
 #[inline(always)]
 fn table_row_fixed<const C: usize>(
@@ -139,6 +154,9 @@ fn table_row_fixed<const C: usize>(
     ho: usize,
     out: &mut [i8],
 ) -> Result<()> {
+    if table.geom().w < 2 {
+        return table_row_any(src, C, zero_point, table, ho, out);
+    }
     check_row(src, C, zero_point, table, out)?;
     out.fill(i8::MIN);
     let (dst, _) = out.as_chunks_mut::<C>();
@@ -147,11 +165,8 @@ fn table_row_fixed<const C: usize>(
         let [r0, r1] = tap.rows.map(|r| r.as_chunks::<C>().0);
         let mut col = tap.col;
         for d in dst.iter_mut() {
-            let ([xa, xb], weight) = tap.columns(col);
-            let (xa, xb) = (xa as usize, xb as usize);
-            let (Some(a0), Some(b0), Some(a1), Some(b1)) =
-                (r0.get(xa), r0.get(xb), r1.get(xa), r1.get(xb))
-            else {
+            let (xa, weight) = tap.pair(col);
+            let (Some([a0, b0]), Some([a1, b1])) = (pixel_pair(r0, xa), pixel_pair(r1, xa)) else {
                 return Err(Error::BadGraph);
             };
             if !C.is_multiple_of(8) {
@@ -274,6 +289,23 @@ impl<'a> TapRows<'a> {
         }
     }
 
+    /// [`Self::columns`] with the two columns always adjacent, `[xa, xa +
+    /// 1]` for `w >= 2`: an outside column moves the pair one column
+    /// inwards, and the weights with it (`x0 = -1`: column 0 has the
+    /// weights of `x0 + 1`; `x0 + 1 = w`: column `w - 1` those of `x0`).
+    #[inline(always)]
+    fn pair(&self, col: u32) -> (u32, [i32; 4]) {
+        let x = col.wrapping_sub(self.lag);
+        let [w0, w1, w2, w3] = self.weight;
+        if x < self.w - 1 {
+            (x, self.weight)
+        } else if x == u32::MAX {
+            (0, [w1, 0, w3, 0])
+        } else {
+            (x.wrapping_sub(1), [0, w0, 0, w2])
+        }
+    }
+
     /// The column position of the next output column.
     #[inline(always)]
     fn next(&self, col: u32) -> u32 {
@@ -285,6 +317,12 @@ impl<'a> TapRows<'a> {
             n
         }
     }
+}
+
+/// Pixels `x` and `x + 1` of input row `row`, if inside.
+#[inline(always)]
+fn pixel_pair<const C: usize>(row: &[[i8; C]], x: u32) -> Option<&[[i8; C]; 2]> {
+    row.get(x as usize..)?.first_chunk::<2>()
 }
 
 /// The `c` values of pixel `x` of input row `row`, or [`Error::BadGraph`].
