@@ -347,14 +347,59 @@ fn tap_max_fixed<const C: usize>(
     // |w_n| <= 2^15, |z| <= 128: no overflow.
     let offset = (1 << 14) - z * (w0 + w1 + w2 + w3) + (z << 15);
     let [c0, c1, c2, c3] = corner;
-    for ch in 0..C {
+    let value = |ch: usize| {
         let s = offset
             + w0 * i32::from(c0[ch])
             + w1 * i32::from(c1[ch])
             + w2 * i32::from(c2[ch])
             + w3 * i32::from(c3[ch]);
-        // The max in `i32` (the clamp's result is already sign-extended).
-        dst[ch] = i32::from(dst[ch]).max((s >> 15).clamp(-128, 127)) as i8;
+        (s >> 15).clamp(-128, 127)
+    };
+    if C.is_multiple_of(4) {
+        // Four channels to a word, their max with `dst` in one step.
+        for (k, d) in dst.as_chunks_mut::<4>().0.iter_mut().enumerate() {
+            let v = (0..4).fold(0u32, |a, i| a | (value(4 * k + i) as u8 as u32) << (8 * i));
+            let m = max_i8x4(u32::from_le_bytes(d.map(|b| b as u8)), v);
+            *d = m.to_le_bytes().map(|b| b as i8);
+        }
+    } else {
+        for (ch, d) in dst.iter_mut().enumerate() {
+            // The max in `i32` (the clamp's result is already sign-extended).
+            *d = i32::from(*d).max(value(ch)) as i8;
+        }
+    }
+}
+
+/// The signed max of each of the four bytes of `d` and `v`: on ARMv7E-M
+/// `SSUB8` (a GE flag per byte where `d - v >= 0`) and `SEL` (those bytes
+/// from `d`, the others from `v`); elsewhere its Rust model.
+#[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
+#[inline(always)]
+fn max_i8x4(d: u32, v: u32) -> u32 {
+    #[cfg(panoloc_arm_dsp)]
+    {
+        let m: u32;
+        // SAFETY: two register-only instructions (no memory, no stack);
+        // they write `m`, the scratch `t` (not an input: `out`) and the GE
+        // flags (the flags are not declared preserved).
+        unsafe {
+            core::arch::asm!(
+                "ssub8 {t}, {d}, {v}",
+                "sel {m}, {d}, {v}",
+                d = in(reg) d,
+                v = in(reg) v,
+                t = out(reg) _,
+                m = lateout(reg) m,
+                options(pure, nomem, nostack),
+            );
+        }
+        m
+    }
+    #[cfg(not(panoloc_arm_dsp))]
+    {
+        let (d, v) = (d.to_le_bytes(), v.to_le_bytes());
+        let m: [u8; 4] = core::array::from_fn(|i| (d[i] as i8).max(v[i] as i8) as u8);
+        u32::from_le_bytes(m)
     }
 }
 
@@ -522,10 +567,49 @@ mod tests {
             };
             let start = rng.i8s(c);
             let corners = [&corner[0][..], &corner[1], &corner[2], &corner[3]];
-            let (mut want, mut got) = (start.clone(), start);
+            let (mut want, mut got) = (start.clone(), start.clone());
             tap_max(&mut want, corners, weight, z);
             tap_max_two_pass(&mut got, corners, weight, z, &mut sums);
             assert_eq!(got, want, "c {c} {weight:?} z {z}");
+            // The fixed-channel taps (packed words for 4 and 8).
+            if corners.iter().all(|q| q.len() >= 8) {
+                fixed_tap_equals::<3>(corners, weight, z, &start, &want);
+                fixed_tap_equals::<4>(corners, weight, z, &start, &want);
+                fixed_tap_equals::<8>(corners, weight, z, &start, &want);
+            }
+        }
+    }
+
+    /// [`tap_max_fixed`] on the first `C` channels of `corner` from
+    /// `start` gives the first `C` of `want`.
+    fn fixed_tap_equals<const C: usize>(
+        corner: [&[i8]; 4],
+        weight: [i32; 4],
+        z: i32,
+        start: &[i8],
+        want: &[i8],
+    ) {
+        let corner = corner.map(|q| q.first_chunk::<C>().unwrap());
+        let mut got = *start.first_chunk::<C>().unwrap();
+        tap_max_fixed(&mut got, corner, weight, z);
+        assert_eq!(got[..], want[..C], "C {C} {weight:?} z {z}");
+    }
+
+    /// The bytewise signed max against `i8::max` on edge and random bytes.
+    #[test]
+    fn max_i8x4_is_bytewise_max() {
+        let mut rng = Rng(0x3a3a_5c5c);
+        let edges = [0x80u8, 0x7f, 0xff, 0x00, 0x01, 0x81];
+        for i in 0..4000u32 {
+            let word = |rng: &mut Rng| match i % 3 {
+                0 => u32::from_le_bytes(core::array::from_fn(|_| edges[rng.below(6)])),
+                _ => rng.next(),
+            };
+            let (d, v) = (word(&mut rng), word(&mut rng));
+            let m = max_i8x4(d, v).to_le_bytes();
+            for (k, (&a, &b)) in d.to_le_bytes().iter().zip(&v.to_le_bytes()).enumerate() {
+                assert_eq!(m[k] as i8, (a as i8).max(b as i8), "{d:#x} {v:#x}");
+            }
         }
     }
 
