@@ -163,27 +163,28 @@ fn table_row_fixed<const C: usize>(
     for t in 0..table.geom().taps() {
         let tap = TapRows::new(src, C, table, ho, t)?;
         let [r0, r1] = tap.rows.map(|r| r.as_chunks::<C>().0);
+        let sets = tap.pair_weights(zero_point);
         let mut col = tap.col;
         for d in dst.iter_mut() {
-            let (xa, weight) = tap.pair(col);
+            let (xa, tw) = tap.pair(col, &sets);
             let (Some([a0, b0]), Some([a1, b1])) = (pixel_pair(r0, xa), pixel_pair(r1, xa)) else {
                 return Err(Error::BadGraph);
             };
             if !C.is_multiple_of(8) {
-                tap_max_fixed(d, [a0, b0, a1, b1], weight, zero_point);
+                tap_max_fixed(d, [a0, b0, a1, b1], tw);
                 col = tap.next(col);
                 continue;
             }
-            // In blocks of 8 channels (16 at once spill registers).
-            let blocks = d.as_chunks_mut::<8>().0.iter_mut().zip(
-                a0.as_chunks::<8>()
-                    .0
-                    .iter()
-                    .zip(b0.as_chunks::<8>().0)
-                    .zip(a1.as_chunks::<8>().0.iter().zip(b1.as_chunks::<8>().0)),
-            );
-            for (d, ((a0, b0), (a1, b1))) in blocks {
-                tap_max_fixed(d, [a0, b0, a1, b1], weight, zero_point);
+            // In blocks of 8 channels (16 at once spill registers), each
+            // found at its offset from the two rows' pixels (one pointer
+            // per row).
+            for (k, d) in d.as_chunks_mut::<8>().0.iter_mut().enumerate() {
+                // Always `Some`: `k < C / 8`.
+                if let (Some(a0), Some(b0), Some(a1), Some(b1)) =
+                    (block(a0, k), block(b0, k), block(a1, k), block(b1, k))
+                {
+                    tap_max_fixed(d, [a0, b0, a1, b1], tw);
+                }
             }
             col = tap.next(col);
         }
@@ -294,16 +295,25 @@ impl<'a> TapRows<'a> {
     /// inwards, and the weights with it (`x0 = -1`: column 0 has the
     /// weights of `x0 + 1`; `x0 + 1 = w`: column `w - 1` those of `x0`).
     #[inline(always)]
-    fn pair(&self, col: u32) -> (u32, [i32; 4]) {
+    fn pair(&self, col: u32, sets: &[TapWeights; 3]) -> (u32, TapWeights) {
         let x = col.wrapping_sub(self.lag);
-        let [w0, w1, w2, w3] = self.weight;
+        let [inside, left, right] = *sets;
         if x < self.w - 1 {
-            (x, self.weight)
+            (x, inside)
         } else if x == u32::MAX {
-            (0, [w1, 0, w3, 0])
+            (0, left)
         } else {
-            (x.wrapping_sub(1), [0, w0, 0, w2])
+            (x.wrapping_sub(1), right)
         }
+    }
+
+    /// The weights of [`Self::pair`] for a pair inside, at column 0 (`x0
+    /// = -1`) and at column `w - 2` (`x0 + 1 = w`), each with its offset
+    /// for zero point `z` (worked out once per (row, tap)).
+    #[inline(always)]
+    fn pair_weights(&self, z: i32) -> [TapWeights; 3] {
+        let [w0, w1, w2, w3] = self.weight;
+        [[w0, w1, w2, w3], [w1, 0, w3, 0], [0, w0, 0, w2]].map(|w| TapWeights::new(w, z))
     }
 
     /// The column position of the next output column.
@@ -319,6 +329,12 @@ impl<'a> TapRows<'a> {
     }
 }
 
+/// Block `k` of 8 channels of pixel `a`, if inside.
+#[inline(always)]
+fn block<const C: usize>(a: &[i8; C], k: usize) -> Option<&[i8; 8]> {
+    a.as_chunks::<8>().0.get(k)
+}
+
 /// Pixels `x` and `x + 1` of input row `row`, if inside.
 #[inline(always)]
 fn pixel_pair<const C: usize>(row: &[[i8; C]], x: u32) -> Option<&[[i8; C]; 2]> {
@@ -332,20 +348,34 @@ fn pixel_of(row: &[i8], x: u32, c: usize) -> Result<&[i8]> {
     row.get(start..start + c).ok_or(Error::BadGraph)
 }
 
+/// The four Q15 weights of a tap and its offset `2^14 - z sum_n w_n + z
+/// 2^15` (the zero point joined as in [`tap_max_two_pass`]).
+#[derive(Clone, Copy)]
+struct TapWeights {
+    /// The weights.
+    weight: [i32; 4],
+    /// The offset.
+    offset: i32,
+}
+
+impl TapWeights {
+    /// The offset of `weight` (`|w_n| <= 2^15`) for zero point `z` (`|z|
+    /// <= 128`; no overflow).
+    #[inline(always)]
+    fn new(weight: [i32; 4], z: i32) -> Self {
+        let [w0, w1, w2, w3] = weight;
+        let offset = (1 << 14) - z * (w0 + w1 + w2 + w3) + (z << 15);
+        TapWeights { weight, offset }
+    }
+}
+
 /// [`tap_max`] for `C` channels in one pass (`C` small enough that the
-/// compiler keeps the values in registers), the zero point in the offset
-/// as in [`tap_max_two_pass`].
+/// compiler keeps the values in registers), with the weights' offset.
 #[cfg_attr(not(target_arch = "arm"), allow(dead_code))]
 #[inline(always)]
-fn tap_max_fixed<const C: usize>(
-    dst: &mut [i8; C],
-    corner: [&[i8; C]; 4],
-    weight: [i32; 4],
-    z: i32,
-) {
+fn tap_max_fixed<const C: usize>(dst: &mut [i8; C], corner: [&[i8; C]; 4], tw: TapWeights) {
+    let TapWeights { weight, offset } = tw;
     let [w0, w1, w2, w3] = weight;
-    // |w_n| <= 2^15, |z| <= 128: no overflow.
-    let offset = (1 << 14) - z * (w0 + w1 + w2 + w3) + (z << 15);
     let [c0, c1, c2, c3] = corner;
     let value = |ch: usize| {
         let s = offset
@@ -591,7 +621,7 @@ mod tests {
     ) {
         let corner = corner.map(|q| q.first_chunk::<C>().unwrap());
         let mut got = *start.first_chunk::<C>().unwrap();
-        tap_max_fixed(&mut got, corner, weight, z);
+        tap_max_fixed(&mut got, corner, TapWeights::new(weight, z));
         assert_eq!(got[..], want[..C], "C {C} {weight:?} z {z}");
     }
 
