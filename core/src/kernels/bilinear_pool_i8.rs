@@ -78,12 +78,12 @@ pub fn bilinear_max_pool_row_i8_flat(
 /// Output row `ho` of the spherical bilinear max-pool on int8 straight
 /// from its table: the results of [`bilinear_max_pool_row_i8_flat`] on the
 /// taps [`BilinearTable::fill_row`] writes, without writing them. Per (row,
-/// tap) once ([`TapRows`]): the four Q15 weights and the two input rows;
+/// tap) once (`TapRows`): the four Q15 weights and the two input rows;
 /// per output column a step of the column and one test for a neighbour
 /// column outside the map (then it reads the other at weight 0). `src` is
 /// the `[h][w][c]` input (at least `h w c` values), `out` the `[out_w][c]`
 /// row, else [`Error::BadGraph`]; a bad `ho`, [`Error::BadTable`]. On
-/// Cortex-M 8 and 16 channels take [`table_row_fixed`].
+/// Cortex-M 8 and 16 channels take `table_row_fixed`.
 #[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn bilinear_max_pool_table_row_i8(
     src: &[i8],
