@@ -6,78 +6,19 @@
 //! [`super::pool::bilinear_max_pool_row_i8`].
 
 use crate::error::{Error, Result};
-use crate::kernels::pool::bilinear_row_width_i8;
 #[cfg(test)]
 use crate::kernels::pool::q15_weight;
-use crate::kernels::taps::{BilinearTap, OUTSIDE};
+#[cfg(test)]
+use crate::kernels::taps::BilinearTap;
 use crate::sphere::BilinearTable;
 
 /// Channels per block of [`tap_max_two_pass`].
 const BLOCK: usize = 32;
 
-/// One output row of the spherical bilinear max-pool on int8, same contract
-/// and results as [`super::pool::bilinear_max_pool_row_i8`]: tap value
-/// `clamp(z + floor((sum_n w_n * (q_n - z) + 2^14) / 2^15), -128, 127)` with
-/// the Q15 weights of [`q15_weight`](crate::kernels::pool::q15_weight) and
-/// [`OUTSIDE`] neighbours contributing 0; the output is the max over the taps.
-///
-/// Computed as `sum_n w_n * q_n - z * sum_n w_n` (exact in `i32`: `|w_n| <=
-/// 2^15`), with an outside neighbour read from an inside one at weight 0 (or,
-/// when all four are outside, the tap value is the constant `clamp(z)`).
-#[cfg_attr(target_arch = "x86_64", inline(always))]
-pub fn bilinear_max_pool_row_i8_flat(
-    src: &[i8],
-    c: usize,
-    zero_point: i32,
-    taps_row: &[BilinearTap],
-    taps: usize,
-    out: &mut [i8],
-) -> Result<()> {
-    let out_w = bilinear_row_width_i8(c, zero_point, taps_row.len(), taps, out.len())?;
-    let pixel = |index: u32| -> Result<&[i8]> {
-        let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
-        src.get(start..start + c).ok_or(Error::BadGraph)
-    };
-    let z = zero_point;
-    // Cortex-M: the first two corners' sums of a block of channels.
-    #[cfg(target_arch = "arm")]
-    let mut sums = [0i32; BLOCK];
-    for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
-        dst.fill(i8::MIN);
-        for t in 0..taps {
-            let tap = taps_row.get(t * out_w + wo).ok_or(Error::BadGraph)?;
-            let Some(&any) = tap.idx.iter().find(|&&i| i != OUTSIDE) else {
-                // All four outside: every channel's tap value is clamp(z).
-                let v = z.clamp(-128, 127) as i8;
-                dst.iter_mut().for_each(|o| *o = (*o).max(v));
-                continue;
-            };
-            let mut corner: [&[i8]; 4] = [&[]; 4];
-            let mut weight = [0i32; 4];
-            for ((cn, wq), (&i, &w)) in corner
-                .iter_mut()
-                .zip(weight.iter_mut())
-                .zip(tap.idx.iter().zip(&tap.weight))
-            {
-                if i == OUTSIDE {
-                    *cn = pixel(any)?;
-                } else {
-                    *cn = pixel(i)?;
-                    *wq = q15_weight_trunc(w);
-                }
-            }
-            #[cfg(target_arch = "arm")]
-            tap_max_two_pass(dst, corner, weight, z, &mut sums);
-            #[cfg(not(target_arch = "arm"))]
-            tap_max(dst, corner, weight, z);
-        }
-    }
-    Ok(())
-}
-
 /// Output row `ho` of the spherical bilinear max-pool on int8 straight
-/// from its table: the results of [`bilinear_max_pool_row_i8_flat`] on the
-/// taps [`BilinearTable::fill_row`] writes, without writing them. Per (row,
+/// from its table: the results of the reference
+/// [`super::pool::bilinear_max_pool_row_i8`] on the taps
+/// [`BilinearTable::fill_row`] writes, without writing them. Per (row,
 /// tap) once (`TapRows`): the four Q15 weights and the two input rows;
 /// per output column a step of the column and one test for a neighbour
 /// column outside the map (then it reads the other at weight 0). `src` is
@@ -743,46 +684,6 @@ mod tests {
                     );
                 }
             }
-        }
-    }
-
-    #[test]
-    fn flat_bilinear_pool_equals_reference() {
-        let mut rng = Rng(0x600d_f00d);
-        for c in [1, 3, 8, 16, 17, 32, 33, 70] {
-            let (pixels, taps, out_w) = (30, 9, 6);
-            let src = rng.i8s(pixels * c);
-            let taps_row: Vec<BilinearTap> = (0..taps * out_w)
-                .map(|_| {
-                    let mut tap = BilinearTap::default();
-                    for n in 0..4 {
-                        tap.idx[n] = match rng.below(4) {
-                            0 => OUTSIDE,
-                            _ => rng.below(pixels) as u32,
-                        };
-                        tap.weight[n] = match rng.below(8) {
-                            0 => 1.0,
-                            1 => -0.25,
-                            _ => rng.f32().abs(),
-                        };
-                    }
-                    if rng.below(6) == 0 {
-                        tap.idx = [OUTSIDE; 4];
-                    }
-                    tap
-                })
-                .collect();
-            for z in [-128, -3, 0, 127] {
-                let mut want = vec![0i8; out_w * c];
-                let mut got = vec![0i8; out_w * c];
-                bilinear_max_pool_row_i8(&src, c, z, &taps_row, taps, &mut want).unwrap();
-                bilinear_max_pool_row_i8_flat(&src, c, z, &taps_row, taps, &mut got).unwrap();
-                assert_eq!(got, want, "c {c} z {z}");
-            }
-            let mut bad = taps_row.clone();
-            bad[0].idx[0] = pixels as u32;
-            let mut out = vec![0i8; out_w * c];
-            assert!(bilinear_max_pool_row_i8_flat(&src, c, 0, &bad, taps, &mut out).is_err());
         }
     }
 }
