@@ -815,6 +815,11 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
     // ARMv7E-M: the DSP kernel's own driver (row pairs expanded once).
     #[cfg(panoloc_arm_dsp)]
     if m >= 2 {
+        // Both operands expanded when the weights' blocks fit its buffer,
+        // else the row pairs only.
+        if dsp_expanded::drive(m, k, n, a, b, bias, &mut emit) {
+            return;
+        }
         dsp::drive_row_pairs(m, k, n, a, b, bias, &mut emit);
         return;
     }
@@ -920,6 +925,8 @@ unsafe fn drive_rows<K: MicroKernel, const NR1: usize>(
 
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod dsp_expanded;
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp_requant;
 #[cfg(any(panoloc_arm_dsp, test))]
