@@ -71,7 +71,8 @@ pub fn drive(
     }
     let mut wq_buf = [MaybeUninit::<[u32; 4]>::uninit(); WQ_SLOTS];
     let mut xq_buf = [MaybeUninit::<[u32; 4]>::uninit(); XQ_SLOTS];
-    let mut acc_buf = [[0i32; NBX]; 2];
+    let mut acc_buf = [[[0i32; 2]; NBX / 2]; 2];
+    let mut bias_buf = [[0i32; 2]; NBX / 2];
     let mut q0 = 0;
     while q0 < pairs {
         let q1 = pairs.min(q0 + fit);
@@ -82,17 +83,27 @@ pub fn drive(
         let Some(col_bias) = bias.get(j0..j1) else {
             return true;
         };
+        // The block's biases in pairs (an odd last column's partner 0).
+        let pair_bias = bias_buf.get_mut(..q1 - q0).unwrap_or(&mut []);
+        for (p, b) in pair_bias.iter_mut().zip(col_bias.chunks(2)) {
+            *p = [
+                b.first().copied().unwrap_or(0),
+                b.get(1).copied().unwrap_or(0),
+            ];
+        }
         let mut i0 = 0;
         while i0 < m {
             let i1 = if i0 + 1 < m { i0 + 1 } else { i0 };
             let (a0, a1) = (row(a, i0, k), row(a, i1, k));
             let xq = expand_pair(a0, a1, &mut xq_buf);
             let [acc0, acc1] = &mut acc_buf;
-            let (Some(acc0), Some(acc1)) = (acc0.get_mut(..j1 - j0), acc1.get_mut(..j1 - j0))
-            else {
+            block_dots(xq, wq, steps, pair_bias, acc0, acc1);
+            let (Some(acc0), Some(acc1)) = (
+                acc0.as_flattened().get(..j1 - j0),
+                acc1.as_flattened().get(..j1 - j0),
+            ) else {
                 return true;
             };
-            block_dots(xq, wq, steps, col_bias, acc0, acc1);
             emit(i0, j0, acc0);
             if i1 != i0 {
                 emit(i1, j0, acc1);
@@ -137,62 +148,82 @@ fn expand_columns<'w>(
 }
 
 /// The sums of the expanded row pair `xq` (`steps` slots) against every
-/// column pair of the expanded block `wq`, the bias added: `acc0[j]` for
-/// row 0 and `acc1[j]` for row 1, `j < acc0.len()` (the block's columns;
-/// an odd last one written from the first of its pair).
+/// column pair of the expanded block `wq`, the bias added: `acc0[q]` for
+/// row 0 and `acc1[q]` for row 1, pair `q` of the block (`bias` holds the
+/// block's biases in pairs, an odd last column's partner any value).
 #[inline(always)]
 fn block_dots(
     xq: &[u32],
     wq: &[u32],
     steps: usize,
-    bias: &[i32],
-    acc0: &mut [i32],
-    acc1: &mut [i32],
+    bias: &[[i32; 2]],
+    acc0: &mut [[i32; 2]],
+    acc1: &mut [[i32; 2]],
 ) {
     let width = 4 * steps;
-    if xq.len() < width || steps == 0 {
-        return;
-    }
     let Some(xq) = xq.get(..width) else {
         return;
     };
-    let cols = acc0.len().min(acc1.len()).min(bias.len());
-    for (q, w) in wq.chunks_exact(width).enumerate() {
-        let j = 2 * q;
-        if j >= cols {
-            break;
-        }
-        let b0 = bias.get(j).copied().unwrap_or(0);
-        let b1 = bias.get(j + 1).copied().unwrap_or(0);
+    if steps == 0 {
+        return;
+    }
+    let sums = acc0.iter_mut().zip(acc1.iter_mut());
+    for (w, (&[b0, b1], (s0, s1))) in wq.chunks_exact(width).zip(bias.iter().zip(sums)) {
         let mut c = [b0, b1, b0, b1];
         dots(xq, w, steps, &mut c);
-        if let (Some(s0), Some(s1)) = (acc0.get_mut(j), acc1.get_mut(j)) {
-            *s0 = c[0];
-            *s1 = c[2];
-        }
-        if let (Some(s0), Some(s1)) = (acc0.get_mut(j + 1), acc1.get_mut(j + 1)) {
-            *s0 = c[1];
-            *s1 = c[3];
-        }
+        *s0 = [c[0], c[1]];
+        *s1 = [c[2], c[3]];
     }
 }
 
 /// Adds the `2 x 2` sums `[a0.w0, a0.w1, a1.w0, a1.w1]` of the expanded
 /// row pair `xq` and column pair `wq` (`steps >= 1` slots each, `xq.len()
 /// == wq.len() == 4 * steps`, which the caller ensures) to `c`: one loop
-/// of inline assembly, 14 instructions per 4 bytes.
+/// of inline assembly over pairs of steps, 13 instructions per 4 bytes
+/// (an odd step first, then 26 per pair of steps).
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
 fn dots(xq: &[u32], wq: &[u32], steps: usize, c: &mut [i32; 4]) {
     debug_assert!(steps >= 1 && xq.len() == 4 * steps && wq.len() == 4 * steps);
     let [mut c00, mut c01, mut c10, mut c11] = *c;
     // SAFETY: per step the loop reads 16 bytes of `xq` and of `wq` (two
-    // `LDRD` each, word aligned as both are `[u32]`), `steps` steps: `4 *
-    // steps` words of each, their lengths. `steps >= 1`, so the count-down
-    // ends. Only registers and the flags are written.
+    // `LDRD` each, word aligned as both are `[u32]`), `steps` steps in
+    // all (`steps % 2`, then `steps / 2` times two): `4 * steps` words of
+    // each, their lengths. `LSRS` sets C to the odd step and Z for no
+    // pair of steps; `LDRD` and `SMLAD` leave both flags alone (`SMLAD`
+    // sets only Q), so the `BEQ` tests the `LSRS`. Only registers and the
+    // flags are written.
     unsafe {
         core::arch::asm!(
+            "lsrs {n}, {n}, #1",
+            "bcc 3f",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldrd {ya}, {yb}, [{pb}], #8",
+            "smlad {c00}, {xa}, {ya}, {c00}",
+            "smlad {c01}, {xa}, {yb}, {c01}",
+            "smlad {c10}, {xb}, {ya}, {c10}",
+            "smlad {c11}, {xb}, {yb}, {c11}",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldrd {ya}, {yb}, [{pb}], #8",
+            "smlad {c00}, {xa}, {ya}, {c00}",
+            "smlad {c01}, {xa}, {yb}, {c01}",
+            "smlad {c10}, {xb}, {ya}, {c10}",
+            "smlad {c11}, {xb}, {yb}, {c11}",
+            "3:",
+            "beq 4f",
             "2:",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldrd {ya}, {yb}, [{pb}], #8",
+            "smlad {c00}, {xa}, {ya}, {c00}",
+            "smlad {c01}, {xa}, {yb}, {c01}",
+            "smlad {c10}, {xb}, {ya}, {c10}",
+            "smlad {c11}, {xb}, {yb}, {c11}",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldrd {ya}, {yb}, [{pb}], #8",
+            "smlad {c00}, {xa}, {ya}, {c00}",
+            "smlad {c01}, {xa}, {yb}, {c01}",
+            "smlad {c10}, {xb}, {ya}, {c10}",
+            "smlad {c11}, {xb}, {yb}, {c11}",
             "ldrd {xa}, {xb}, [{pa}], #8",
             "ldrd {ya}, {yb}, [{pb}], #8",
             "smlad {c00}, {xa}, {ya}, {c00}",
@@ -207,6 +238,7 @@ fn dots(xq: &[u32], wq: &[u32], steps: usize, c: &mut [i32; 4]) {
             "smlad {c11}, {xb}, {yb}, {c11}",
             "subs {n}, {n}, #1",
             "bne 2b",
+            "4:",
             pa = inout(reg) xq.as_ptr() => _,
             pb = inout(reg) wq.as_ptr() => _,
             n = inout(reg) steps => _,
