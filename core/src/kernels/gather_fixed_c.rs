@@ -29,6 +29,9 @@ pub fn gather_patches_i8_fixed(
     match c {
         1 => gather::<1>(src, idx, taps, channel_fill, fill, patch),
         2 => gather::<2>(src, idx, taps, channel_fill, fill, patch),
+        #[cfg(any(panoloc_arm_dsp, test))]
+        3 => gather3(src, idx, taps, channel_fill, fill, patch),
+        #[cfg(not(any(panoloc_arm_dsp, test)))]
         3 => gather::<3>(src, idx, taps, channel_fill, fill, patch),
         4 => gather::<4>(src, idx, taps, channel_fill, fill, patch),
         8 => gather::<8>(src, idx, taps, channel_fill, fill, patch),
@@ -92,6 +95,205 @@ fn gather<const C: usize>(
     Ok(())
 }
 
+/// [`gather_patches_i8_fixed`] for `c == 3` (a stem over RGB): each tap
+/// copied as one unaligned word, its fourth byte overwritten by the next
+/// tap (the last tap of a patch row as 3 bytes): 9 instructions per tap
+/// instead of 12. The last pixel of `src`, whose word would pass its end,
+/// is copied a byte at a time. On ARMv7E-M (and in host tests, with a
+/// model of its loop) only: the word copies need unaligned accesses.
+#[cfg(any(panoloc_arm_dsp, test))]
+fn gather3(
+    src: &[i8],
+    idx: &[u32],
+    taps: usize,
+    channel_fill: Option<&[i8]>,
+    fill: i8,
+    patch: &mut [i8],
+) -> Result<()> {
+    let fill: [i8; 3] = match channel_fill {
+        Some(f) => f.try_into().map_err(|_| Error::BadGraph)?,
+        None => [fill; 3],
+    };
+    if taps == 0 || !idx.len().is_multiple_of(taps) {
+        return Err(Error::BadGraph);
+    }
+    let out_w = idx.len() / taps;
+    let row_len = taps.checked_mul(3).ok_or(Error::BadGraph)?;
+    if Some(patch.len()) != out_w.checked_mul(row_len) {
+        return Err(Error::BadGraph);
+    }
+    let Some(row_nz) = core::num::NonZeroUsize::new(row_len) else {
+        return Err(Error::BadGraph);
+    };
+    let [f0, f1, f2] = fill;
+    let fill_word = u32::from_le_bytes([f0 as u8, f1 as u8, f2 as u8, 0]);
+    // Pixels whose word `src[3 i .. 3 i + 4]` is inside `src` (fewer than
+    // `OUTSIDE`, as in `gather`).
+    let words = (src.len().saturating_sub(1) / 3).min(OUTSIDE as usize);
+    let pixels = src.len() / 3;
+    for (wo, row) in rows_mut(patch, row_nz).enumerate().take(out_w) {
+        if row.len() != row_len {
+            return Err(Error::BadGraph);
+        }
+        // The taps but the last, a word each: tap `t`'s word, bytes `3 t ..
+        // 3 t + 4` of the row, ends inside it (`t < taps - 1`), in runs of
+        // [`word_run`] between the taps it leaves (the fill, the last
+        // pixel or a bad index).
+        let mut run = WordRun {
+            at: wo,
+            dst: 0,
+            left: taps - 1,
+        };
+        while run.left > 0 {
+            // SAFETY: `run.at = wo + t out_w` and `run.dst = 3 t` for the
+            // next tap `t`, with `run.left = taps - 1 - t` taps after it
+            // but the last: every index read is inside `idx` (`wo + t
+            // out_w < taps out_w = idx.len()`), every word written inside
+            // `row` (`3 t + 4 <= 3 (taps - 1) + 1 <= row.len()`), every
+            // word read inside `src` (`i < words`).
+            let Some(i) = (unsafe { word_run(&mut run, idx, out_w, src, words, row) }) else {
+                break;
+            };
+            let v = match i {
+                OUTSIDE => fill_word,
+                i => edge_word(src, i as usize, pixels)?,
+            };
+            let cell = row.get_mut(run.dst..run.dst + 3).unwrap_or(&mut []);
+            for (d, s) in cell.iter_mut().zip(v.to_le_bytes()) {
+                *d = s as i8;
+            }
+            (run.at, run.dst, run.left) = (run.at + out_w, run.dst + 3, run.left - 1);
+        }
+        // The last tap: `wo + (taps - 1) out_w < idx.len()`.
+        let i = *idx.get(wo + (taps - 1) * out_w).ok_or(Error::BadGraph)?;
+        let v = match src.get(3 * i as usize..).and_then(|p| p.first_chunk::<3>()) {
+            Some(&[a, b, c]) if i != OUTSIDE => [a, b, c],
+            _ if i == OUTSIDE => fill,
+            _ => return Err(Error::BadGraph),
+        };
+        let tail = row.get_mut(row_len - 3..).unwrap_or(&mut []);
+        for (d, s) in tail.iter_mut().zip(v) {
+            *d = s;
+        }
+    }
+    Ok(())
+}
+
+/// Where [`gather3`]'s copy of a patch row stands: the next tap's entry
+/// `at` of `idx` and byte `dst` of the row, and the taps `left` to copy
+/// before the row's last.
+#[cfg(any(panoloc_arm_dsp, test))]
+struct WordRun {
+    /// Entry of `idx` of the next tap.
+    at: usize,
+    /// Byte of the patch row of the next tap.
+    dst: usize,
+    /// Taps to copy before the row's last.
+    left: usize,
+}
+
+/// Copies `run.left` taps as words (tap index `idx[run.at]`, then `out_w`
+/// entries on; `src` word `3 i` to `row` byte `run.dst`, then 3 bytes on)
+/// while their index is below `words`, and returns `None` when all are
+/// done, else the index of the tap it stopped at (`run` at that tap,
+/// nothing of it written): one loop of inline assembly, 9 instructions per
+/// tap.
+///
+/// # Safety
+/// For each of the `run.left` taps `t` from `run`: `run.at + t out_w <
+/// idx.len()` and `run.dst + 3 t + 4 <= row.len()`; `3 words < src.len()`.
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+unsafe fn word_run(
+    run: &mut WordRun,
+    idx: &[u32],
+    out_w: usize,
+    src: &[i8],
+    words: usize,
+    row: &mut [i8],
+) -> Option<u32> {
+    debug_assert!(run.left >= 1 && run.at + (run.left - 1) * out_w < idx.len());
+    debug_assert!(run.dst + 3 * run.left < row.len() && 3 * words < src.len());
+    let (ip, dst, left, i): (*const u32, *mut i8, usize, u32);
+    // SAFETY: the loop reads `idx[run.at + t out_w]` and, for an index `i
+    // < words`, the word at `3 i` of `src`, and writes the word at
+    // `run.dst + 3 t` of `row`, for `t < run.left` (the caller's bounds);
+    // `run.left >= 1` (the caller loops while it is), so the count-down
+    // ends. Only registers, the flags and those words of `row` are written.
+    unsafe {
+        core::arch::asm!(
+            "2:",
+            "ldr {i}, [{ip}]",
+            "cmp {i}, {words}",
+            "bhs 3f",
+            "add {ip}, {ip}, {stride}",
+            "add {t}, {i}, {i}, lsl #1",
+            "ldr {t}, [{src}, {t}]",
+            "str {t}, [{dst}], #3",
+            "subs {n}, {n}, #1",
+            "bne 2b",
+            "3:",
+            ip = inout(reg) idx.as_ptr().add(run.at) => ip,
+            dst = inout(reg) row.as_mut_ptr().add(run.dst) => dst,
+            n = inout(reg) run.left => left,
+            i = out(reg) i,
+            t = out(reg) _,
+            stride = in(reg) 4 * out_w,
+            words = in(reg) words,
+            src = in(reg) src.as_ptr(),
+            options(nostack),
+        );
+    }
+    // `ip` and `dst` moved by whole taps from `run`'s.
+    let taps_done = run.left - left;
+    *run = WordRun {
+        at: run.at + taps_done * out_w,
+        dst: run.dst + 3 * taps_done,
+        left,
+    };
+    let _ = (ip, dst);
+    (left > 0).then_some(i)
+}
+
+/// Host model of [`word_run`]'s assembly loop (same reads and writes).
+///
+/// # Safety
+/// None needed (checked accesses); `unsafe` as the target's version.
+#[cfg(all(test, not(panoloc_arm_dsp)))]
+unsafe fn word_run(
+    run: &mut WordRun,
+    idx: &[u32],
+    out_w: usize,
+    src: &[i8],
+    words: usize,
+    row: &mut [i8],
+) -> Option<u32> {
+    while run.left > 0 {
+        let i = idx[run.at];
+        if i as usize >= words {
+            return Some(i);
+        }
+        let w = &src[3 * i as usize..][..4];
+        row[run.dst..run.dst + 4].copy_from_slice(w);
+        (run.at, run.dst, run.left) = (run.at + out_w, run.dst + 3, run.left - 1);
+    }
+    None
+}
+
+/// Pixel `i` of the `pixels` in `src` as a word (the fourth byte 0), a
+/// byte at a time ([`gather3`]'s last tap of a row, and the last pixel),
+/// or [`Error::BadGraph`] past them.
+#[cfg(any(panoloc_arm_dsp, test))]
+#[inline(never)]
+fn edge_word(src: &[i8], i: usize, pixels: usize) -> Result<u32> {
+    let p = match src.get(3 * i..) {
+        Some(rest) if i < pixels => rest.first_chunk::<3>(),
+        _ => None,
+    };
+    let [a, b, c] = *p.ok_or(Error::BadGraph)?;
+    Ok(u32::from_le_bytes([a as u8, b as u8, c as u8, 0]))
+}
+
 #[cfg(test)]
 mod tests {
     extern crate std;
@@ -99,6 +301,46 @@ mod tests {
     use crate::kernels::test_rng::Rng;
     use std::vec;
     use std::vec::Vec;
+
+    /// The word copies of `gather3` at their edges: the last pixel (whose
+    /// word would pass the end of `src`), the fill and a bad index at every
+    /// tap position, the first and last taps of a row.
+    #[test]
+    fn rgb_word_gather_edges() {
+        let mut rng = Rng(0x3c3c_0001);
+        let (pixels, taps, out_w) = (5, 7, 3);
+        let src = rng.i8s(pixels * 3);
+        let fills = rng.i8s(3);
+        for pattern in 0..64u32 {
+            let idx: Vec<u32> = (0..taps * out_w as u32)
+                .map(|t| match (t + pattern) % 4 {
+                    0 => OUTSIDE,
+                    1 => pixels as u32 - 1,
+                    _ => (t * 7 + pattern) % pixels as u32,
+                })
+                .collect();
+            let mut want = vec![0i8; out_w * taps as usize * 3];
+            let mut got = vec![1i8; want.len()];
+            super::super::gather::gather_patches_filled(
+                &src,
+                3,
+                &idx,
+                taps as usize,
+                &fills,
+                &mut want,
+            )
+            .unwrap();
+            gather_patches_i8_fixed(&src, 3, &idx, taps as usize, Some(&fills), 0, &mut got)
+                .unwrap();
+            assert_eq!(got, want, "{pattern}");
+            let mut bad = idx.clone();
+            let at = pattern as usize % bad.len();
+            bad[at] = pixels as u32;
+            assert!(
+                gather_patches_i8_fixed(&src, 3, &bad, taps as usize, None, 0, &mut got).is_err()
+            );
+        }
+    }
 
     #[test]
     fn fixed_c_gather_equals_generic() {
