@@ -158,6 +158,56 @@ fn column_position(w: usize, stride: usize, off_q: u32, wo: usize) -> Option<u64
     Some((base + u64::from(off_q)) % period)
 }
 
+/// Whether the power-of-two walk of [`NearestTable::fill_row`] never meets
+/// a tie: the remainder bits of its accumulator are `low` at the first
+/// column and grow by `step` per column (both below the period `2^shift`;
+/// the wrap between runs subtracts a multiple of `2^shift`, so they are
+/// `low + wo step` modulo `2^shift`). They can only reach 0 if `low` is a
+/// multiple of `2^v`, `v` the trailing zeros of `step` (`2^v` divides `wo
+/// step` and `2^shift`); and with `step == 0` only if `low` is 0.
+#[cfg(any(target_arch = "arm", test))]
+#[inline(always)]
+fn ties_impossible(low: u32, step: u32) -> bool {
+    match step {
+        0 => low != 0,
+        s => low & ((1u32 << s.trailing_zeros()) - 1) != 0,
+    }
+}
+
+/// The columns of one run of the power-of-two walk without the tie test
+/// (no tie met, [`ties_impossible`]): `out[wo]` is `row_base` plus the
+/// accumulator `acc + wo d` shifted right by `shift`, wrapping; returns
+/// the accumulator after the run. The shifts of widths 16 to 128 as
+/// constants, so the column is one add with a shifted operand (Thumb-2
+/// has no register-shifted operand).
+#[cfg(any(target_arch = "arm", test))]
+#[inline(always)]
+fn walk_without_ties(out: &mut [u32], row_base: u32, acc: u32, d: u32, shift: u32) -> u32 {
+    /// The loop for a shift of `S`.
+    #[inline(always)]
+    fn run<const S: u32>(out: &mut [u32], row_base: u32, mut acc: u32, d: u32) -> u32 {
+        for o in out.iter_mut() {
+            *o = row_base.wrapping_add(acc >> S);
+            acc = acc.wrapping_add(d);
+        }
+        acc
+    }
+    match shift {
+        20 => run::<20>(out, row_base, acc, d),
+        21 => run::<21>(out, row_base, acc, d),
+        22 => run::<22>(out, row_base, acc, d),
+        23 => run::<23>(out, row_base, acc, d),
+        _ => {
+            let mut acc = acc;
+            for o in out.iter_mut() {
+                *o = row_base.wrapping_add(acc.wrapping_shr(shift));
+                acc = acc.wrapping_add(d);
+            }
+            acc
+        }
+    }
+}
+
 /// `round_half_even(num / den)` for `den > 0`, exactly.
 fn div_round_half_even(num: u64, den: u64) -> Option<u64> {
     let q = num.checked_div(den)?;
@@ -422,12 +472,24 @@ impl<'a> NearestTable<'a> {
                 let mask = (1u32 << shift) - 1;
                 let d = (dq << shift).wrapping_add(dr);
                 let mut acc = (q << shift).wrapping_add(r);
+                // On Cortex-M (and in host tests), a row whose walk meets
+                // no tie takes a loop without the tie test
+                // (`ties_impossible`).
+                #[cfg(any(target_arch = "arm", test))]
+                let no_ties = ties_impossible(acc & mask, d & mask);
                 while !rest.is_empty() {
                     let run = (period - 1 - p)
                         .checked_div(step)
                         .map_or(rest.len(), |d| (d as usize).saturating_add(1))
                         .min(rest.len());
                     let (now, later) = rest.split_at_mut(run);
+                    #[cfg(any(target_arch = "arm", test))]
+                    let now = if no_ties {
+                        acc = walk_without_ties(now, row_base, acc, d, shift);
+                        &mut []
+                    } else {
+                        now
+                    };
                     for o in now.iter_mut() {
                         let q = acc >> shift;
                         let tie = u32::from(acc & mask == 0) & q;
@@ -723,6 +785,24 @@ mod tests {
         assert_eq!(walk_start(1 << SPHERE_Q, 1), None);
         assert_eq!(walk_start(0, 0), None);
         assert_eq!(walk_start(0, 32768), None);
+    }
+
+    /// `ties_impossible` against the remainders it reasons about, walked
+    /// one by one over two periods (it is exact there: with `low` a
+    /// multiple of `2^v`, `step / 2^v` is odd, so some column meets 0).
+    #[test]
+    fn ties_impossible_is_exact() {
+        for shift in [3u32, 5, 8] {
+            let period = 1u32 << shift;
+            for low in 0..period {
+                for step in 0..period {
+                    let meets = (0..2 * period).any(|wo| (low + wo * step) % period == 0);
+                    assert_eq!(ties_impossible(low, step), !meets, "{shift} {low} {step}");
+                }
+            }
+        }
+        assert!(ties_impossible(1 << 15, 1 << 16));
+        assert!(!ties_impossible(1 << 16, 1 << 16));
     }
 
     #[test]
