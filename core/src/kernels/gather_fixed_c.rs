@@ -85,11 +85,13 @@ fn gather<const C: usize>(
             // - 1 + (taps - 1) out_w < taps out_w = idx.len()`.
             let i = unsafe { *idx.get_unchecked(at) };
             at += out_w;
-            *cell = match pixels.get(i as usize) {
-                Some(p) => *p,
-                None if i == OUTSIDE => fill,
+            // A store in each arm, not one store of a selected value: the
+            // select made LLVM copy 8 bytes as three overlapping loads.
+            match pixels.get(i as usize) {
+                Some(p) => *cell = *p,
+                None if i == OUTSIDE => *cell = fill,
                 None => return Err(Error::BadGraph),
-            };
+            }
         }
     }
     Ok(())
