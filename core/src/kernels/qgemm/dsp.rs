@@ -107,8 +107,9 @@ const NB: usize = 128;
 /// halfword pairs (per 4 bytes: `[a0 even, a1 even, a0 odd, a1 odd]`, see
 /// the module doc); then [`pair_dots`] runs over every pair of columns,
 /// whose weight rows are contiguous in `b`. Per 4 bytes and `2 x 2` outputs
-/// that is 2 `LDRD`, 3 `LDR`, 4 `SXTB16` and 8 `SMLAD` (1.19 instructions
-/// per MAC with the loop), plus the expansion, shared by all columns. The
+/// that is 2 `LDRD`, 3 `LDR`, 4 `SXTB16` and 8 `SMLAD` (1.16 instructions
+/// per MAC with the loop, over pairs of steps), plus the expansion, shared
+/// by all columns. The
 /// `k % 4` tail bytes are a scalar loop.
 ///
 /// Compiled once (`emit` is a trait object, called once per row and column
@@ -449,8 +450,8 @@ fn pair_dots_unchecked(xq: &[u32], y: &[i8], stride: usize, steps: usize, c: &mu
 
 /// The `2 x 2` sums of [`pair_dots`] over `y[at..]`, added to `c`
 /// (`steps >= 1` words, `xq.len() >= 4 * steps`, `y.len() >= at + stride +
-/// 4 * steps`, which the callers check): one loop of inline assembly, 19
-/// instructions per 4 bytes.
+/// 4 * steps`, which the callers check): one loop of inline assembly over
+/// pairs of steps (an odd step first), 18.5 instructions per 4 bytes.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
 fn pair_dots_at(xq: &[u32], y: &[i8], at: usize, stride: usize, steps: usize, c: &mut [i32; 4]) {
@@ -461,11 +462,52 @@ fn pair_dots_at(xq: &[u32], y: &[i8], at: usize, stride: usize, steps: usize, c:
     // (`LDR`, unaligned allowed on ARMv7-M), the last ending at `at +
     // stride + 4 * steps <= y.len()` (so `y.as_ptr() + at` is in bounds).
     // `off = stride - 4` (wrapping) addresses column 1 after the
-    // post-increment of `pb`. `steps >= 1`, so the count-down ends. Only
+    // post-increment of `pb`. `LSRS` sets C to the odd step and Z for no
+    // pair of steps (`steps / 2` pairs follow it); `LDR`, `LDRD`, `SXTB16`
+    // and `SMLAD` leave both flags alone (`SMLAD` sets only Q), so the `BEQ`
+    // tests the `LSRS`, and the count-down of a non-zero count ends. Only
     // registers and the flags are written.
     unsafe {
         core::arch::asm!(
+            "lsrs {n}, {n}, #1",
+            "bcc 3f",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldr {y}, [{pb}], #4",
+            "sxtb16 {t}, {y}",
+            "smlad {c00}, {xa}, {t}, {c00}",
+            "smlad {c10}, {xb}, {t}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {y}, {y}, ror #8",
+            "sxtb16 {t}, {t}",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "smlad {c00}, {xa}, {y}, {c00}",
+            "smlad {c10}, {xb}, {y}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {t}, {t}, ror #8",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
+            "3:",
+            "beq 4f",
             "2:",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "ldr {y}, [{pb}], #4",
+            "sxtb16 {t}, {y}",
+            "smlad {c00}, {xa}, {t}, {c00}",
+            "smlad {c10}, {xb}, {t}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {y}, {y}, ror #8",
+            "sxtb16 {t}, {t}",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
+            "ldrd {xa}, {xb}, [{pa}], #8",
+            "smlad {c00}, {xa}, {y}, {c00}",
+            "smlad {c10}, {xb}, {y}, {c10}",
+            "ldr {t}, [{pb}, {off}]",
+            "sxtb16 {t}, {t}, ror #8",
+            "smlad {c01}, {xa}, {t}, {c01}",
+            "smlad {c11}, {xb}, {t}, {c11}",
             "ldrd {xa}, {xb}, [{pa}], #8",
             "ldr {y}, [{pb}], #4",
             "sxtb16 {t}, {y}",
@@ -485,6 +527,7 @@ fn pair_dots_at(xq: &[u32], y: &[i8], at: usize, stride: usize, steps: usize, c:
             "smlad {c11}, {xb}, {t}, {c11}",
             "subs {n}, {n}, #1",
             "bne 2b",
+            "4:",
             pa = inout(reg) xq.as_ptr() => _,
             pb = inout(reg) y.as_ptr().wrapping_add(at) => _,
             off = in(reg) stride.wrapping_sub(4),
