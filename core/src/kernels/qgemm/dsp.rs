@@ -415,14 +415,12 @@ pub(super) fn fill_uninit<T: Copy>(
     unsafe { core::slice::from_raw_parts_mut(buf.as_mut_ptr().cast::<T>(), n) }
 }
 
-/// Up to 4 bytes as a little-endian word, zero padded.
+/// Up to 4 bytes as a little-endian word, zero padded (byte loads: the
+/// copy into a zeroed array became two `memcpy` calls).
 #[inline(always)]
 fn padded_word(x: &[i8]) -> u32 {
-    let mut w = [0i8; 4];
-    for (d, s) in w.iter_mut().zip(x) {
-        *d = *s;
-    }
-    word(&w)
+    let byte = |i: usize| x.get(i).map_or(0, |&b| u32::from(b as u8));
+    byte(0) | byte(1) << 8 | byte(2) << 16 | byte(3) << 24
 }
 
 /// The `2 x 2` dot products `[a0.y0, a0.y1, a1.y0, a1.y1]` (wrapping) over
