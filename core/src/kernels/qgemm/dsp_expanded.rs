@@ -18,6 +18,8 @@ use core::mem::MaybeUninit;
 use super::dsp::expand_pair;
 #[cfg(not(panoloc_arm_dsp))]
 use super::dsp::smlad;
+use super::dsp_small_k::{prepare_pairs, ChannelPair};
+use crate::kernels::requant::OutputStage;
 
 /// Expanded words of `b` per block: 16-byte slots, one per 4 bytes of `k`
 /// and column pair (2.5 KB of stack).
@@ -45,22 +47,173 @@ pub fn drive(
     bias: &[i32],
     emit: &mut dyn FnMut(usize, usize, &[i32]),
 ) -> bool {
+    if bias.len() < n {
+        return false;
+    }
+    let mut sink = Emit {
+        bias,
+        emit,
+        acc: [[[0i32; 2]; NBX / 2]; 2],
+    };
+    run(m, k, n, a, b, &mut sink)
+}
+
+/// `c = stage(bias + a b^T)` (`[m][k]` `a`, `[n][k]` `b`, `[m][n]` `c`,
+/// no residual) through the expanded driver with the fused output stage
+/// of `super::dsp_small_k` (its constants per column pair, each pair's
+/// four outputs requantized from its sums, no call per row), if both
+/// cover the GEMM (`n` even, at most `NBX` columns: the constants' buffer
+/// on the stack); `false`, `c` untouched, otherwise.
+#[inline(never)]
+pub fn drive_plain(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    stage: &OutputStage<'_>,
+    c: &mut [i8],
+) -> bool {
+    let mut buf = [MaybeUninit::<ChannelPair>::uninit(); NBX / 2];
+    let Some((pairs, clamp)) = prepare_pairs(n, stage, &mut buf) else {
+        return false;
+    };
+    if m.checked_mul(n) != Some(c.len()) || !covers(m, k, n, a, b) {
+        return false;
+    }
+    run(m, k, n, a, b, &mut Plain { pairs, clamp, c, n })
+}
+
+/// Where [`run`] puts the sums of each row pair and column pair of a block.
+trait Sink {
+    /// The biases of columns `j` and `j + 1` (`j` even; the second any
+    /// value past `n`), which the sums start from.
+    fn bias(&self, j: usize) -> [i32; 2];
+    /// Column pair `q` of the block at column `j0` of rows `i0` and `i1`
+    /// (the same row for an odd last row): sums `[i0 j, i0 j+1, i1 j, i1
+    /// j+1]` for `j = j0 + 2 q`, the bias included.
+    fn pair(&mut self, i0: usize, i1: usize, j0: usize, q: usize, c: [i32; 4]);
+    /// The row pair `i0`, `i1` is done for the block of columns `j0 .. j1`.
+    fn rows_done(&mut self, i0: usize, i1: usize, j0: usize, j1: usize);
+}
+
+/// [`drive`]'s sink: the sums of a row pair's block, emitted per row.
+struct Emit<'e> {
+    /// The GEMM biases.
+    bias: &'e [i32],
+    /// The caller's output stage.
+    emit: &'e mut dyn FnMut(usize, usize, &[i32]),
+    /// The block's sums of both rows, in column pairs.
+    acc: [[[i32; 2]; NBX / 2]; 2],
+}
+
+impl Sink for Emit<'_> {
+    #[inline(always)]
+    fn bias(&self, j: usize) -> [i32; 2] {
+        [
+            self.bias.get(j).copied().unwrap_or(0),
+            self.bias.get(j + 1).copied().unwrap_or(0),
+        ]
+    }
+
+    #[inline(always)]
+    fn pair(&mut self, _: usize, _: usize, _: usize, q: usize, c: [i32; 4]) {
+        let [acc0, acc1] = &mut self.acc;
+        if let (Some(s0), Some(s1)) = (acc0.get_mut(q), acc1.get_mut(q)) {
+            *s0 = [c[0], c[1]];
+            *s1 = [c[2], c[3]];
+        }
+    }
+
+    #[inline(always)]
+    fn rows_done(&mut self, i0: usize, i1: usize, j0: usize, j1: usize) {
+        let [acc0, acc1] = &self.acc;
+        let (Some(acc0), Some(acc1)) = (
+            acc0.as_flattened().get(..j1 - j0),
+            acc1.as_flattened().get(..j1 - j0),
+        ) else {
+            return;
+        };
+        (self.emit)(i0, j0, acc0);
+        if i1 != i0 {
+            (self.emit)(i1, j0, acc1);
+        }
+    }
+}
+
+/// [`drive_plain`]'s sink: each column pair requantized into `c`.
+struct Plain<'p, 'c> {
+    /// The column pairs' constants.
+    pairs: &'p [ChannelPair],
+    /// Whether the lower clamp is above -128.
+    clamp: bool,
+    /// `[m][n]` outputs.
+    c: &'c mut [i8],
+    /// Columns.
+    n: usize,
+}
+
+impl Sink for Plain<'_, '_> {
+    #[inline(always)]
+    fn bias(&self, j: usize) -> [i32; 2] {
+        self.pairs.get(j / 2).map_or([0; 2], ChannelPair::bias)
+    }
+
+    #[inline(always)]
+    fn pair(&mut self, i0: usize, i1: usize, j0: usize, q: usize, c: [i32; 4]) {
+        let j = j0 + 2 * q;
+        let Some(ch) = self.pairs.get(j / 2) else {
+            return;
+        };
+        let [v00, v01, v10, v11] = ch.requant(c, self.clamp);
+        // Row 1 first: an odd last row (`i1 == i0`) keeps row 0's values,
+        // which are the same.
+        for (i, v) in [(i1, [v10, v11]), (i0, [v00, v01])] {
+            let at = i * self.n + j;
+            if let Some(o) = self.c.get_mut(at..at + 2) {
+                o.copy_from_slice(&v);
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn rows_done(&mut self, _: usize, _: usize, _: usize, _: usize) {}
+}
+
+/// Whether [`run`] can take the shapes: `m >= 2`, `k` within the row
+/// buffer, the operands long enough.
+#[inline(always)]
+fn covers(m: usize, k: usize, n: usize, a: &[i8], b: &[i8]) -> bool {
     let steps = k.div_ceil(4);
     let (Some(a_len), Some(b_len)) = (m.checked_mul(k), n.checked_mul(k)) else {
         return false;
     };
-    if m < 2 || steps == 0 || steps > XQ_SLOTS || a.len() < a_len || b.len() < b_len {
+    m >= 2 && steps != 0 && steps <= XQ_SLOTS && a.len() >= a_len && b.len() >= b_len
+}
+
+/// Column pairs per block for depth `k`.
+#[inline(always)]
+fn fit(k: usize) -> usize {
+    (WQ_SLOTS / k.div_ceil(4).max(1)).min(NBX / 2)
+}
+
+/// The shared loop of [`drive`] and [`drive_plain`]: blocks of column
+/// pairs (their weights expanded once), row pairs (expanded once per
+/// block), the sums of each column pair handed to `sink`. `false`,
+/// nothing handed, if the shapes are not covered or the expansion would
+/// not pay.
+#[inline(always)]
+fn run<S: Sink>(m: usize, k: usize, n: usize, a: &[i8], b: &[i8], sink: &mut S) -> bool {
+    if !covers(m, k, n, a, b) {
         return false;
     }
-    if bias.len() < n {
-        return false;
-    }
+    let steps = k.div_ceil(4);
     // Column pairs per block, and whether the saving (5 instructions per
     // step, row pair and column pair) clearly beats the cost (about 10 per
     // step to expand a column pair once, and a row pair once more per
     // extra block; at 2 rather than 3 times the cost, a 3x3 conv with 16
     // input and 32 output channels over 8 columns took 3 % longer).
-    let fit = (WQ_SLOTS / steps).min(NBX / 2);
+    let fit = fit(k);
     let (pairs, row_pairs) = (n.div_ceil(2), m.div_ceil(2));
     if fit == 0 {
         return false;
@@ -71,7 +224,6 @@ pub fn drive(
     }
     let mut wq_buf = [MaybeUninit::<[u32; 4]>::uninit(); WQ_SLOTS];
     let mut xq_buf = [MaybeUninit::<[u32; 4]>::uninit(); XQ_SLOTS];
-    let mut acc_buf = [[[0i32; 2]; NBX / 2]; 2];
     let mut bias_buf = [[0i32; 2]; NBX / 2];
     let mut q0 = 0;
     while q0 < pairs {
@@ -80,34 +232,18 @@ pub fn drive(
         let Some(wq) = expand_columns(b, k, n, q0..q1, &mut wq_buf) else {
             return true;
         };
-        let Some(col_bias) = bias.get(j0..j1) else {
-            return true;
-        };
-        // The block's biases in pairs (an odd last column's partner 0).
+        // The block's biases in pairs.
         let pair_bias = bias_buf.get_mut(..q1 - q0).unwrap_or(&mut []);
-        for (p, b) in pair_bias.iter_mut().zip(col_bias.chunks(2)) {
-            *p = [
-                b.first().copied().unwrap_or(0),
-                b.get(1).copied().unwrap_or(0),
-            ];
+        for (q, p) in pair_bias.iter_mut().enumerate() {
+            *p = sink.bias(j0 + 2 * q);
         }
         let mut i0 = 0;
         while i0 < m {
             let i1 = if i0 + 1 < m { i0 + 1 } else { i0 };
             let (a0, a1) = (row(a, i0, k), row(a, i1, k));
             let xq = expand_pair(a0, a1, &mut xq_buf);
-            let [acc0, acc1] = &mut acc_buf;
-            block_dots(xq, wq, steps, pair_bias, acc0, acc1);
-            let (Some(acc0), Some(acc1)) = (
-                acc0.as_flattened().get(..j1 - j0),
-                acc1.as_flattened().get(..j1 - j0),
-            ) else {
-                return true;
-            };
-            emit(i0, j0, acc0);
-            if i1 != i0 {
-                emit(i1, j0, acc1);
-            }
+            block_dots(xq, wq, steps, pair_bias, |q, c| sink.pair(i0, i1, j0, q, c));
+            sink.rows_done(i0, i1, j0, j1);
             i0 += 2;
         }
         q0 = q1;
@@ -148,17 +284,16 @@ fn expand_columns<'w>(
 }
 
 /// The sums of the expanded row pair `xq` (`steps` slots) against every
-/// column pair of the expanded block `wq`, the bias added: `acc0[q]` for
-/// row 0 and `acc1[q]` for row 1, pair `q` of the block (`bias` holds the
-/// block's biases in pairs, an odd last column's partner any value).
+/// column pair `q` of the expanded block `wq`, the bias `bias[q]` added,
+/// handed to `sums(q, [row 0 col 0, row 0 col 1, row 1 col 0, row 1 col
+/// 1])`.
 #[inline(always)]
 fn block_dots(
     xq: &[u32],
     wq: &[u32],
     steps: usize,
     bias: &[[i32; 2]],
-    acc0: &mut [[i32; 2]],
-    acc1: &mut [[i32; 2]],
+    mut sums: impl FnMut(usize, [i32; 4]),
 ) {
     let width = 4 * steps;
     let Some(xq) = xq.get(..width) else {
@@ -167,12 +302,10 @@ fn block_dots(
     if steps == 0 {
         return;
     }
-    let sums = acc0.iter_mut().zip(acc1.iter_mut());
-    for (w, (&[b0, b1], (s0, s1))) in wq.chunks_exact(width).zip(bias.iter().zip(sums)) {
+    for (q, (w, &[b0, b1])) in wq.chunks_exact(width).zip(bias).enumerate() {
         let mut c = [b0, b1, b0, b1];
         dots(xq, w, steps, &mut c);
-        *s0 = [c[0], c[1]];
-        *s1 = [c[2], c[3]];
+        sums(q, c);
     }
 }
 
@@ -280,6 +413,118 @@ mod tests {
     use super::*;
     use crate::kernels::test_rng::Rng;
     use std::vec::Vec;
+
+    /// The fused output stage against the scalar reference GEMM: the
+    /// stem's and the 3x3 convs' shapes (one and two blocks), odd `m`, every covered shift,
+    /// extreme multipliers, biases and zero points, with and without a
+    /// lower clamp; and the shapes it declines (odd `n`, too many columns,
+    /// a shift it does not cover).
+    #[test]
+    fn dsp_expanded_plain_matches_reference() {
+        use crate::kernels::qgemm::gemm_i8_reference;
+        use crate::kernels::requant::Requant;
+        let mut rng = Rng(0x0e8a_d5b2);
+        for i in 0..120usize {
+            let (m, k, n) = [
+                (64, 147, 8),
+                (32, 72, 8),
+                (16, 72, 16),
+                (9, 13, 4),
+                (7, 40, 2),
+                (32, 147, 16),
+            ][i % 6];
+            let a = match i % 11 {
+                0 => std::vec![i8::MIN; m * k],
+                _ => rng.i8s(m * k),
+            };
+            let b = match i % 13 {
+                0 => std::vec![i8::MIN; n * k],
+                _ => rng.i8s(n * k),
+            };
+            let bias: Vec<i32> = (0..n)
+                .map(|j| match (i + j) % 6 {
+                    0 => i32::MAX - rng.range(0, 1 << 20),
+                    1 => i32::MIN + rng.range(0, 1 << 20),
+                    _ => rng.range(-(1 << 22), 1 << 22),
+                })
+                .collect();
+            let rq: Vec<Requant> = (0..n)
+                .map(|j| Requant {
+                    multiplier: match (i + j) % 7 {
+                        0 => 0,
+                        1 => i32::MAX,
+                        2 => 1 << 30,
+                        _ => rng.range(1 << 30, i32::MAX),
+                    },
+                    shift: match (i + j) % 5 {
+                        0 => -2,
+                        1 => -22,
+                        _ => rng.range(-22, -2),
+                    },
+                })
+                .collect();
+            let zero_point = match i % 5 {
+                0 => -128,
+                1 => 127,
+                _ => rng.range(-128, 127),
+            };
+            let min = match i % 4 {
+                0 => zero_point as i8,
+                1 => -100,
+                _ => i8::MIN,
+            };
+            let stage = OutputStage {
+                bias: &bias,
+                requant: &rq,
+                zero_point,
+                min,
+                max: i8::MAX,
+            };
+            let mut want = std::vec![0i8; m * n];
+            gemm_i8_reference(m, k, n, &a, &b, &stage, None, &mut want).unwrap();
+            let mut got = std::vec![0i8; m * n];
+            assert!(
+                drive_plain(m, k, n, &a, &b, &stage, &mut got),
+                "{m} {k} {n}"
+            );
+            assert_eq!(got, want, "{m} {k} {n} {i}");
+        }
+        // Declined, `c` untouched.
+        let (a, b) = (rng.i8s(64 * 147), rng.i8s(80 * 147));
+        let bias = [0i32; 80];
+        let rq = [Requant {
+            multiplier: 1 << 30,
+            shift: -5,
+        }; 80];
+        let stage = |n: usize, shift: i32| OutputStage {
+            bias: &bias[..n],
+            requant: if shift == -5 { &rq[..n] } else { &[] },
+            zero_point: 0,
+            min: i8::MIN,
+            max: i8::MAX,
+        };
+        let mut c = std::vec![7i8; 64 * 80];
+        assert!(!drive_plain(
+            64,
+            147,
+            7,
+            &a,
+            &b,
+            &stage(7, -5),
+            &mut c[..64 * 7]
+        ));
+        assert!(!drive_plain(64, 147, 80, &a, &b, &stage(80, -5), &mut c));
+        assert!(!drive_plain(
+            64,
+            147,
+            8,
+            &a,
+            &b,
+            &stage(8, 0),
+            &mut c[..64 * 8]
+        ));
+        assert!(c.iter().all(|&v| v == 7));
+    }
 
     /// The driver (both expansions, blocks of column pairs, odd `m` and
     /// `n`, `k % 4` of 0 to 3) against the scalar reference, and the shapes

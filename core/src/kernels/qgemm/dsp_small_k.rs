@@ -175,6 +175,109 @@ impl<'t> Prepared<'t> {
     }
 }
 
+/// The column pairs' constants of `stage` for `n` columns in `buf`, and
+/// whether its lower clamp is above -128, for the other kernels that
+/// requantize as [`row_pair`] does (`super::dsp_expanded`); `None` if `n`
+/// is odd, zero or above `2 buf.len()`, or the stage is not covered (as
+/// for [`Prepared::new`]).
+#[inline(always)]
+pub(super) fn prepare_pairs<'t>(
+    n: usize,
+    stage: &OutputStage<'_>,
+    buf: &'t mut [MaybeUninit<ChannelPair>],
+) -> Option<(&'t [ChannelPair], bool)> {
+    let (z, lo) = (stage.zero_point, stage.min);
+    if n == 0
+        || !n.is_multiple_of(2)
+        || n / 2 > buf.len()
+        || stage.max != i8::MAX
+        || stage.requant.len() != n
+        || stage.bias.len() != n
+        || !(-128..=127).contains(&z)
+    {
+        return None;
+    }
+    let lo4 = u32::from_ne_bytes([lo as u8; 4]);
+    let (rq, _) = stage.requant.as_chunks::<2>();
+    let (bias, _) = stage.bias.as_chunks::<2>();
+    let pairs = fill_uninit(
+        buf,
+        rq.iter()
+            .zip(bias)
+            .map_while(|(r, b)| ChannelPair::new(r, b, z, lo4)),
+    );
+    (pairs.len() == n / 2).then_some((pairs, lo != i8::MIN))
+}
+
+impl ChannelPair {
+    /// The GEMM biases of both channels.
+    #[inline(always)]
+    pub(super) fn bias(&self) -> [i32; 2] {
+        self.bias
+    }
+
+    /// The outputs `[row 0 col 0, row 0 col 1, row 1 col 0, row 1 col 1]`
+    /// of the sums `c` (in that order, the biases included), as
+    /// [`row_pair`] requantizes them (see the module doc): 6 instructions
+    /// per output, then the lower clamp when `clamp`.
+    #[inline(always)]
+    pub(super) fn requant(&self, c: [i32; 4], clamp: bool) -> [i8; 4] {
+        let [s0, s1] = self.stage;
+        let v = [
+            out_stage(c[0], s0),
+            out_stage(c[1], s1),
+            out_stage(c[2], s0),
+            out_stage(c[3], s1),
+        ];
+        let lo = self.lo4 as u8 as i8;
+        if clamp {
+            v.map(|x| x.max(i32::from(lo)) as i8)
+        } else {
+            v.map(|x| x as i8)
+        }
+    }
+}
+
+/// The output stage of [`row_pair`] for accumulator `acc` and a channel's
+/// `[high, multiplier, shift]`: a value in `-128 ..= 127` (`AND`, `ORR`,
+/// `ADD`, `SMLAL`, `ASR`, `SSAT`).
+#[cfg(panoloc_arm_dsp)]
+#[inline(always)]
+fn out_stage(acc: i32, [high, multiplier, shift]: [i32; 3]) -> i32 {
+    let v: i32;
+    // SAFETY: register-only instructions of ARMv7E-M (`SMLAL`, `SSAT`);
+    // they write only the named registers and the flags (`SSAT` may set
+    // Q), no memory.
+    unsafe {
+        core::arch::asm!(
+            "and {t}, {c}, #0x80000000",
+            "orr {t}, {t}, #0x40000000",
+            "add {u}, {h}, {c}, asr #31",
+            "smlal {t}, {u}, {c}, {m}",
+            "asr {u}, {u}, {s}",
+            "ssat {u}, #8, {u}",
+            c = in(reg) acc,
+            h = in(reg) high,
+            m = in(reg) multiplier,
+            s = in(reg) shift,
+            t = out(reg) _,
+            u = out(reg) v,
+            options(pure, nomem, nostack),
+        );
+    }
+    v
+}
+
+/// Host model of [`out_stage`] (`SMLAL` modulo 2^64, `SSAT #8`).
+#[cfg(not(panoloc_arm_dsp))]
+fn out_stage(acc: i32, [high, multiplier, shift]: [i32; 3]) -> i32 {
+    let lo = (acc as u32 & 0x8000_0000) | 0x4000_0000;
+    let hi = high.wrapping_add(acc >> 31);
+    let init = (i64::from(hi) << 32) | i64::from(lo);
+    let sum = init.wrapping_add(i64::from(acc) * i64::from(multiplier));
+    (((sum >> 32) as i32) >> (shift & 31)).clamp(-128, 127)
+}
+
 /// The cheap tests of [`Prepared::new`]: `k`, `n`, the upper clamp and the
 /// lengths.
 #[inline(always)]

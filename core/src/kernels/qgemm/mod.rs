@@ -407,6 +407,11 @@ unsafe fn run<
                 if dsp_small_k::gemm_plain(m, k, n, a, b, stage, &mut *c) {
                     return;
                 }
+                // Both operands expanded and that kernel's output stage,
+                // when they cover the GEMM (the stem, the first 3x3 convs).
+                if dsp_expanded::drive_plain(m, k, n, a, b, stage, &mut *c) {
+                    return;
+                }
                 let mut buf = dsp_requant::channels();
                 if let Some(table) = dsp_requant::PlainTable::new(stage.requant, &mut buf) {
                     // SAFETY: the caller guarantees `K`'s features.
