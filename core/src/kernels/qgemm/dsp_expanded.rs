@@ -25,8 +25,9 @@ use crate::kernels::requant::OutputStage;
 /// and column pair (2.5 KB of stack).
 const WQ_SLOTS: usize = 160;
 /// Expanded words of a row pair: 16-byte slots, so `k <= 4 * XQ_SLOTS`
-/// (1.25 KB of stack).
-const XQ_SLOTS: usize = 80;
+/// (640 B of stack; a deeper `k` leaves at most 3 column pairs per block,
+/// which the expansion does not pay for anyway).
+const XQ_SLOTS: usize = 40;
 /// Columns per block at most (the accumulators, `2 * NBX` `i32`s).
 const NBX: usize = 32;
 
@@ -542,10 +543,10 @@ mod tests {
             (9, 13, 5),
             (7, 2, 3),
             (33, 1, 1),
-            (8, 320, 4),
+            (8, 160, 4),
             (40, 41, 130),
             (2, 147, 8),
-            (8, 321, 8),
+            (8, 161, 8),
             (1, 8, 8),
         ] {
             let a = rng.i8s(m * k);
@@ -583,7 +584,7 @@ mod tests {
         let (a, b, bias) = (rng.i8s(64 * 400), rng.i8s(16 * 400), [0i32; 16]);
         let mut none = |_: usize, _: usize, _: &[i32]| panic!("emitted");
         assert!(!drive(1, 147, 8, &a, &b, &bias, &mut none));
-        assert!(!drive(64, 321, 8, &a, &b, &bias, &mut none));
+        assert!(!drive(64, 161, 8, &a, &b, &bias, &mut none));
         assert!(!drive(64, 147, 8, &a[..100], &b, &bias, &mut none));
         assert!(!drive(64, 147, 8, &a, &b, &bias[..7], &mut none));
     }
