@@ -99,8 +99,8 @@ fn gather<const C: usize>(
 
 /// [`gather_patches_i8_fixed`] for `c == 3` (a stem over RGB): each tap
 /// copied as one unaligned word, its fourth byte overwritten by the next
-/// tap (the last tap of a patch row as 3 bytes): 9 instructions per tap
-/// instead of 12. The last pixel of `src`, whose word would pass its end,
+/// tap (the patch's last tap as 3 bytes): 9 instructions per tap instead
+/// of 12. The last pixel of `src`, whose word would pass its end,
 /// is copied a byte at a time. On ARMv7E-M (and in host tests, with a
 /// model of its loop) only: the word copies need unaligned accesses.
 #[cfg(any(panoloc_arm_dsp, test))]
@@ -124,57 +124,59 @@ fn gather3(
     if Some(patch.len()) != out_w.checked_mul(row_len) {
         return Err(Error::BadGraph);
     }
-    let Some(row_nz) = core::num::NonZeroUsize::new(row_len) else {
-        return Err(Error::BadGraph);
-    };
     let [f0, f1, f2] = fill;
     let fill_word = u32::from_le_bytes([f0 as u8, f1 as u8, f2 as u8, 0]);
     // Pixels whose word `src[3 i .. 3 i + 4]` is inside `src` (fewer than
     // `OUTSIDE`, as in `gather`).
     let words = (src.len().saturating_sub(1) / 3).min(OUTSIDE as usize);
     let pixels = src.len() / 3;
-    for (wo, row) in rows_mut(patch, row_nz).enumerate().take(out_w) {
-        if row.len() != row_len {
-            return Err(Error::BadGraph);
-        }
-        // The taps but the last, a word each: tap `t`'s word, bytes `3 t ..
-        // 3 t + 4` of the row, ends inside it (`t < taps - 1`), in runs of
-        // [`word_run`] between the taps it leaves (the fill, the last
-        // pixel or a bad index).
+    for wo in 0..out_w {
+        // Every tap a word, in runs of [`word_run`] between the taps it
+        // leaves (the fill, the last pixel or a bad index): tap `t`'s word,
+        // bytes `3 t .. 3 t + 4` of the patch row, ends inside the patch
+        // (inside the next row for the last tap, whose fourth byte that
+        // row's first tap overwrites), except for the last tap of the last
+        // row, copied as 3 bytes.
+        let last_row = wo + 1 == out_w;
         let mut run = WordRun {
             at: wo,
-            dst: 0,
-            left: taps - 1,
+            dst: wo * row_len,
+            left: if last_row { taps - 1 } else { taps },
         };
         while run.left > 0 {
-            // SAFETY: `run.at = wo + t out_w` and `run.dst = 3 t` for the
-            // next tap `t`, with `run.left = taps - 1 - t` taps after it
-            // but the last: every index read is inside `idx` (`wo + t
-            // out_w < taps out_w = idx.len()`), every word written inside
-            // `row` (`3 t + 4 <= 3 (taps - 1) + 1 <= row.len()`), every
-            // word read inside `src` (`i < words`).
-            let Some(i) = (unsafe { word_run(&mut run, idx, out_w, src, words, row) }) else {
+            // SAFETY: `run.at = wo + t out_w` and `run.dst = wo row_len + 3
+            // t` for the next tap `t`, with `run.left` taps from it on, `t +
+            // run.left <= taps` (`taps - 1` in the last row): every index
+            // read is inside `idx` (`wo + t out_w < taps out_w =
+            // idx.len()`), every word written inside `patch` (it ends at
+            // `wo row_len + 3 t + 4 <= (wo + 1) row_len + 1 <= out_w
+            // row_len = patch.len()` in a row but the last, `wo + 1 <
+            // out_w`; at `(wo + 1) row_len - 2` at most in the last, `t <=
+            // taps - 2`), every word read inside `src` (`i < words`).
+            let Some(i) = (unsafe { word_run(&mut run, idx, out_w, src, words, patch) }) else {
                 break;
             };
             let v = match i {
                 OUTSIDE => fill_word,
                 i => edge_word(src, i as usize, pixels)?,
             };
-            let cell = row.get_mut(run.dst..run.dst + 3).unwrap_or(&mut []);
+            let cell = patch.get_mut(run.dst..run.dst + 3).unwrap_or(&mut []);
             for (d, s) in cell.iter_mut().zip(v.to_le_bytes()) {
                 *d = s as i8;
             }
             (run.at, run.dst, run.left) = (run.at + out_w, run.dst + 3, run.left - 1);
         }
-        // The last tap: `wo + (taps - 1) out_w < idx.len()`.
-        let i = *idx.get(wo + (taps - 1) * out_w).ok_or(Error::BadGraph)?;
+    }
+    // The last tap of the last row: `(out_w - 1) + (taps - 1) out_w <
+    // idx.len()`.
+    if let Some(&i) = idx.last() {
         let v = match src.get(3 * i as usize..).and_then(|p| p.first_chunk::<3>()) {
             Some(&[a, b, c]) if i != OUTSIDE => [a, b, c],
             _ if i == OUTSIDE => fill,
             _ => return Err(Error::BadGraph),
         };
-        let tail = row.get_mut(row_len - 3..).unwrap_or(&mut []);
-        for (d, s) in tail.iter_mut().zip(v) {
+        let tail = patch.len().saturating_sub(3);
+        for (d, s) in patch.get_mut(tail..).unwrap_or(&mut []).iter_mut().zip(v) {
             *d = s;
         }
     }
@@ -182,20 +184,20 @@ fn gather3(
 }
 
 /// Where [`gather3`]'s copy of a patch row stands: the next tap's entry
-/// `at` of `idx` and byte `dst` of the row, and the taps `left` to copy
-/// before the row's last.
+/// `at` of `idx` and byte `dst` of the patch, and the taps `left` to copy
+/// as words.
 #[cfg(any(panoloc_arm_dsp, test))]
 struct WordRun {
     /// Entry of `idx` of the next tap.
     at: usize,
-    /// Byte of the patch row of the next tap.
+    /// Byte of the patch of the next tap.
     dst: usize,
-    /// Taps to copy before the row's last.
+    /// Taps to copy as words.
     left: usize,
 }
 
 /// Copies `run.left` taps as words (tap index `idx[run.at]`, then `out_w`
-/// entries on; `src` word `3 i` to `row` byte `run.dst`, then 3 bytes on)
+/// entries on; `src` word `3 i` to `patch` byte `run.dst`, then 3 bytes on)
 /// while their index is below `words`, and returns `None` when all are
 /// done, else the index of the tap it stopped at (`run` at that tap,
 /// nothing of it written): one loop of inline assembly, 9 instructions per
@@ -203,7 +205,7 @@ struct WordRun {
 ///
 /// # Safety
 /// For each of the `run.left` taps `t` from `run`: `run.at + t out_w <
-/// idx.len()` and `run.dst + 3 t + 4 <= row.len()`; `3 words < src.len()`.
+/// idx.len()` and `run.dst + 3 t + 4 <= patch.len()`; `3 words < src.len()`.
 #[cfg(panoloc_arm_dsp)]
 #[inline(always)]
 unsafe fn word_run(
@@ -212,16 +214,16 @@ unsafe fn word_run(
     out_w: usize,
     src: &[i8],
     words: usize,
-    row: &mut [i8],
+    patch: &mut [i8],
 ) -> Option<u32> {
     debug_assert!(run.left >= 1 && run.at + (run.left - 1) * out_w < idx.len());
-    debug_assert!(run.dst + 3 * run.left < row.len() && 3 * words < src.len());
+    debug_assert!(run.dst + 3 * run.left < patch.len() && 3 * words < src.len());
     let (ip, dst, left, i): (*const u32, *mut i8, usize, u32);
     // SAFETY: the loop reads `idx[run.at + t out_w]` and, for an index `i
     // < words`, the word at `3 i` of `src`, and writes the word at
-    // `run.dst + 3 t` of `row`, for `t < run.left` (the caller's bounds);
+    // `run.dst + 3 t` of `patch`, for `t < run.left` (the caller's bounds);
     // `run.left >= 1` (the caller loops while it is), so the count-down
-    // ends. Only registers, the flags and those words of `row` are written.
+    // ends. Only registers, the flags and those words of `patch` are written.
     unsafe {
         core::arch::asm!(
             "2:",
@@ -236,7 +238,7 @@ unsafe fn word_run(
             "bne 2b",
             "3:",
             ip = inout(reg) idx.as_ptr().add(run.at) => ip,
-            dst = inout(reg) row.as_mut_ptr().add(run.dst) => dst,
+            dst = inout(reg) patch.as_mut_ptr().add(run.dst) => dst,
             n = inout(reg) run.left => left,
             i = out(reg) i,
             t = out(reg) _,
@@ -268,7 +270,7 @@ unsafe fn word_run(
     out_w: usize,
     src: &[i8],
     words: usize,
-    row: &mut [i8],
+    patch: &mut [i8],
 ) -> Option<u32> {
     while run.left > 0 {
         let i = idx[run.at];
@@ -276,14 +278,14 @@ unsafe fn word_run(
             return Some(i);
         }
         let w = &src[3 * i as usize..][..4];
-        row[run.dst..run.dst + 4].copy_from_slice(w);
+        patch[run.dst..run.dst + 4].copy_from_slice(w);
         (run.at, run.dst, run.left) = (run.at + out_w, run.dst + 3, run.left - 1);
     }
     None
 }
 
 /// Pixel `i` of the `pixels` in `src` as a word (the fourth byte 0), a
-/// byte at a time ([`gather3`]'s last tap of a row, and the last pixel),
+/// byte at a time ([`gather3`]'s last pixel, whose word passes the end),
 /// or [`Error::BadGraph`] past them.
 #[cfg(any(panoloc_arm_dsp, test))]
 #[inline(never)]
