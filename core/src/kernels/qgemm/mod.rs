@@ -407,6 +407,11 @@ unsafe fn run<
                 if dsp_small_k::gemm_plain(m, k, n, a, b, stage, &mut *c) {
                     return;
                 }
+                // Both operands expanded and that kernel's output stage,
+                // when they cover the GEMM (the stem, the first 3x3 convs).
+                if dsp_expanded::drive_plain(m, k, n, a, b, stage, &mut *c) {
+                    return;
+                }
                 let mut buf = dsp_requant::channels();
                 if let Some(table) = dsp_requant::PlainTable::new(stage.requant, &mut buf) {
                     // SAFETY: the caller guarantees `K`'s features.
@@ -815,6 +820,11 @@ unsafe fn drive<K: MicroKernel, const MR: usize, const NR: usize, const NR1: usi
     // ARMv7E-M: the DSP kernel's own driver (row pairs expanded once).
     #[cfg(panoloc_arm_dsp)]
     if m >= 2 {
+        // Both operands expanded when the weights' blocks fit its buffer,
+        // else the row pairs only.
+        if dsp_expanded::drive(m, k, n, a, b, bias, &mut emit) {
+            return;
+        }
         dsp::drive_row_pairs(m, k, n, a, b, bias, &mut emit);
         return;
     }
@@ -920,6 +930,8 @@ unsafe fn drive_rows<K: MicroKernel, const NR1: usize>(
 
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp;
+#[cfg(any(panoloc_arm_dsp, test))]
+mod dsp_expanded;
 #[cfg(any(panoloc_arm_dsp, test))]
 mod dsp_requant;
 #[cfg(any(panoloc_arm_dsp, test))]
