@@ -6,7 +6,9 @@
 //! is only loads and `SMLAD`: per 4 bytes and `2 x 2` outputs 4 `LDRD` and
 //! 8 `SMLAD` with 2 of loop (14 instructions, 0.875 per MAC, against 19).
 //! A partial last word is zero padded on both sides, so `k % 4` needs no
-//! scalar tail. Same contract and results as `drive_row_pairs` (see
+//! scalar tail. The plain and residual output stages requantize each
+//! column pair's four outputs from its sums ([`drive_plain`],
+//! [`drive_residual`]). Same contract and results as `drive_row_pairs` (see
 //! [`super::dsp`] for the arithmetic); host test builds run a Rust model of
 //! the assembly loop.
 
@@ -18,8 +20,9 @@ use core::mem::MaybeUninit;
 use super::dsp::expand_pair;
 #[cfg(not(panoloc_arm_dsp))]
 use super::dsp::smlad;
+use super::dsp_requant::{ResidualChannel, ResidualTable};
 use super::dsp_small_k::{prepare_pairs, ChannelPair};
-use crate::kernels::requant::OutputStage;
+use crate::kernels::requant::{OutputStage, Residual};
 
 /// Expanded words of `b` per block: 16-byte slots, one per 4 bytes of `k`
 /// and column pair (2.5 KB of stack).
@@ -56,7 +59,10 @@ pub fn drive(
         emit,
         acc: [[[0i32; 2]; NBX / 2]; 2],
     };
-    run(m, k, n, a, b, &mut sink)
+    let Some(fit) = plan(m, k, n, a, b) else {
+        return false;
+    };
+    run(fit, m, k, n, a, b, &mut sink)
 }
 
 /// `c = stage(bias + a b^T)` (`[m][k]` `a`, `[n][k]` `b`, `[m][n]` `c`,
@@ -76,13 +82,73 @@ pub fn drive_plain(
     c: &mut [i8],
 ) -> bool {
     let mut buf = [MaybeUninit::<ChannelPair>::uninit(); NBX / 2];
+    let fit = match plan(m, k, n, a, b) {
+        Some(fit) if m.checked_mul(n) == Some(c.len()) => fit,
+        _ => return false,
+    };
     let Some((pairs, clamp)) = prepare_pairs(n, stage, &mut buf) else {
         return false;
     };
-    if m.checked_mul(n) != Some(c.len()) || !covers(m, k, n, a, b) {
+    run(fit, m, k, n, a, b, &mut Plain { pairs, clamp, c, n })
+}
+
+/// `c = residual_stage(bias + a b^T)` (as [`drive_plain`], with the
+/// residual `res`, `[m][n]`) through the expanded driver, each column
+/// pair's four outputs requantized from its sums by
+/// [`ResidualTable::quad`] (no call per row), if both cover the GEMM (`n`
+/// even, at most `NBX` columns, upper clamp 127, no accumulator that may
+/// overflow the table's shift); `false`, `c` untouched, otherwise.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+pub fn drive_residual(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    stage: &OutputStage<'_>,
+    res: &Residual<'_>,
+    c: &mut [i8],
+) -> bool {
+    let mut buf = [MaybeUninit::<ResidualChannel>::uninit(); NBX];
+    let fit = match plan(m, k, n, a, b) {
+        Some(fit) if n.is_multiple_of(2) && n <= NBX && stage.max == i8::MAX => fit,
+        _ => return false,
+    };
+    if stage.bias.len() != n {
         return false;
     }
-    run(m, k, n, a, b, &mut Plain { pairs, clamp, c, n })
+    let Some(table) = ResidualTable::new(
+        stage.requant,
+        stage.bias,
+        k,
+        res,
+        stage.zero_point,
+        &mut buf,
+    ) else {
+        return false;
+    };
+    let len = m.checked_mul(n);
+    if table.checks() || len != Some(c.len()) || len != Some(res.values.len()) {
+        return false;
+    }
+    let sink = &mut WithResidual {
+        table,
+        bias: stage.bias,
+        min: stage.min,
+        res: res.values,
+        c,
+        n,
+    };
+    run(fit, m, k, n, a, b, sink)
+}
+
+/// A quick test of the shapes [`drive_plain`] and [`drive_residual`] may
+/// take (`k` within the row buffer, at most `NBX` columns), for their
+/// callers to skip the call otherwise.
+#[inline(always)]
+pub fn may_take(k: usize, n: usize) -> bool {
+    k <= 4 * XQ_SLOTS && n <= NBX
 }
 
 /// Where [`run`] puts the sums of each row pair and column pair of a block.
@@ -167,10 +233,68 @@ impl Sink for Plain<'_, '_> {
             return;
         };
         let [v00, v01, v10, v11] = ch.requant(c, self.clamp);
+        // `c` in pairs of columns (`n` even): one bounds test per store.
+        let (c, _) = self.c.as_chunks_mut::<2>();
+        let half = self.n / 2;
         // Row 1 first: an odd last row (`i1 == i0`) keeps row 0's values,
         // which are the same.
         for (i, v) in [(i1, [v10, v11]), (i0, [v00, v01])] {
-            let at = i * self.n + j;
+            if let Some(o) = c.get_mut(i * half + j / 2) {
+                *o = v;
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn rows_done(&mut self, _: usize, _: usize, _: usize, _: usize) {}
+}
+
+/// [`drive_residual`]'s sink: each column pair requantized into `c` with
+/// its residual values.
+struct WithResidual<'t, 'c> {
+    /// The requantizations' constants.
+    table: ResidualTable<'t>,
+    /// The GEMM biases.
+    bias: &'t [i32],
+    /// The lower clamp.
+    min: i8,
+    /// `[m][n]` residual values.
+    res: &'t [i8],
+    /// `[m][n]` outputs.
+    c: &'c mut [i8],
+    /// Columns.
+    n: usize,
+}
+
+impl Sink for WithResidual<'_, '_> {
+    #[inline(always)]
+    fn bias(&self, j: usize) -> [i32; 2] {
+        [
+            self.bias.get(j).copied().unwrap_or(0),
+            self.bias.get(j + 1).copied().unwrap_or(0),
+        ]
+    }
+
+    #[inline(always)]
+    fn pair(&mut self, i0: usize, i1: usize, j0: usize, q: usize, c: [i32; 4]) {
+        let j = j0 + 2 * q;
+        let (at0, at1) = (i0 * self.n + j, i1 * self.n + j);
+        let (Some(&r0), Some(&r1)) = (
+            self.res
+                .get(at0..at0 + 2)
+                .and_then(|r| r.first_chunk::<2>()),
+            self.res
+                .get(at1..at1 + 2)
+                .and_then(|r| r.first_chunk::<2>()),
+        ) else {
+            return;
+        };
+        let Some([v00, v01, v10, v11]) = self.table.quad(j, c, [r0, r1], self.min) else {
+            return;
+        };
+        // Row 1 first: an odd last row (`i1 == i0`) keeps row 0's values,
+        // which are the same.
+        for (at, v) in [(at1, [v10, v11]), (at0, [v00, v01])] {
             if let Some(o) = self.c.get_mut(at..at + 2) {
                 o.copy_from_slice(&v);
             }
@@ -192,37 +316,45 @@ fn covers(m: usize, k: usize, n: usize, a: &[i8], b: &[i8]) -> bool {
     m >= 2 && steps != 0 && steps <= XQ_SLOTS && a.len() >= a_len && b.len() >= b_len
 }
 
+/// The column pairs per block if [`run`] takes the shapes: [`covers`]
+/// them, and the saving of the expansion (5 instructions per step, row
+/// pair and column pair) clearly beats its cost (about 10 per step to
+/// expand a column pair once, and a row pair once more per extra block;
+/// at 2 rather than 3 times the cost, a 3x3 conv with 16 input and 32
+/// output channels over 8 columns took 3 % longer); `None` otherwise.
+#[inline(always)]
+fn plan(m: usize, k: usize, n: usize, a: &[i8], b: &[i8]) -> Option<usize> {
+    let fit = fit(k);
+    if !covers(m, k, n, a, b) || fit == 0 {
+        return None;
+    }
+    let (pairs, row_pairs) = (n.div_ceil(2), m.div_ceil(2));
+    let blocks = pairs.div_ceil(fit);
+    (row_pairs * pairs > 3 * ((blocks - 1) * row_pairs + pairs)).then_some(fit)
+}
+
 /// Column pairs per block for depth `k`.
 #[inline(always)]
 fn fit(k: usize) -> usize {
     (WQ_SLOTS / k.div_ceil(4).max(1)).min(NBX / 2)
 }
 
-/// The shared loop of [`drive`] and [`drive_plain`]: blocks of column
-/// pairs (their weights expanded once), row pairs (expanded once per
-/// block), the sums of each column pair handed to `sink`. `false`,
-/// nothing handed, if the shapes are not covered or the expansion would
-/// not pay.
+/// The shared loop of [`drive`], [`drive_plain`] and [`drive_residual`]:
+/// blocks of `fit` column pairs (from [`plan`], which took the shapes;
+/// their weights expanded once), row pairs (expanded once per block),
+/// the sums of each column pair handed to `sink`. Returns `true`.
 #[inline(always)]
-fn run<S: Sink>(m: usize, k: usize, n: usize, a: &[i8], b: &[i8], sink: &mut S) -> bool {
-    if !covers(m, k, n, a, b) {
-        return false;
-    }
+fn run<S: Sink>(
+    fit: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[i8],
+    b: &[i8],
+    sink: &mut S,
+) -> bool {
     let steps = k.div_ceil(4);
-    // Column pairs per block, and whether the saving (5 instructions per
-    // step, row pair and column pair) clearly beats the cost (about 10 per
-    // step to expand a column pair once, and a row pair once more per
-    // extra block; at 2 rather than 3 times the cost, a 3x3 conv with 16
-    // input and 32 output channels over 8 columns took 3 % longer).
-    let fit = fit(k);
-    let (pairs, row_pairs) = (n.div_ceil(2), m.div_ceil(2));
-    if fit == 0 {
-        return false;
-    }
-    let blocks = pairs.div_ceil(fit);
-    if row_pairs * pairs <= 3 * ((blocks - 1) * row_pairs + pairs) {
-        return false;
-    }
+    let pairs = n.div_ceil(2);
     let mut wq_buf = [MaybeUninit::<[u32; 4]>::uninit(); WQ_SLOTS];
     let mut xq_buf = [MaybeUninit::<[u32; 4]>::uninit(); XQ_SLOTS];
     let mut bias_buf = [[0i32; 2]; NBX / 2];
@@ -303,7 +435,9 @@ fn block_dots(
     if steps == 0 {
         return;
     }
-    for (q, (w, &[b0, b1])) in wq.chunks_exact(width).zip(bias).enumerate() {
+    // (`max`: a chunk size the compiler sees is not 0, as `4 * steps` may
+    // wrap as far as it knows.)
+    for (q, (w, &[b0, b1])) in wq.chunks_exact(width.max(1)).zip(bias).enumerate() {
         let mut c = [b0, b1, b0, b1];
         dots(xq, w, steps, &mut c);
         sums(q, c);
@@ -524,6 +658,111 @@ mod tests {
             &stage(8, 0),
             &mut c[..64 * 8]
         ));
+        assert!(c.iter().all(|&v| v == 7));
+    }
+
+    /// The residual output stage against the scalar reference GEMM: the
+    /// first 3x3 convs' shapes, odd `m`, residual shifts and zero points
+    /// at their ends, with and without a lower clamp; and the shapes it
+    /// declines (odd `n`, an accumulator that may overflow the shift).
+    #[test]
+    fn dsp_expanded_residual_matches_reference() {
+        use crate::kernels::qgemm::gemm_i8_reference;
+        use crate::kernels::requant::Requant;
+        let mut rng = Rng(0x0e8a_d5b3);
+        let mut covered = 0;
+        for i in 0..120usize {
+            let (m, k, n) = [(32, 72, 8), (16, 144, 16), (9, 13, 4), (7, 40, 2)][i % 4];
+            let a = match i % 11 {
+                0 => std::vec![i8::MIN; m * k],
+                _ => rng.i8s(m * k),
+            };
+            let b = rng.i8s(n * k);
+            let bias: Vec<i32> = (0..n).map(|_| rng.range(-(1 << 16), 1 << 16)).collect();
+            let rq: Vec<Requant> = (0..n)
+                .map(|j| Requant {
+                    multiplier: match (i + j) % 4 {
+                        0 => 0,
+                        1 => i32::MAX,
+                        _ => rng.range(1 << 30, i32::MAX),
+                    },
+                    shift: rng.range(-17, -6),
+                })
+                .collect();
+            let res = Residual {
+                values: &rng.i8s(m * n),
+                zero_point: [-128, 127, 3][i % 3],
+                requant: Requant {
+                    multiplier: rng.range(1 << 30, i32::MAX),
+                    shift: [-17, 3, -1][i % 3],
+                },
+            };
+            let zero_point = rng.range(-128, 127);
+            let min = if i % 2 == 0 {
+                zero_point as i8
+            } else {
+                i8::MIN
+            };
+            let stage = OutputStage {
+                bias: &bias,
+                requant: &rq,
+                zero_point,
+                min,
+                max: i8::MAX,
+            };
+            let mut want = std::vec![0i8; m * n];
+            let r = || Residual { ..res };
+            gemm_i8_reference(m, k, n, &a, &b, &stage, Some(r()), &mut want).unwrap();
+            let mut got = std::vec![7i8; m * n];
+            if drive_residual(m, k, n, &a, &b, &stage, &res, &mut got) {
+                covered += 1;
+                assert_eq!(got, want, "{m} {k} {n} {i}");
+            } else {
+                assert!(got.iter().all(|&v| v == 7), "{m} {k} {n} {i}");
+            }
+        }
+        assert!(covered >= 60, "{covered}");
+        // Declined: odd `n`; a bias that may overflow the shift.
+        let (a, b) = (rng.i8s(32 * 72), rng.i8s(8 * 72));
+        let values = rng.i8s(32 * 8);
+        let res = Residual {
+            values: &values,
+            zero_point: 0,
+            requant: Requant {
+                multiplier: 1 << 30,
+                shift: -1,
+            },
+        };
+        let rq = [Requant {
+            multiplier: 1 << 30,
+            shift: -5,
+        }; 8];
+        let (bias, big) = ([0i32; 8], [0, 0, 0, i32::MAX, 0, 0, 0, 0]);
+        let mut stage = OutputStage {
+            bias: &bias[..7],
+            requant: &rq[..7],
+            zero_point: 0,
+            min: i8::MIN,
+            max: i8::MAX,
+        };
+        let mut c = std::vec![7i8; 32 * 8];
+        let res7 = Residual {
+            values: &values[..32 * 7],
+            ..res
+        };
+        assert!(!drive_residual(
+            32,
+            72,
+            7,
+            &a,
+            &b,
+            &stage,
+            &res7,
+            &mut c[..32 * 7]
+        ));
+        stage.bias = &big;
+        stage.requant = &rq;
+        assert!(!drive_residual(32, 72, 8, &a, &b, &stage, &res, &mut c));
         assert!(c.iter().all(|&v| v == 7));
     }
 

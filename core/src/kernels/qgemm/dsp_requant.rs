@@ -162,17 +162,18 @@ impl<'a> ResidualTable<'a> {
     /// zero point, or `None` if there are more than [`TABLE_CHANNELS`]
     /// channels, a requantization is invalid, a channel's multiplier is in
     /// `1 .. 2^30` or its shift outside `-17 ..= 14`, or the residual's
-    /// shift is outside `-17 ..= 3`. The channels go to `buf`.
+    /// shift is outside `-17 ..= 3`. The channels go to `buf` (at most
+    /// its length).
     pub fn new(
         rq: &[Requant],
         bias: &[i32],
         k: usize,
         res: &Residual<'_>,
         zero_point: i32,
-        buf: &'a mut Channels<ResidualChannel>,
+        buf: &'a mut [MaybeUninit<ResidualChannel>],
     ) -> Option<Self> {
         let rr = res.requant;
-        if rq.len() > TABLE_CHANNELS
+        if rq.len() > buf.len().min(TABLE_CHANNELS)
             || bias.len() != rq.len()
             || !rr.is_valid()
             || !(-17..=3).contains(&rr.shift)
@@ -216,6 +217,45 @@ impl<'a> ResidualTable<'a> {
         })
     }
 
+    /// Whether an accumulator may overflow its left shift (then only
+    /// [`Self::row`] covers the table).
+    #[inline(always)]
+    pub fn checks(&self) -> bool {
+        self.check
+    }
+
+    /// The outputs `[row 0 col j, row 0 col j+1, row 1 col j, row 1 col
+    /// j+1]` of the sums `acc` (that order) and residual values `res`
+    /// (`[row 0, row 1]`, columns `j` and `j + 1`), clamped to `min ..=
+    /// 127`, as [`Self::row`] computes them; `None` past the table. For a
+    /// table that does not [`Self::checks`].
+    #[inline(always)]
+    pub fn quad(&self, j: usize, acc: [i32; 4], res: [[i8; 2]; 2], min: i8) -> Option<[i8; 4]> {
+        let (Some(&c0), Some(&c1)) = (self.channels.get(j), self.channels.get(j + 1)) else {
+            return None;
+        };
+        let t = self.terms();
+        let one =
+            |x: i32, r: i8, c: ResidualChannel| t.value::<false>(x, r, c).max(i32::from(min)) as i8;
+        Some([
+            one(acc[0], res[0][0], c0),
+            one(acc[1], res[0][1], c1),
+            one(acc[2], res[1][0], c0),
+            one(acc[3], res[1][1], c1),
+        ])
+    }
+
+    /// The residual term's constants, and `round`.
+    #[inline(always)]
+    fn terms(&self) -> Terms {
+        Terms {
+            l2: self.res_shift & 31,
+            off2: self.res_offset,
+            m2: self.res_multiplier,
+            round: self.round,
+        }
+    }
+
     /// The residual output stage over a row: `out[jj]` for `acc[jj]`,
     /// channel `j0 + jj` and residual value `res[jj]`, clamped to `min ..=
     /// max`, bit-identical to [`crate::kernels::requant`]'s
@@ -242,26 +282,42 @@ impl<'a> ResidualTable<'a> {
         max: i8,
     ) {
         let channels = self.channels.get(j0..).unwrap_or(&[]);
-        let (lo, hi) = (i32::from(min), i32::from(max));
-        let (l2, off2, m2, round) = (
-            self.res_shift & 31,
-            self.res_offset,
-            self.res_multiplier,
-            self.round,
-        );
-        for (((o, &x), &r), c) in out.iter_mut().zip(acc).zip(res).zip(channels) {
-            let l = c.shift & 31;
-            let y = x.wrapping_shl(l);
-            let t1 = if CHECK && (y >> l) != x {
-                // `+-2^30` (`-2^30 - 1`), beyond the clamp whatever `t2`.
-                (x >> 31) ^ (1 << 30)
-            } else {
-                smmulr(y, c.multiplier)
-            };
-            let t2 = smmulr((i32::from(r) << l2).wrapping_sub(off2), m2);
-            let v = (t1.wrapping_add(t2).wrapping_add(round) >> 16).clamp(-128, 127);
-            *o = v.max(lo).min(hi) as i8;
+        let (lo, hi, t) = (i32::from(min), i32::from(max), self.terms());
+        for (((o, &x), &r), &c) in out.iter_mut().zip(acc).zip(res).zip(channels) {
+            *o = t.value::<CHECK>(x, r, c).max(lo).min(hi) as i8;
         }
+    }
+}
+
+/// A [`ResidualTable`]'s constants of the residual term, and its
+/// rounding and zero point.
+#[derive(Clone, Copy)]
+struct Terms {
+    /// `L` of the residual term.
+    l2: u32,
+    /// `z_res << l2`.
+    off2: i32,
+    /// The residual's Q31 multiplier.
+    m2: i32,
+    /// `2^15 + z_out 2^16`.
+    round: i32,
+}
+
+impl Terms {
+    /// One output in `-128 ..= 127` before the lower clamp, for the sum
+    /// `x`, residual value `r` and channel `c` (see [`ResidualTable`]).
+    #[inline(always)]
+    fn value<const CHECK: bool>(self, x: i32, r: i8, c: ResidualChannel) -> i32 {
+        let l = c.shift & 31;
+        let y = x.wrapping_shl(l);
+        let t1 = if CHECK && (y >> l) != x {
+            // `+-2^30` (`-2^30 - 1`), beyond the clamp whatever `t2`.
+            (x >> 31) ^ (1 << 30)
+        } else {
+            smmulr(y, c.multiplier)
+        };
+        let t2 = smmulr((i32::from(r) << self.l2).wrapping_sub(self.off2), self.m2);
+        (t1.wrapping_add(t2).wrapping_add(self.round) >> 16).clamp(-128, 127)
     }
 }
 

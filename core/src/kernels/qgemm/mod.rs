@@ -409,7 +409,9 @@ unsafe fn run<
                 }
                 // Both operands expanded and that kernel's output stage,
                 // when they cover the GEMM (the stem, the first 3x3 convs).
-                if dsp_expanded::drive_plain(m, k, n, a, b, stage, &mut *c) {
+                if dsp_expanded::may_take(k, n)
+                    && dsp_expanded::drive_plain(m, k, n, a, b, stage, &mut *c)
+                {
                     return;
                 }
                 let mut buf = dsp_requant::channels();
@@ -463,6 +465,13 @@ unsafe fn run<
             // covers the requantizations.
             #[cfg(panoloc_arm_dsp)]
             {
+                // Both operands expanded, each column pair requantized from
+                // its sums, when they cover the GEMM (the first 3x3 convs).
+                if dsp_expanded::may_take(k, n)
+                    && dsp_expanded::drive_residual(m, k, n, a, b, stage, &res, &mut *c)
+                {
+                    return;
+                }
                 let mut buf = dsp_requant::channels();
                 if let Some(table) = dsp_requant::ResidualTable::new(
                     stage.requant,
