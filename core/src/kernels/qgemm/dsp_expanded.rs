@@ -164,6 +164,15 @@ trait Sink {
     fn rows_done(&mut self, i0: usize, i1: usize, j0: usize, j1: usize);
 }
 
+/// `[bias[j], bias[j + 1]]`, 0 for a column past `bias`.
+#[inline(always)]
+fn bias_pair(bias: &[i32], j: usize) -> [i32; 2] {
+    [
+        bias.get(j).copied().unwrap_or(0),
+        bias.get(j + 1).copied().unwrap_or(0),
+    ]
+}
+
 /// [`drive`]'s sink: the sums of a row pair's block, emitted per row.
 struct Emit<'e> {
     /// The GEMM biases.
@@ -177,10 +186,7 @@ struct Emit<'e> {
 impl Sink for Emit<'_> {
     #[inline(always)]
     fn bias(&self, j: usize) -> [i32; 2] {
-        [
-            self.bias.get(j).copied().unwrap_or(0),
-            self.bias.get(j + 1).copied().unwrap_or(0),
-        ]
+        bias_pair(self.bias, j)
     }
 
     #[inline(always)]
@@ -269,10 +275,7 @@ struct WithResidual<'t, 'c> {
 impl Sink for WithResidual<'_, '_> {
     #[inline(always)]
     fn bias(&self, j: usize) -> [i32; 2] {
-        [
-            self.bias.get(j).copied().unwrap_or(0),
-            self.bias.get(j + 1).copied().unwrap_or(0),
-        ]
+        bias_pair(self.bias, j)
     }
 
     #[inline(always)]
