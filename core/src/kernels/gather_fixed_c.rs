@@ -218,7 +218,7 @@ unsafe fn word_run(
 ) -> Option<u32> {
     debug_assert!(run.left >= 1 && run.at + (run.left - 1) * out_w < idx.len());
     debug_assert!(run.dst + 3 * run.left < patch.len() && 3 * words < src.len());
-    let (ip, dst, left, i): (*const u32, *mut i8, usize, u32);
+    let (left, i): (usize, u32);
     // SAFETY: the loop reads `idx[run.at + t out_w]` and, for an index `i
     // < words`, the word at `3 i` of `src`, and writes the word at
     // `run.dst + 3 t` of `patch`, for `t < run.left` (the caller's bounds);
@@ -237,8 +237,8 @@ unsafe fn word_run(
             "subs {n}, {n}, #1",
             "bne 2b",
             "3:",
-            ip = inout(reg) idx.as_ptr().add(run.at) => ip,
-            dst = inout(reg) patch.as_mut_ptr().add(run.dst) => dst,
+            ip = inout(reg) idx.as_ptr().add(run.at) => _,
+            dst = inout(reg) patch.as_mut_ptr().add(run.dst) => _,
             n = inout(reg) run.left => left,
             i = out(reg) i,
             t = out(reg) _,
@@ -248,14 +248,13 @@ unsafe fn word_run(
             options(nostack),
         );
     }
-    // `ip` and `dst` moved by whole taps from `run`'s.
+    // The loop moved `ip` and `dst` by whole taps from `run`'s.
     let taps_done = run.left - left;
     *run = WordRun {
         at: run.at + taps_done * out_w,
         dst: run.dst + 3 * taps_done,
         left,
     };
-    let _ = (ip, dst);
     (left > 0).then_some(i)
 }
 

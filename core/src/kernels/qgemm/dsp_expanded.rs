@@ -548,6 +548,7 @@ fn row(x: &[i8], i: usize, len: usize) -> &[i8] {
 #[cfg(test)]
 mod tests {
     extern crate std;
+    use super::super::dsp_small_k::tests::{biases, requants};
     use super::*;
     use crate::kernels::test_rng::Rng;
     use std::vec::Vec;
@@ -579,28 +580,8 @@ mod tests {
                 0 => std::vec![i8::MIN; n * k],
                 _ => rng.i8s(n * k),
             };
-            let bias: Vec<i32> = (0..n)
-                .map(|j| match (i + j) % 6 {
-                    0 => i32::MAX - rng.range(0, 1 << 20),
-                    1 => i32::MIN + rng.range(0, 1 << 20),
-                    _ => rng.range(-(1 << 22), 1 << 22),
-                })
-                .collect();
-            let rq: Vec<Requant> = (0..n)
-                .map(|j| Requant {
-                    multiplier: match (i + j) % 7 {
-                        0 => 0,
-                        1 => i32::MAX,
-                        2 => 1 << 30,
-                        _ => rng.range(1 << 30, i32::MAX),
-                    },
-                    shift: match (i + j) % 5 {
-                        0 => -2,
-                        1 => -22,
-                        _ => rng.range(-22, -2),
-                    },
-                })
-                .collect();
+            let bias = biases(&mut rng, n, i);
+            let rq = requants(&mut rng, n, i);
             let zero_point = match i % 5 {
                 0 => -128,
                 1 => 127,

@@ -132,25 +132,8 @@ impl<'t> Prepared<'t> {
         if !covers(k, n, stage) {
             return None;
         }
-        let (z, lo) = (stage.zero_point, stage.min);
-        if !(-128..=127).contains(&z) {
-            return None;
-        }
-        let lo4 = u32::from_ne_bytes([lo as u8; 4]);
-        let (rq, _) = stage.requant.as_chunks::<2>();
-        let (bias, _) = stage.bias.as_chunks::<2>();
-        // Stops at the first pair not covered.
-        let pairs = fill_uninit(
-            buf,
-            rq.iter()
-                .zip(bias)
-                .map_while(|(r, b)| ChannelPair::new(r, b, z, lo4)),
-        );
-        (pairs.len() == n / 2).then_some(Prepared {
-            k,
-            clamp: lo != i8::MIN,
-            pairs,
-        })
+        let (pairs, clamp) = prepare_pairs(n, stage, buf)?;
+        Some(Prepared { k, clamp, pairs })
     }
 
     /// `c = stage(bias + a b^T)` for `[m][k]` `a`, `[n][k]` `b` and
@@ -176,8 +159,9 @@ impl<'t> Prepared<'t> {
 }
 
 /// The column pairs' constants of `stage` for `n` columns in `buf`, and
-/// whether its lower clamp is above -128, for the other kernels that
-/// requantize as [`row_pair`] does (`super::dsp_expanded`); `None` if `n`
+/// whether its lower clamp is above -128, for [`Prepared::new`] and the
+/// other kernels that requantize as [`row_pair`] does
+/// (`super::dsp_expanded`); `None` if `n`
 /// is odd, zero or above `2 buf.len()`, or the stage is not covered (as
 /// for [`Prepared::new`]).
 #[inline(always)]
@@ -200,6 +184,7 @@ pub(super) fn prepare_pairs<'t>(
     let lo4 = u32::from_ne_bytes([lo as u8; 4]);
     let (rq, _) = stage.requant.as_chunks::<2>();
     let (bias, _) = stage.bias.as_chunks::<2>();
+    // Stops at the first pair not covered.
     let pairs = fill_uninit(
         buf,
         rq.iter()
@@ -734,14 +719,29 @@ fn block<const K: usize, const CLAMP: bool>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     extern crate std;
     use super::*;
     use crate::kernels::qgemm::gemm_i8_reference;
     use crate::kernels::test_rng::Rng;
     use std::vec::Vec;
 
-    fn requants(rng: &mut Rng, n: usize, i: usize) -> Vec<Requant> {
+    /// Biases of `n` columns for case `i`: near `i32::MAX` and `i32::MIN`
+    /// (accumulators that wrap) in turn, else within 2^22.
+    pub(in crate::kernels::qgemm) fn biases(rng: &mut Rng, n: usize, i: usize) -> Vec<i32> {
+        (0..n)
+            .map(|j| match (i + j) % 6 {
+                0 => i32::MAX - rng.range(0, 1 << 20),
+                1 => i32::MIN + rng.range(0, 1 << 20),
+                _ => rng.range(-(1 << 22), 1 << 22),
+            })
+            .collect()
+    }
+
+    /// Requantizations of `n` columns for case `i`: zero, `i32::MAX` and
+    /// `2^30` multipliers and the shifts -2 and -22 in turn, else random
+    /// within the fused kernels' range.
+    pub(in crate::kernels::qgemm) fn requants(rng: &mut Rng, n: usize, i: usize) -> Vec<Requant> {
         (0..n)
             .map(|j| Requant {
                 multiplier: match (i + j) % 7 {
@@ -778,13 +778,7 @@ mod tests {
                 0 => std::vec![i8::MIN; n * k],
                 _ => rng.i8s(n * k),
             };
-            let bias: Vec<i32> = (0..n)
-                .map(|j| match (i + j) % 6 {
-                    0 => i32::MAX - rng.range(0, 1 << 20),
-                    1 => i32::MIN + rng.range(0, 1 << 20),
-                    _ => rng.range(-(1 << 22), 1 << 22),
-                })
-                .collect();
+            let bias = biases(&mut rng, n, i);
             let rq = requants(&mut rng, n, i);
             let zero_point = match i % 5 {
                 0 => -128,
