@@ -13,11 +13,20 @@ with the reference's loss (mytrain.py / mycode/train_epoch.py of the public code
     L_sm = triplet(img_q, img_pos, img_neg) + triplet(pts_q, pts_pos, pts_neg)   (2D->2D, 3D->3D)
     L_je = || img_q - pts_q ||                                                    (same place)
 
-with TripletMarginLoss(margin 0.1) on the raw (not normalised) descriptors, 5 negatives per
-query summed and divided by their count, positives within the world's positive radius (the
-MSLS posDistThr of 10 m), negatives beyond 25 m (negDistThr), hard negatives mined from
-cached descriptors as MSLS mines them. Runs: `ae_spherical` (AE-Spherical image + AE points,
-the paper's model) and `resnet` (ResNet baseline image + AE points, the paper's baseline).
+with TripletMarginLoss(margin sqrt(0.1)) on the raw (not normalised) descriptors (mytrain.py
+passes train.ini's margin 0.1 through `** 0.5`), 5 negatives per query summed and divided by
+their count. The tuples are MSLS's: the query is a place of a query drive, its positive a
+place of the mapping drive within the world's positive radius (the MSLS posDistThr of
+20 m, scaled), its negatives random places of the mapping drive beyond 25 m (negDistThr;
+train_epoch.py builds its cache with `update_subcache(net=None)`, so the reference mines no
+hard negatives). Both branches train with Adam at lr 1e-5 in this stage (the reference: SGD at
+0.005 with 64 tuples accumulated for the image, Adam at 1e-4 for the points; SGD at 0.005
+wrecked the pretrained image branch here within 100 steps). The learning rate was chosen on a
+validation stretch held out of the training split (the first 100 m of the mapping drive and
+the query-drive places nearest to them), by the reference's criterion, recall@5: 2D->3D 76-78 %
+at 1e-5 against 62-63 % at 1e-4 after 500 steps, over three seeds. Runs: `ae_spherical`
+(AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet baseline image + AE
+points, the paper's baseline).
 
 Writes, per run, the checkpoints in the reference's torch.save format (image: dict with
 epoch, state_dict, recalls, best_score, not_improved, optimizer, parallel; points: epoch,
@@ -57,8 +66,8 @@ POINT_CFG = {"tnet": (32, 64, 256, 128, 64), "feat": (32, 32, 32, 64, 128), "K":
 RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spherical, attention)
 
 TRAIN = {"pretrain_steps": 1500, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
-         "steps": 500, "batch": 4, "n_neg": 5, "margin": 0.1, "joint_lr": 1e-4, "weight_decay": 1e-4,
-         "neg_dist_m": 25.0, "mine_every": 100, "mine_pool": 300, "train_points": 512}
+         "steps": 500, "batch": 4, "n_neg": 5, "margin": math.sqrt(0.1), "joint_lr": 1e-5,
+         "weight_decay": 1e-4, "neg_dist_m": 25.0, "train_points": 512}
 TRAIN_THREADS = 2  # the thread count of the committed run (see --threads)
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
@@ -228,29 +237,21 @@ def build_models(ds, spherical, attention, rng):
     return img, pt
 
 
-def mine(img_model, pt_model, ds, train):
-    """Cached descriptors of every training place (MSLS-style cache refresh)."""
-    return embed(img_model, ds, train, "image"), embed(pt_model, ds, train, "points")
-
-
-def make_tuples(ds, train, cache, rng, cfg):
-    """B (query, positive, negatives) index tuples into `train`; negatives are the hardest of
-    a random pool of places beyond neg_dist_m, by cross-modal cached distance."""
-    ci, cp = cache
+def make_tuples(ds, train, rng, cfg):
+    """B (query, positive, negatives) index tuples into `train`, as MSLS builds them without a
+    network: the query from a query drive, a random positive of the mapping drive within the
+    positive radius, and `n_neg` random places of the mapping drive beyond neg_dist_m."""
     xy = ds.xy[train]
-    q = rng.choice(len(train), cfg["batch"], replace=False)
+    queries = np.nonzero(ds.traversal[train] != "map")[0]
+    database = np.nonzero(ds.traversal[train] == "map")[0]
     tuples = []
-    for a in q:
-        dist = np.linalg.norm(xy - xy[a], axis=1)
-        pos = np.nonzero((dist <= ds.radius) & (np.arange(len(train)) != a))[0]
+    for a in rng.choice(queries, cfg["batch"], replace=False):
+        dist = np.linalg.norm(xy[database] - xy[a], axis=1)
+        pos = database[dist <= ds.radius]
         if len(pos) == 0:
             continue
-        p = rng.choice(pos)
-        negs = np.nonzero(dist > cfg["neg_dist_m"])[0]
-        pool = rng.choice(negs, min(cfg["mine_pool"], len(negs)), replace=False)
-        hard = ((cp[pool] - ci[a]) ** 2).sum(1) + ((ci[pool] - cp[a]) ** 2).sum(1)
-        n = pool[np.argsort(hard)[:cfg["n_neg"]]]
-        tuples.append((a, p, n))
+        negs = database[dist > cfg["neg_dist_m"]]
+        tuples.append((a, rng.choice(pos), rng.choice(negs, cfg["n_neg"], replace=False)))
     return tuples
 
 
@@ -353,11 +354,8 @@ def train_run(name, spherical, attention, ds, cfg, threads):
     scheds = [torch.optim.lr_scheduler.CosineAnnealingLR(o, cfg["steps"]) for o in (opt_i, opt_p)]
     crit = nn.TripletMarginLoss(margin=cfg["margin"], p=2, reduction="sum")
     t0 = time.time()
-    cache = None
     for step in range(cfg["steps"]):
-        if step % cfg["mine_every"] == 0:
-            cache = mine(img, pt, ds, train)
-        tuples = make_tuples(ds, train, cache, rng, cfg)
+        tuples = make_tuples(ds, train, rng, cfg)
         B, nn_ = len(tuples), cfg["n_neg"]
         order = [t[0] for t in tuples] + [t[1] for t in tuples] + [i for t in tuples for i in t[2]]
         idx = train[np.array(order)]

@@ -108,9 +108,7 @@ pub fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
 
 /// The training places of the mapping drive whose id is a multiple of
 /// `stride`: the inputs `convert --calib` takes in the README's recall-table
-/// commands, so the main job's blobs are the ones those commands make. With
-/// 16 places instead of 164, int8 recall@1 of the ResNet run was 1.5 points
-/// below f32's.
+/// commands, so the main job's blobs are the ones those commands make.
 pub fn calibration_poses(world: &World, stride: u32) -> Vec<Pose> {
     world
         .poses_of(Traversal::Map)
