@@ -22,11 +22,13 @@ train_epoch.py builds its cache with `update_subcache(net=None)`, so the referen
 hard negatives). Both branches train with Adam at lr 1e-5 in this stage (the reference: SGD at
 0.005 with 64 tuples accumulated for the image, Adam at 1e-4 for the points; SGD at 0.005
 wrecked the pretrained image branch here within 100 steps). The learning rate was chosen on a
-validation stretch held out of the training split (the first 100 m of the mapping drive and
-the query-drive places nearest to them), by the reference's criterion, recall@5: 2D->3D 76-78 %
-at 1e-5 against 62-63 % at 1e-4 after 500 steps, over three seeds. Runs: `ae_spherical`
-(AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet baseline image + AE
-points, the paper's baseline).
+validation stretch held out of the training split (`--validate`: the first 100 m of the
+mapping drive and the query-drive places nearest to them), by the reference's criterion,
+recall@5: 2D->3D 76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each
+(the default draws, `--joint-seed 1` and `--joint-seed 2`).
+
+Runs: `ae_spherical` (AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet
+baseline image + AE points, the paper's baseline).
 
 Writes, per run, the checkpoints in the reference's torch.save format (image: dict with
 epoch, state_dict, recalls, best_score, not_improved, optimizer, parallel; points: epoch,
@@ -69,6 +71,7 @@ TRAIN = {"pretrain_steps": 1500, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
          "steps": 500, "batch": 4, "n_neg": 5, "margin": math.sqrt(0.1), "joint_lr": 1e-5,
          "weight_decay": 1e-4, "neg_dist_m": 25.0, "train_points": 512}
 TRAIN_THREADS = 2  # the thread count of the committed run (see --threads)
+VAL_MAP_PLACES = 50  # mapping-drive places of the validation stretch (--validate)
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
 
@@ -217,6 +220,28 @@ def evaluate(img_model, pt_model, ds, query="query", database="map"):
     return {"queries": int(len(q)), "database": int(len(d)), "radius_m": r, "recall": res}
 
 
+def split_validation(ds, cfg):
+    """(train, val) for `--validate`: the validation stretch is the first VAL_MAP_PLACES
+    training places of the mapping drive (the first 100 m of its route) and every training
+    place whose nearest mapping-drive place is one of them; training places within
+    neg_dist_m of it are left out too, so that no tuple reaches into it."""
+    train = ds.select("train")
+    mapping = ds.select("train", "map")
+    nearest = mapping[np.linalg.norm(ds.xy[train][:, None] - ds.xy[mapping][None], axis=-1).argmin(1)]
+    val = train[np.isin(nearest, mapping[:VAL_MAP_PLACES])]
+    gap = np.linalg.norm(ds.xy[train][:, None] - ds.xy[val][None], axis=-1).min(1)
+    return train[~np.isin(train, val) & (gap > cfg["neg_dist_m"])], val
+
+
+def report_validation(name, when, img, pt, ds, val):
+    """2D->3D recall of the validation stretch: its query-drive images against its
+    mapping-drive sub-maps."""
+    q, d = val[ds.traversal[val] != "map"], val[ds.traversal[val] == "map"]
+    r = recalls(embed(img, ds, q, "image"), ds.xy[q], embed(pt, ds, d, "points"), ds.xy[d], ds.radius)
+    print(f"  {name}: {when}: validation 2D->3D ({len(q)} queries, {len(d)} places) "
+          f"@1 {r['@1']:.1f} @5 {r['@5']:.1f} @10 {r['@10']:.1f}", flush=True)
+
+
 # ----------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------
@@ -340,14 +365,22 @@ def subsample(points, cfg, rng):
     return np.take_along_axis(points, keep[:, :, None], axis=1)
 
 
-def train_run(name, spherical, attention, ds, cfg, threads):
+def train_run(name, spherical, attention, ds, cfg, threads, validate=False, joint_seed=None):
+    """Pretraining, then the paper's loss. With `validate`, the validation stretch is held
+    out of training and its recall printed every 100 joint steps; `joint_seed` reseeds the
+    random draws of the joint stage (tuples, turns, point subsets)."""
     torch.manual_seed(SEED)
     rng = np.random.default_rng(SEED)
     torch.set_num_threads(threads)
     img, pt = build_models(ds, spherical, attention, rng)
-    train = ds.select("train")
+    train, val = split_validation(ds, cfg) if validate else (ds.select("train"), None)
     pretrain(img, pt, ds, train, cfg, rng, name)
     report(name, "after pretraining", img, pt, ds)
+    if val is not None:
+        report_validation(name, "joint step 0", img, pt, ds, val)
+    if joint_seed is not None:
+        torch.manual_seed(joint_seed)
+        rng = np.random.default_rng(joint_seed)
     params = list(img.parameters()) + list(pt.parameters())
     opt_i = torch.optim.Adam(img.parameters(), lr=cfg["joint_lr"], weight_decay=cfg["weight_decay"])
     opt_p = torch.optim.Adam(pt.parameters(), lr=cfg["joint_lr"], weight_decay=cfg["weight_decay"])
@@ -387,6 +420,8 @@ def train_run(name, spherical, attention, ds, cfg, threads):
                   flush=True)
         if step % 250 == 249:
             report(name, f"step {step}", img, pt, ds)
+        if val is not None and step % 100 == 99:
+            report_validation(name, f"joint step {step + 1}", img, pt, ds, val)
     img.eval()
     pt.eval()
     return img, pt, opt_i, opt_p, time.time() - t0
@@ -441,20 +476,29 @@ def main():
     # count, and a 1-thread run gives other models (held-out 2D->3D recall@1 30.5 against 50.4
     # after pretraining), so the default stays 2 on any machine.
     ap.add_argument("--threads", type=int, default=TRAIN_THREADS)
+    ap.add_argument("--joint-lr", type=float, default=TRAIN["joint_lr"])
+    ap.add_argument("--joint-seed", type=int, help="reseed the joint stage's random draws")
+    ap.add_argument("--validate", action="store_true",
+                    help="hold the validation stretch out of training and print its recall; "
+                         "writes no checkpoints or goldens")
     args = ap.parse_args()
     data = args.data or os.path.join(REPO, "target", "demo-world")
     if not os.path.exists(os.path.join(data, "poses.csv")):
         subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--out", data],
                        cwd=REPO, check=True)
     ds = DataSet(data)
-    cfg = dict(TRAIN, steps=args.steps, pretrain_steps=args.pretrain_steps)
-    os.makedirs(args.out, exist_ok=True)
+    cfg = dict(TRAIN, steps=args.steps, pretrain_steps=args.pretrain_steps, joint_lr=args.joint_lr)
+    if not args.validate:
+        os.makedirs(args.out, exist_ok=True)
     models, summary = {}, {}
     for name, spherical, attention in RUNS:
         if name not in args.runs.split(","):
             continue
         print(f"run {name}: spherical={spherical} attention={attention}", flush=True)
-        img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, cfg, args.threads)
+        img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, cfg, args.threads,
+                                                args.validate, args.joint_seed)
+        if args.validate:
+            continue
         torch.set_num_threads(1)
         result = evaluate(img, pt, ds)
         result["train_seconds"] = secs
@@ -463,6 +507,8 @@ def main():
         save_checkpoints(args.out, name, img, pt, opt_i, opt_p, result, cfg["steps"])
         models[name] = (img, pt)
         summary[name] = result
+    if args.validate:
+        return
     with open(os.path.join(args.out, "eval_pytorch.json"), "w") as f:
         json.dump(summary, f, indent=1)
     write_goldens(ds, args.golden, models)
