@@ -36,8 +36,8 @@ pub struct Options {
     pub point_checkpoint: PathBuf,
     /// Localize only the first this many queries of the held-out drive.
     pub max_queries: Option<usize>,
-    /// The int8 blobs are calibrated on the training places of the mapping
-    /// drive whose id is a multiple of this (2: 164 places, every other one).
+    /// The int8 blobs are calibrated on the training places of every drive
+    /// whose id is a multiple of this (3: 327 places, every third one).
     pub calibration_stride: u32,
     /// The sequence filter's likelihood temperature (descriptor distance).
     pub temperature: f32,
@@ -49,7 +49,7 @@ impl Default for Options {
             image_checkpoint: model_path("image_ae_spherical.pth.tar"),
             point_checkpoint: model_path("point_ae_spherical.ckpt"),
             max_queries: None,
-            calibration_stride: 2,
+            calibration_stride: 3,
             temperature: 0.02,
         }
     }
@@ -106,12 +106,12 @@ pub fn held_out(world: &World, t: Traversal) -> Vec<Pose> {
         .collect()
 }
 
-/// The training places of the mapping drive whose id is a multiple of
-/// `stride`: the inputs `convert --calib` takes in the README's recall-table
-/// commands, so the main job's blobs are the ones those commands make.
+/// The training places of every drive whose id is a multiple of `stride`:
+/// the inputs `convert --calib` takes in the README's recall-table commands,
+/// so the main job's blobs are the ones those commands make.
 pub fn calibration_poses(world: &World, stride: u32) -> Vec<Pose> {
     world
-        .poses_of(Traversal::Map)
+        .poses()
         .iter()
         .filter(|p| p.split == Split::Train && p.id % stride.max(1) == 0)
         .copied()
