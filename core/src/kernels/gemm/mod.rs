@@ -8,11 +8,11 @@
 //! (matrix-vector) takes a streaming path that reads `b` exactly once. The
 //! variants:
 //!
-//! * portable ([`Isa::Portable`], [`Isa::Sse2`]): separate multiply and add,
-//!   `3 x 16` tiles on x86-64 (16 xmm), `6 x 16` on AArch64, `4 x 4` on
-//!   scalar FPUs (Cortex-M4F/M7);
-//! * AVX2 + FMA ([`Isa::Avx2Fma`]): fused multiply-add, `6 x 16` tiles;
-//! * AVX-512 ([`Isa::Avx512`] and up): a `6 x 32` packed micro-kernel with
+//! * portable ([`Portable`](crate::Isa::Portable), [`Sse2`](crate::Isa::Sse2)): separate
+//!   multiply and add, `3 x 16` tiles on x86-64 (16 xmm), `6 x 16` on AArch64,
+//!   `4 x 4` on scalar FPUs (Cortex-M4F/M7);
+//! * AVX2 + FMA ([`Avx2Fma`](crate::Isa::Avx2Fma)): fused multiply-add, `6 x 16` tiles;
+//! * AVX-512 ([`Avx512`](crate::Isa::Avx512) and up): a `6 x 32` packed micro-kernel with
 //!   512-bit intrinsics, and with `f32` weights `b` read in place by a
 //!   `12 x 32` kernel (24 zmm accumulators, `k` blocks of 128, each
 //!   `96`-row block of `c` finished while in cache; see `avx512_full`).

@@ -32,20 +32,21 @@
 //! the one of the variant the caller's [`Kernels`] value names (chosen at
 //! run time, see [`crate::kernels::isa`]):
 //!
-//! * [`Isa::Avx512Vnni`]: AVX-512 VNNI intrinsics; with `k <= 256` a
+//! * [`Avx512Vnni`](crate::Isa::Avx512Vnni): AVX-512 VNNI intrinsics; with `k <= 256` a
 //!   packed-panel broadcast kernel instead (no horizontal reductions, which
 //!   dominate at small `k`);
-//! * [`Isa::Sse2`], [`Isa::Avx2Fma`], [`Isa::Avx512`]: SSE2 intrinsics
-//!   (`pmaddwd` on sign-extended bytes, about 20-24 GMAC/s at large `k`),
-//!   the output stage's clamp done by saturating packs under SSE2 and by
-//!   LLVM-vectorised scalar code compiled for AVX2 above it;
-//! * [`Isa::NeonDot`]: AArch64 `sdot` (dot-product extension), 4 x 4 tiles
+//! * [`Sse2`](crate::Isa::Sse2), [`Avx2Fma`](crate::Isa::Avx2Fma),
+//!   [`Avx512`](crate::Isa::Avx512): SSE2 intrinsics (`pmaddwd` on sign-extended
+//!   bytes, about 20-24 GMAC/s at large `k`), the output stage's clamp done by
+//!   saturating packs under SSE2 and by LLVM-vectorised scalar code compiled
+//!   for AVX2 above it;
+//! * [`NeonDot`](crate::Isa::NeonDot): AArch64 `sdot` (dot-product extension), 4 x 4 tiles
 //!   (inner loop 27 instructions per 256 multiply-adds, against 64 per 64
 //!   in the portable 4 x 2 loop LLVM makes for AArch64);
-//! * [`Isa::Neon`]: AArch64 NEON intrinsics (`smull` / `smull2` to exact
+//! * [`Neon`](crate::Isa::Neon): AArch64 NEON intrinsics (`smull` / `smull2` to exact
 //!   `i16` products, `sadalp` into `i32` lanes), 4 x 4 tiles (75
 //!   instructions per 256 multiply-adds);
-//! * [`Isa::Portable`]: portable Rust (lanes of exact 16-bit products that
+//! * [`Portable`](crate::Isa::Portable): portable Rust (lanes of exact 16-bit products that
 //!   LLVM vectorises); on Cortex-M a plain 2 x 2 loop over pairs of bytes
 //!   (the build selects a DSP kernel there at compile time, if any: on
 //!   ARMv7E-M `dsp`, with the fused kernel `dsp_small_k` for `k` of 8 to
