@@ -97,9 +97,6 @@ pub const QUERIES_FILE: &str = "queries.rgb";
 pub const DATABASE_FILE: &str = "database.blob";
 /// The checkpoint of the point branch trained with [`MODEL`].
 pub const DEMO_POINT_CHECKPOINT: &str = "../../examples/demo-world/models/point_ae_spherical.ckpt";
-/// The demo blobs are calibrated on the mapping drive's training places
-/// whose id is a multiple of this (the main job's default).
-pub const DEMO_CALIBRATION_STRIDE: u32 = 2;
 /// With an f32 blob: the first query image normalised (the CHW floats
 /// `Model::embed_image` takes), little-endian f32.
 pub const QUERIES_F32_FILE: &str = "queries.f32";
@@ -160,7 +157,7 @@ pub fn write_firmware_files_for(
                 panoloc_demo::convert_image(
                     &world,
                     &golden(model.checkpoint),
-                    DEMO_CALIBRATION_STRIDE,
+                    panoloc_demo::CALIBRATION_STRIDE,
                 )?
             };
             let (queries, ids, database) = demo_queries_and_database(&world, (h, w))?;
@@ -264,7 +261,7 @@ fn demo_queries_and_database(
     let database = panoloc_demo::build_database(
         world,
         &golden(DEMO_POINT_CHECKPOINT),
-        DEMO_CALIBRATION_STRIDE,
+        panoloc_demo::CALIBRATION_STRIDE,
     )?
     .blob;
     let map = panoloc_demo::held_out(world, demo_world::Traversal::Map);

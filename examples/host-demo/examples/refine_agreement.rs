@@ -13,7 +13,7 @@ use anyhow::{anyhow, Result};
 use demo_world::{Traversal, World, WorldConfig};
 use panoloc::format::database::Storage;
 use panoloc::{Database, Model};
-use panoloc_demo::{convert_image, database_entries, held_out, model_path};
+use panoloc_demo::{convert_image, database_entries, held_out, model_path, CALIBRATION_STRIDE};
 use rayon::prelude::*;
 use weights_tool::database::build_blob;
 use weights_tool::eval::{nearest, nearest_refined};
@@ -33,8 +33,8 @@ fn main() -> Result<()> {
         ),
         ("ResNet", "image_resnet.pth.tar", "point_resnet.ckpt"),
     ] {
-        let image_blob = convert_image(&world, &model_path(image), 2)?;
-        let (_, entries) = database_entries(&world, &model_path(points), 2)?;
+        let image_blob = convert_image(&world, &model_path(image), CALIBRATION_STRIDE)?;
+        let (_, entries) = database_entries(&world, &model_path(points), CALIBRATION_STRIDE)?;
         let model = Model::from_blob(image_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
         let d = model.descriptor_len();
         let desc: Vec<Vec<f32>> = queries

@@ -27,6 +27,10 @@ pub fn model_path(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// The default [`Options::calibration_stride`]: every third training place
+/// of every drive (327 places).
+pub const CALIBRATION_STRIDE: u32 = 3;
+
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct Options {
@@ -37,7 +41,7 @@ pub struct Options {
     /// Localize only the first this many queries of the held-out drive.
     pub max_queries: Option<usize>,
     /// The int8 blobs are calibrated on the training places of every drive
-    /// whose id is a multiple of this (3: 327 places, every third one).
+    /// whose id is a multiple of this ([`CALIBRATION_STRIDE`] by default).
     pub calibration_stride: u32,
     /// The sequence filter's likelihood temperature (descriptor distance).
     pub temperature: f32,
@@ -49,7 +53,7 @@ impl Default for Options {
             image_checkpoint: model_path("image_ae_spherical.pth.tar"),
             point_checkpoint: model_path("point_ae_spherical.ckpt"),
             max_queries: None,
-            calibration_stride: 3,
+            calibration_stride: CALIBRATION_STRIDE,
             temperature: 0.02,
         }
     }
