@@ -365,12 +365,14 @@ def subsample(points, cfg, rng):
     return np.take_along_axis(points, keep[:, :, None], axis=1)
 
 
-def train_run(name, spherical, attention, ds, cfg, threads, validate=False, joint_seed=None):
+def train_run(name, spherical, attention, ds, cfg, threads, validate=False, joint_seed=None,
+              seed=SEED):
     """Pretraining, then the paper's loss. With `validate`, the validation stretch is held
-    out of training and its recall printed every 100 joint steps; `joint_seed` reseeds the
-    random draws of the joint stage (tuples, turns, point subsets)."""
-    torch.manual_seed(SEED)
-    rng = np.random.default_rng(SEED)
+    out of training and its recall printed every 100 joint steps; `seed` seeds the whole run
+    (initialisation, pretraining, joint stage) and `joint_seed` reseeds the random draws of
+    the joint stage (tuples, turns, point subsets)."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     torch.set_num_threads(threads)
     img, pt = build_models(ds, spherical, attention, rng)
     train, val = split_validation(ds, cfg) if validate else (ds.select("train"), None)
@@ -477,6 +479,8 @@ def main():
     # after pretraining), so the default stays 2 on any machine.
     ap.add_argument("--threads", type=int, default=TRAIN_THREADS)
     ap.add_argument("--joint-lr", type=float, default=TRAIN["joint_lr"])
+    ap.add_argument("--seed", type=int, default=SEED,
+                    help="seed of the whole run (default: the committed run's)")
     ap.add_argument("--joint-seed", type=int, help="reseed the joint stage's random draws")
     ap.add_argument("--validate", action="store_true",
                     help="hold the validation stretch out of training and print its recall; "
@@ -496,7 +500,7 @@ def main():
             continue
         print(f"run {name}: spherical={spherical} attention={attention}", flush=True)
         img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, cfg, args.threads,
-                                                args.validate, args.joint_seed)
+                                                args.validate, args.joint_seed, args.seed)
         if args.validate:
             continue
         torch.set_num_threads(1)
