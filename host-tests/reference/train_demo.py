@@ -22,10 +22,12 @@ train_epoch.py builds its cache with `update_subcache(net=None)`, so the referen
 hard negatives). Both branches train with Adam at lr 1e-5 in this stage (the reference: SGD at
 0.005 with 64 tuples accumulated for the image, Adam at 1e-4 for the points; SGD at 0.005
 wrecked the pretrained image branch here within 100 steps). The learning rate was chosen on a
-validation stretch held out of the training split (`--validate`: the first 100 m of the
-mapping drive and the query-drive places nearest to them), by the reference's criterion,
-recall@5: 2D->3D 76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each
-(the default draws, `--joint-seed 1` and `--joint-seed 2`).
+validation stretch held out of the training split (the first 100 m of the mapping drive and
+the query-drive places nearest to them), by the reference's criterion, recall@5: 2D->3D
+76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each (the default
+draws, `--joint-seed 1` and `--joint-seed 2`). That stretch predicted the held-out region
+poorly; `--validate` now holds out the route's first leg and its turn instead, the held-out
+region (the last leg and its turn) mirrored, on which the pretraining's length was chosen.
 
 Runs: `ae_spherical` (AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet
 baseline image + AE points, the paper's baseline).
@@ -67,11 +69,11 @@ IMAGE_CFG = {"widths": (16, 32, 64, 128), "K": 16, "D": 128}
 POINT_CFG = {"tnet": (32, 64, 256, 128, 64), "feat": (32, 32, 32, 64, 128), "K": 16, "D": 128}
 RUNS = [("ae_spherical", True, True), ("resnet", False, False)]  # (name, spherical, attention)
 
-TRAIN = {"pretrain_steps": 1500, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
+TRAIN = {"pretrain_steps": 3000, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
          "steps": 500, "batch": 4, "n_neg": 5, "margin": math.sqrt(0.1), "joint_lr": 1e-5,
          "weight_decay": 1e-4, "neg_dist_m": 25.0, "train_points": 512}
 TRAIN_THREADS = 2  # the thread count of the committed run (see --threads)
-VAL_MAP_PLACES = 50  # mapping-drive places of the validation stretch (--validate)
+VAL_MAP_PLACES = 112  # mapping-drive places of the validation leg (--validate): the first 224 m
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
 
@@ -221,10 +223,12 @@ def evaluate(img_model, pt_model, ds, query="query", database="map"):
 
 
 def split_validation(ds, cfg):
-    """(train, val) for `--validate`: the validation stretch is the first VAL_MAP_PLACES
-    training places of the mapping drive (the first 100 m of its route) and every training
-    place whose nearest mapping-drive place is one of them; training places within
-    neg_dist_m of it are left out too, so that no tuple reaches into it."""
+    """(train, val) for `--validate`: the validation leg is the first VAL_MAP_PLACES
+    training places of the mapping drive (the route's first leg and most of its turn, as the
+    held-out region is the last leg and its turn; both legs see one row of blocks that no
+    other leg sees) and every training place whose nearest mapping-drive place is one of
+    them; training places within neg_dist_m of it are left out too, so that no tuple
+    reaches into it."""
     train = ds.select("train")
     mapping = ds.select("train", "map")
     nearest = mapping[np.linalg.norm(ds.xy[train][:, None] - ds.xy[mapping][None], axis=-1).argmin(1)]
@@ -234,7 +238,7 @@ def split_validation(ds, cfg):
 
 
 def report_validation(name, when, img, pt, ds, val):
-    """2D->3D recall of the validation stretch: its query-drive images against its
+    """2D->3D recall of the validation leg: its query-drive images against its
     mapping-drive sub-maps."""
     q, d = val[ds.traversal[val] != "map"], val[ds.traversal[val] == "map"]
     r = recalls(embed(img, ds, q, "image"), ds.xy[q], embed(pt, ds, d, "points"), ds.xy[d], ds.radius)
@@ -367,7 +371,7 @@ def subsample(points, cfg, rng):
 
 def train_run(name, spherical, attention, ds, cfg, threads, validate=False, joint_seed=None,
               seed=SEED):
-    """Pretraining, then the paper's loss. With `validate`, the validation stretch is held
+    """Pretraining, then the paper's loss. With `validate`, the validation leg is held
     out of training and its recall printed every 100 joint steps; `seed` seeds the whole run
     (initialisation, pretraining, joint stage) and `joint_seed` reseeds the random draws of
     the joint stage (tuples, turns, point subsets)."""
@@ -475,15 +479,15 @@ def main():
     ap.add_argument("--pretrain-steps", type=int, default=TRAIN["pretrain_steps"])
     ap.add_argument("--runs", default=",".join(r[0] for r in RUNS))
     # The committed models were trained with 2 threads. torch's float sums depend on the thread
-    # count, and a 1-thread run gives other models (held-out 2D->3D recall@1 30.5 against 50.4
-    # after pretraining), so the default stays 2 on any machine.
+    # count, and a 1-thread run gives other models (with the earlier 1500-step pretraining,
+    # held-out 2D->3D recall@1 30.5 against 50.4 after it), so the default stays 2 on any machine.
     ap.add_argument("--threads", type=int, default=TRAIN_THREADS)
     ap.add_argument("--joint-lr", type=float, default=TRAIN["joint_lr"])
     ap.add_argument("--seed", type=int, default=SEED,
                     help="seed of the whole run (default: the committed run's)")
     ap.add_argument("--joint-seed", type=int, help="reseed the joint stage's random draws")
     ap.add_argument("--validate", action="store_true",
-                    help="hold the validation stretch out of training and print its recall; "
+                    help="hold the validation leg out of training and print its recall; "
                          "writes no checkpoints or goldens")
     args = ap.parse_args()
     data = args.data or os.path.join(REPO, "target", "demo-world")
