@@ -27,7 +27,8 @@ the query-drive places nearest to them), by the reference's criterion, recall@5:
 76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each (the default
 draws, `--joint-seed 1` and `--joint-seed 2`). That stretch predicted the held-out region
 poorly; `--validate` now holds out the route's first leg and its turn instead, the held-out
-region (the last leg and its turn) mirrored, on which the pretraining's length was chosen.
+region (the last leg and its turn) mirrored (the README has what it said of the pretraining's
+length).
 
 Runs: `ae_spherical` (AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet
 baseline image + AE points, the paper's baseline).
