@@ -26,9 +26,8 @@ validation stretch held out of the training split (the first 100 m of the mappin
 the query-drive places nearest to them), by the reference's criterion, recall@5: 2D->3D
 76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each (the default
 draws, `--joint-seed 1` and `--joint-seed 2`). That stretch predicted the held-out region
-poorly; `--validate` now holds out the route's first leg and its turn instead, the held-out
-region (the last leg and its turn) mirrored (the README has what it said of the pretraining's
-length).
+poorly, and `--validate` now holds out the leg of `split_validation` instead (the README has
+what it said of the pretraining's length).
 
 Runs: `ae_spherical` (AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet
 baseline image + AE points, the paper's baseline).
