@@ -78,11 +78,13 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
     Ok(poses)
 }
 
-/// The rows of `traversal` in `split` (`all` for every split), in file order.
-pub fn select<'p>(poses: &'p [Pose], traversal: &str, split: &str) -> Vec<&'p Pose> {
+/// The rows of `traversals` (one name, or several separated by commas) in
+/// `split` (`all` for every split), in file order.
+pub fn select<'p>(poses: &'p [Pose], traversals: &str, split: &str) -> Vec<&'p Pose> {
     poses
         .iter()
-        .filter(|p| p.traversal == traversal && (split == "all" || p.split == split))
+        .filter(|p| traversals.split(',').any(|t| t == p.traversal))
+        .filter(|p| split == "all" || p.split == split)
         .collect()
 }
 
@@ -159,6 +161,8 @@ mod tests {
         );
         assert_eq!(select(&poses, "map", "all").len(), 1);
         assert_eq!(select(&poses, "query", "test").len(), 0);
+        assert_eq!(select(&poses, "query,map", "all").len(), 2);
+        assert_eq!(select(&poses, "query,map", "train")[0].id, 4);
         std::fs::write(&p, "id,x,y\n1,2,3\n").unwrap();
         assert!(read_poses(&p).unwrap_err().to_string().contains("header"));
         std::fs::write(&p, "id,x,y,heading,traversal,split\n1,nan,0,0,map,test\n").unwrap();

@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use crate::database::{build_blob, DatabaseEntries};
 use crate::dataset::{self, Pose};
-use crate::eval::{self, Recall};
+use crate::eval::{self, Paired, Recall};
 use crate::{embed_all, inputs, AlignedBytes};
 
 /// Inputs embedded per batch (bounds the memory of loaded inputs).
@@ -248,6 +248,15 @@ pub fn render_query(results: &[QueryResult]) -> String {
     s
 }
 
+/// The tasks of `db eval`: name, branch of the queries and of the database
+/// (0 image, 1 points).
+const TASKS: [(&str, usize, usize); 4] = [
+    ("2D->3D", 0, 1),
+    ("3D->2D", 1, 0),
+    ("2D->2D", 0, 0),
+    ("3D->3D", 1, 1),
+];
+
 /// Options of `db eval`.
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -267,6 +276,10 @@ pub struct EvalOptions {
     pub radius: Option<f32>,
     /// Storage of the databases searched.
     pub storage: Storage,
+    /// An image model blob to compare the image model with, query by query.
+    pub baseline_image_model: Option<PathBuf>,
+    /// A point model blob to compare the point model with, query by query.
+    pub baseline_point_model: Option<PathBuf>,
 }
 
 /// One evaluated task.
@@ -277,6 +290,10 @@ pub struct TaskRecall {
     /// The recall figures.
     #[serde(flatten)]
     pub recall: Recall,
+    /// This task against the baseline models (the given ones where no
+    /// baseline is given), when a baseline is given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub against_baseline: Option<Paired>,
 }
 
 /// What `db eval` reports.
@@ -328,14 +345,21 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport> {
     };
     let image = open(&opts.image_model, Branch::Image)?;
     let points = open(&opts.point_model, Branch::Points)?;
-    if let (Some(i), Some(p)) = (&image, &points) {
-        ensure!(
-            i.dim == p.dim,
-            "image descriptors have {} values, point descriptors {}",
-            i.dim,
-            p.dim
-        );
-    }
+    let baseline_image = open(&opts.baseline_image_model, Branch::Image)?;
+    let baseline_point = open(&opts.baseline_point_model, Branch::Points)?;
+    ensure!(
+        (baseline_image.is_none() || image.is_some())
+            && (baseline_point.is_none() || points.is_some()),
+        "a baseline model needs the model of its branch"
+    );
+    let dims: Vec<usize> = [&image, &points, &baseline_image, &baseline_point]
+        .iter()
+        .filter_map(|m| m.as_ref().map(|m| m.dim))
+        .collect();
+    ensure!(
+        dims.windows(2).all(|w| w[0] == w[1]),
+        "the models' descriptors differ in length: {dims:?}"
+    );
     let submaps = opts.data.join("submaps");
     let embed = |m: &Embedder, rows: &[&Pose], what: &str| -> Result<Vec<f32>> {
         let paths: Vec<PathBuf> = rows
@@ -348,48 +372,56 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport> {
         m.embed_paths(&paths, what)
     };
     let qpos: Vec<[f32; 2]> = queries.iter().map(|p| [p.x, p.y]).collect();
-    let img = image
-        .as_ref()
-        .map(|m| {
-            Ok::<_, anyhow::Error>((
-                embed(m, &queries, "query images")?,
-                embed(m, &map, "map images")?,
-                m.dim,
-            ))
-        })
-        .transpose()?;
-    let pts = points
-        .as_ref()
-        .map(|m| {
-            Ok::<_, anyhow::Error>((
-                embed(m, &queries, "query sub-maps")?,
-                embed(m, &map, "map sub-maps")?,
-                m.dim,
-            ))
-        })
-        .transpose()?;
-    let task = |name: &str, q: &[f32], db_desc: &[f32], dim: usize| -> Result<TaskRecall> {
+    // (query descriptors, map descriptors) of a model
+    let descriptors = |m: &Option<Embedder>, of: &str| {
+        m.as_ref()
+            .map(|m| {
+                let what = match m.branch {
+                    Branch::Image => "images",
+                    Branch::Points => "sub-maps",
+                };
+                Ok::<_, anyhow::Error>((
+                    embed(m, &queries, &format!("{of}query {what}"))?,
+                    embed(m, &map, &format!("{of}map {what}"))?,
+                ))
+            })
+            .transpose()
+    };
+    // by branch: image, points
+    let here = [descriptors(&image, "")?, descriptors(&points, "")?];
+    let baseline = [
+        descriptors(&baseline_image, "baseline ")?,
+        descriptors(&baseline_point, "baseline ")?,
+    ];
+    let search = |name: &str, q: &[f32], db_desc: &[f32]| -> Result<Vec<Option<eval::Outcome>>> {
+        let dim = db_desc.len() / map.len();
         let blob = build_blob(
             &entries_of(&map, db_desc.to_vec(), dim),
             opts.storage,
             radius,
         )?;
         let db = Database::from_blob(blob.bytes()).map_err(|e| anyhow!("{e}"))?;
-        Ok(TaskRecall {
-            task: name.into(),
-            recall: eval::recall(&db, q, &qpos, radius).with_context(|| name.to_string())?,
-        })
+        eval::outcomes(&db, q, &qpos, radius).with_context(|| name.to_string())
     };
     let mut tasks = Vec::new();
-    if let (Some((iq, im, dim)), Some((pq, pm, _))) = (&img, &pts) {
-        tasks.push(task("2D->3D", iq, pm, *dim)?);
-        tasks.push(task("3D->2D", pq, im, *dim)?);
-    }
-    if let Some((iq, im, dim)) = &img {
-        tasks.push(task("2D->2D", iq, im, *dim)?);
-    }
-    if let Some((pq, pm, dim)) = &pts {
-        tasks.push(task("3D->3D", pq, pm, *dim)?);
+    for (name, qs, ds) in TASKS {
+        let (Some((q, _)), Some((_, d))) = (&here[qs], &here[ds]) else {
+            continue;
+        };
+        let outcomes = search(name, q, d)?;
+        let against_baseline = if baseline.iter().any(Option::is_some) {
+            // A branch without a baseline model is its own baseline.
+            let bq = baseline[qs].as_ref().map_or(q, |b| &b.0);
+            let bd = baseline[ds].as_ref().map_or(d, |b| &b.1);
+            Some(eval::paired(&outcomes, &search(name, bq, bd)?)?)
+        } else {
+            None
+        };
+        tasks.push(TaskRecall {
+            task: name.into(),
+            recall: eval::summarize(&outcomes, map.len(), radius),
+            against_baseline,
+        });
     }
     Ok(EvalReport {
         precision: crate::database::storage_name(opts.storage).into(),
@@ -438,5 +470,35 @@ pub fn render_eval(r: &EvalReport) -> String {
         );
     }
     s += "recall and chance in %; queries = evaluated (with a database entry within the radius) / given\n";
+    if r.tasks.iter().any(|t| t.against_baseline.is_some()) {
+        s += &format!(
+            "\nagainst the baseline models\n{:<8} {:>9} {:>15} {:>10} {:>14} {:>8} {:>10}\n",
+            "task",
+            "queries",
+            "nearest differs",
+            "found here",
+            "found baseline",
+            "R@1 +-",
+            "McNemar p"
+        );
+        for t in &r.tasks {
+            let Some(p) = &t.against_baseline else {
+                continue;
+            };
+            let change =
+                (p.found_only_here as f64 - p.found_only_baseline as f64) / p.queries.max(1) as f64;
+            s += &format!(
+                "{:<8} {:>9} {:>15} {:>10} {:>14} {:>+8.2} {:>10.3}\n",
+                t.task,
+                p.queries,
+                p.nearest_differs,
+                p.found_only_here,
+                p.found_only_baseline,
+                100.0 * change,
+                p.p_value
+            );
+        }
+        s += "found here / baseline: queries found at 1 by only one of the two; R@1 +-: the recall@1 change in points\n";
+    }
     s
 }

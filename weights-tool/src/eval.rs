@@ -109,14 +109,28 @@ pub fn nearest_refined(
     Ok(all)
 }
 
-/// Evaluates `queries` (`positions.len()` descriptors of `db.dim()` values,
-/// concatenated) against `db` with positive `radius`.
-pub fn recall(
+/// How the search of one evaluated query ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Outcome {
+    /// The nearest database entry.
+    pub nearest: usize,
+    /// Rank of the first entry within the radius among the searched depth
+    /// (`None` if there is none there).
+    pub first_positive: Option<usize>,
+    /// Database entries within the radius.
+    pub positives: usize,
+}
+
+/// Searches `queries` (`positions.len()` descriptors of `db.dim()` values,
+/// concatenated) in `db` to the depth [`recall`] needs: per query, in
+/// order, its [`Outcome`], or `None` for a query without a database entry
+/// within `radius` (not evaluated).
+pub fn outcomes(
     db: &Database<'_>,
     queries: &[f32],
     positions: &[[f32; 2]],
     radius: f32,
-) -> Result<Recall> {
+) -> Result<Vec<Option<Outcome>>> {
     let dim = db.dim();
     ensure!(
         queries.len() == positions.len() * dim,
@@ -137,50 +151,149 @@ pub fn recall(
         let (dx, dy) = (f64::from(a[0] - b[0]), f64::from(a[1] - b[1]));
         dx * dx + dy * dy <= r2
     };
-    let one_pct = one_percent_n(db.len());
-    let depth = RECALL_AT.iter().copied().max().unwrap_or(1).max(one_pct);
-    let mut found = [0usize; RECALL_AT.len()];
-    let (mut found_pct, mut evaluated, mut chance) = (0usize, 0usize, 0.0f64);
-    for (q, &pos) in queries.chunks_exact(dim).zip(positions) {
-        let positives = db_pos.iter().filter(|&&p| near(p, pos)).count();
-        if positives == 0 {
-            continue;
-        }
-        evaluated += 1;
-        chance += positives as f64 / db.len() as f64;
-        let hits = nearest(db, q, depth)?;
-        // Rank of the first entry within the radius.
-        let first = hits.iter().position(|&(i, _)| near(db_pos[i], pos));
-        for (f, &n) in found.iter_mut().zip(&RECALL_AT) {
-            *f += usize::from(first.is_some_and(|r| r < n));
-        }
-        found_pct += usize::from(first.is_some_and(|r| r < one_pct));
-    }
-    let frac = |k: usize| {
-        if evaluated == 0 {
+    let depth = RECALL_AT
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(1)
+        .max(one_percent_n(db.len()));
+    queries
+        .chunks_exact(dim)
+        .zip(positions)
+        .map(|(q, &pos)| {
+            let positives = db_pos.iter().filter(|&&p| near(p, pos)).count();
+            if positives == 0 {
+                return Ok(None);
+            }
+            let hits = nearest(db, q, depth)?;
+            Ok(hits.first().map(|&(nearest, _)| Outcome {
+                nearest,
+                first_positive: hits.iter().position(|&(i, _)| near(db_pos[i], pos)),
+                positives,
+            }))
+        })
+        .collect()
+}
+
+/// Evaluates `queries` (`positions.len()` descriptors of `db.dim()` values,
+/// concatenated) against `db` with positive `radius`.
+pub fn recall(
+    db: &Database<'_>,
+    queries: &[f32],
+    positions: &[[f32; 2]],
+    radius: f32,
+) -> Result<Recall> {
+    Ok(summarize(
+        &outcomes(db, queries, positions, radius)?,
+        db.len(),
+        radius,
+    ))
+}
+
+/// The [`Recall`] of the [`outcomes`] of queries searched in a database of
+/// `database` entries with positive `radius`.
+pub fn summarize(outcomes: &[Option<Outcome>], database: usize, radius: f32) -> Recall {
+    let evaluated: Vec<&Outcome> = outcomes.iter().flatten().collect();
+    let share = |count: usize| {
+        if evaluated.is_empty() {
             0.0
         } else {
-            k as f64 / evaluated as f64
+            count as f64 / evaluated.len() as f64
         }
     };
-    Ok(Recall {
-        queries: positions.len(),
-        evaluated,
-        database: db.len(),
+    let found = |n: usize| {
+        share(
+            evaluated
+                .iter()
+                .filter(|o| o.first_positive.is_some_and(|r| r < n))
+                .count(),
+        )
+    };
+    let one_pct = one_percent_n(database);
+    let chance: f64 = evaluated
+        .iter()
+        .map(|o| o.positives as f64 / database as f64)
+        .sum();
+    Recall {
+        queries: outcomes.len(),
+        evaluated: evaluated.len(),
+        database,
         radius_m: radius,
-        recall_at: RECALL_AT
-            .iter()
-            .zip(found)
-            .map(|(&n, f)| (n, frac(f)))
-            .collect(),
+        recall_at: RECALL_AT.iter().map(|&n| (n, found(n))).collect(),
         one_percent_n: one_pct,
-        recall_one_percent: frac(found_pct),
-        chance: if evaluated == 0 {
+        recall_one_percent: found(one_pct),
+        chance: if evaluated.is_empty() {
             0.0
         } else {
-            chance / evaluated as f64
+            chance / evaluated.len() as f64
         },
+    }
+}
+
+/// Two evaluations of the same queries against databases of the same
+/// places (say int8 models against their f32 baseline), compared query by
+/// query at recall@1.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Paired {
+    /// Evaluated queries.
+    pub queries: usize,
+    /// Queries whose nearest entry differs between the two.
+    pub nearest_differs: usize,
+    /// Queries found at 1 by this evaluation and not by the baseline.
+    pub found_only_here: usize,
+    /// Queries found at 1 by the baseline and not by this evaluation.
+    pub found_only_baseline: usize,
+    /// Exact two-sided McNemar p-value of the recall@1 difference: the
+    /// chance of a split of the discordant queries at least this uneven if
+    /// neither evaluation were better.
+    pub p_value: f64,
+}
+
+/// Compares the [`outcomes`] of this evaluation with the baseline's, which
+/// must have evaluated the same queries.
+pub fn paired(here: &[Option<Outcome>], baseline: &[Option<Outcome>]) -> Result<Paired> {
+    ensure!(
+        here.len() == baseline.len()
+            && here
+                .iter()
+                .zip(baseline)
+                .all(|(a, b)| a.is_some() == b.is_some()),
+        "the baseline evaluated other queries"
+    );
+    let found = |o: &Outcome| o.first_positive == Some(0);
+    let pairs: Vec<(&Outcome, &Outcome)> = here
+        .iter()
+        .zip(baseline)
+        .filter_map(|(a, b)| a.as_ref().zip(b.as_ref()))
+        .collect();
+    let count =
+        |f: &dyn Fn(&Outcome, &Outcome) -> bool| pairs.iter().filter(|(a, b)| f(a, b)).count();
+    let only_here = count(&|a, b| found(a) && !found(b));
+    let only_baseline = count(&|a, b| !found(a) && found(b));
+    Ok(Paired {
+        queries: pairs.len(),
+        nearest_differs: count(&|a, b| a.nearest != b.nearest),
+        found_only_here: only_here,
+        found_only_baseline: only_baseline,
+        p_value: mcnemar_exact(only_here, only_baseline),
     })
+}
+
+/// Exact two-sided McNemar test of `b` against `c` discordant pairs:
+/// `min(1, 2 P(X <= min(b, c)))` with `X ~ Binomial(b + c, 1/2)`, summed in
+/// log space (1 when there are no discordant pairs).
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    let ln_half_n = -(n as f64) * std::f64::consts::LN_2;
+    let mut ln_choose = 0.0; // ln C(n, i)
+    let mut tail = 0.0;
+    for i in 0..=b.min(c) {
+        if i > 0 {
+            ln_choose += ((n - i + 1) as f64).ln() - (i as f64).ln();
+        }
+        tail += (ln_choose + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
 }
 
 #[cfg(test)]
@@ -237,6 +350,57 @@ mod tests {
                 .collect::<Vec<_>>(),
             [7, 8, 6]
         );
+    }
+
+    #[test]
+    fn mcnemar_is_the_exact_binomial_tail() {
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        assert_eq!(mcnemar_exact(3, 3), 1.0);
+        assert!((mcnemar_exact(0, 5) - 2.0 / 32.0).abs() < 1e-12);
+        assert!((mcnemar_exact(4, 2) - 44.0 / 64.0).abs() < 1e-12);
+        // Far into the tail, without overflow: 2 / 2^2000 underflows to 0.
+        assert_eq!(mcnemar_exact(2000, 0), 0.0);
+        assert!((mcnemar_exact(600, 400) - mcnemar_exact(400, 600)).abs() < 1e-15);
+        assert!(mcnemar_exact(600, 400) < 1e-9);
+    }
+
+    #[test]
+    fn paired_counts_the_discordant_queries() {
+        let o = |nearest: usize, first: Option<usize>| {
+            Some(Outcome {
+                nearest,
+                first_positive: first,
+                positives: 1,
+            })
+        };
+        let here = [
+            o(0, Some(0)),
+            o(1, Some(0)),
+            o(2, Some(3)),
+            None,
+            o(4, None),
+        ];
+        let base = [o(0, Some(0)), o(2, None), o(5, Some(0)), None, o(4, None)];
+        let p = paired(&here, &base).unwrap();
+        assert_eq!(
+            (
+                p.queries,
+                p.nearest_differs,
+                p.found_only_here,
+                p.found_only_baseline
+            ),
+            (4, 2, 1, 1)
+        );
+        assert_eq!(p.p_value, 1.0);
+        assert!(paired(&here, &base[..4]).is_err());
+        let other = [
+            o(0, Some(0)),
+            o(1, Some(0)),
+            o(2, Some(3)),
+            o(3, None),
+            o(4, None),
+        ];
+        assert!(paired(&here, &other).is_err());
     }
 
     #[test]

@@ -259,7 +259,7 @@ enum DbCommand {
         /// Descriptor storage.
         #[arg(long, value_enum, default_value = "f32")]
         precision: DbPrecisionArg,
-        /// Traversal whose rows make the database.
+        /// Traversal whose rows make the database (several: comma-separated).
         #[arg(long, default_value = "map")]
         traversal: String,
         /// Split of the rows.
@@ -310,10 +310,10 @@ enum DbCommand {
         /// The data set directory.
         #[arg(long)]
         data: PathBuf,
-        /// Traversal of the queries.
+        /// Traversal of the queries (several: comma-separated, e.g. `query,query2`).
         #[arg(long, default_value = "query")]
         query_traversal: String,
-        /// Traversal of the database.
+        /// Traversal of the database (several: comma-separated).
         #[arg(long, default_value = "map")]
         db_traversal: String,
         /// Split of both.
@@ -325,6 +325,16 @@ enum DbCommand {
         /// Storage of the searched databases.
         #[arg(long, value_enum, default_value = "f32")]
         precision: DbPrecisionArg,
+        /// Compare every task query by query with this image model (say the
+        /// f32 blob of an int8 one): how many nearest entries differ, how
+        /// many queries only one of the two finds at 1, and McNemar's exact
+        /// p-value of the difference.
+        #[arg(long)]
+        baseline_image_model: Option<PathBuf>,
+        /// The same with this point model (a branch without a baseline
+        /// model is compared with itself).
+        #[arg(long)]
+        baseline_point_model: Option<PathBuf>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -805,6 +815,8 @@ fn run_db(command: DbCommand) -> Result<()> {
             split,
             radius,
             precision,
+            baseline_image_model,
+            baseline_point_model,
             json,
         } => {
             let report = db::evaluate(&db::EvalOptions {
@@ -816,6 +828,8 @@ fn run_db(command: DbCommand) -> Result<()> {
                 split: split.name().into(),
                 radius,
                 storage: precision.storage(),
+                baseline_image_model,
+                baseline_point_model,
             })?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);

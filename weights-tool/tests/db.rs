@@ -501,6 +501,108 @@ fn eval_reports_every_task() {
 }
 
 #[test]
+fn eval_compares_with_a_baseline() {
+    let f = fixture();
+    let d = f.data();
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["db", "eval", "--data", s(d), "--json"];
+        args.extend_from_slice(extra);
+        json(&args)
+    };
+    let models = [
+        "--image-model",
+        s(&f.image_blob),
+        "--point-model",
+        s(&f.point_blob),
+    ];
+    // Against themselves: no query differs.
+    let same = eval(&[&models[..], &["--baseline-image-model", s(&f.image_blob)]].concat());
+    for t in same["tasks"].as_array().unwrap() {
+        let p = &t["against_baseline"];
+        assert_eq!(p["queries"], PLACES, "{}", t["task"]);
+        assert_eq!(
+            (
+                &p["nearest_differs"],
+                &p["found_only_here"],
+                &p["found_only_baseline"]
+            ),
+            (&Value::from(0), &Value::from(0), &Value::from(0))
+        );
+        assert_eq!(p["p_value"], 1.0);
+    }
+    assert!(eval(&models).to_string().find("against_baseline").is_none());
+    // Against another image model: the discordant queries are the recall@1
+    // difference from that model's own evaluation; 3D->3D is unchanged.
+    let other = d.join("other_image.blob");
+    run_ok(&[
+        "convert",
+        s(&golden("image_resnet.pth.tar")),
+        "-o",
+        s(&other),
+        "--input-size",
+        "64x128",
+    ]);
+    let here = eval(&[&models[..], &["--baseline-image-model", s(&other)]].concat());
+    let base = eval(&[
+        "--image-model",
+        s(&other),
+        "--point-model",
+        s(&f.point_blob),
+    ]);
+    let text = run_ok(
+        &[
+            &["db", "eval", "--data", s(d)][..],
+            &models[..],
+            &["--baseline-image-model", s(&other)],
+        ]
+        .concat(),
+    );
+    assert!(text.contains("against the baseline models"), "{text}");
+    let mut differs = 0;
+    for (t, b) in here["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(base["tasks"].as_array().unwrap())
+    {
+        let p = &t["against_baseline"];
+        let count = |k: &str| p[k].as_i64().unwrap();
+        let r1 = |t: &Value| t["recall_at"][0][1].as_f64().unwrap();
+        let change = (r1(t) - r1(b)) * PLACES as f64;
+        assert_eq!(
+            (count("found_only_here") - count("found_only_baseline")) as f64,
+            change.round(),
+            "{}",
+            t["task"]
+        );
+        let p_value = p["p_value"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p_value));
+        differs += count("nearest_differs");
+        if t["task"] == "3D->3D" {
+            assert_eq!(count("nearest_differs"), 0);
+        }
+    }
+    assert!(
+        differs > 0,
+        "the other image model changes no nearest entry"
+    );
+    let err = run_err(&[
+        "db",
+        "eval",
+        "--data",
+        s(d),
+        "--image-model",
+        s(&f.image_blob),
+        "--baseline-point-model",
+        s(&f.point_blob),
+    ]);
+    assert!(err.contains("baseline model needs"), "{err}");
+    // Several query traversals: the map as queries too.
+    let both = eval(&[&models[..], &["--query-traversal", "query,map"]].concat());
+    assert_eq!(both["tasks"][0]["queries"], 2 * PLACES);
+}
+
+#[test]
 fn errors_are_reported() {
     let f = fixture();
     let d = f.data();
