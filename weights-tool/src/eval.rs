@@ -194,26 +194,22 @@ pub fn recall(
 /// `database` entries with positive `radius`.
 pub fn summarize(outcomes: &[Option<Outcome>], database: usize, radius: f32) -> Recall {
     let evaluated: Vec<&Outcome> = outcomes.iter().flatten().collect();
-    let share = |count: usize| {
+    // the mean over evaluated queries of what sums to `sum`
+    let mean = |sum: f64| {
         if evaluated.is_empty() {
             0.0
         } else {
-            count as f64 / evaluated.len() as f64
+            sum / evaluated.len() as f64
         }
     };
     let found = |n: usize| {
-        share(
-            evaluated
-                .iter()
-                .filter(|o| o.first_positive.is_some_and(|r| r < n))
-                .count(),
-        )
+        let count = evaluated
+            .iter()
+            .filter(|o| o.first_positive.is_some_and(|r| r < n))
+            .count();
+        mean(count as f64)
     };
     let one_pct = one_percent_n(database);
-    let chance: f64 = evaluated
-        .iter()
-        .map(|o| o.positives as f64 / database as f64)
-        .sum();
     Recall {
         queries: outcomes.len(),
         evaluated: evaluated.len(),
@@ -222,11 +218,12 @@ pub fn summarize(outcomes: &[Option<Outcome>], database: usize, radius: f32) -> 
         recall_at: RECALL_AT.iter().map(|&n| (n, found(n))).collect(),
         one_percent_n: one_pct,
         recall_one_percent: found(one_pct),
-        chance: if evaluated.is_empty() {
-            0.0
-        } else {
-            chance / evaluated.len() as f64
-        },
+        chance: mean(
+            evaluated
+                .iter()
+                .map(|o| o.positives as f64 / database as f64)
+                .sum(),
+        ),
     }
 }
 

@@ -530,7 +530,7 @@ fn eval_compares_with_a_baseline() {
         );
         assert_eq!(p["p_value"], 1.0);
     }
-    assert!(eval(&models).to_string().find("against_baseline").is_none());
+    assert!(!eval(&models).to_string().contains("against_baseline"));
     // Against another image model: the discordant queries are the recall@1
     // difference from that model's own evaluation; 3D->3D is unchanged.
     let other = d.join("other_image.blob");
