@@ -158,12 +158,17 @@ class DataSet:
         print(f"data set {root}: {len(self.ids)} places, read in {time.time() - t0:.0f} s", flush=True)
 
     def select(self, split=None, traversal=None):
+        """Indices of the places of `split` and `traversal` (a name or a list of names)."""
         m = np.ones(len(self.ids), bool)
         if split is not None:
             m &= self.split == split
         if traversal is not None:
-            m &= self.traversal == traversal
+            m &= np.isin(self.traversal, traversal)
         return np.nonzero(m)[0]
+
+    def query_drives(self):
+        """The names of the query drives (every traversal but the mapping drive)."""
+        return sorted(set(self.traversal) - {"map"})
 
 
 def image_tensor(u8):
@@ -448,6 +453,15 @@ def save_checkpoints(out, name, img, pt, opt_i, opt_p, result, steps):
                os.path.join(out, f"point_{name}.ckpt"))
 
 
+def load_run(out, name, spherical, attention):
+    """A run's checkpoints in `out` as eval-mode models."""
+    img = ImageModel(spherical, attention, IMAGE_CFG["widths"], IMAGE_CFG["K"], IMAGE_CFG["D"])
+    pt = PointModel(True, POINT_CFG["tnet"], POINT_CFG["feat"], POINT_CFG["K"], POINT_CFG["D"])
+    for model, file in ((img, f"image_{name}.pth.tar"), (pt, f"point_{name}.ckpt")):
+        model.load_state_dict(torch.load(os.path.join(out, file), map_location="cpu")["state_dict"])
+    return img.eval(), pt.eval()
+
+
 def write_goldens(ds, out_dir, models):
     """A few held-out query inputs and PyTorch's single-threaded eval descriptors."""
     os.makedirs(out_dir, exist_ok=True)
@@ -486,6 +500,9 @@ def main():
     ap.add_argument("--seed", type=int, default=SEED,
                     help="seed of the whole run (default: the committed run's)")
     ap.add_argument("--joint-seed", type=int, help="reseed the joint stage's random draws")
+    ap.add_argument("--evaluate", action="store_true",
+                    help="print the recall table of the checkpoints in --out on the held-out "
+                         "region of --data, over all its query drives; trains and writes nothing")
     ap.add_argument("--validate", action="store_true",
                     help="hold the validation leg out of training and print its recall; "
                          "writes no checkpoints or goldens")
@@ -495,6 +512,14 @@ def main():
         subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--out", data],
                        cwd=REPO, check=True)
     ds = DataSet(data)
+    if args.evaluate:
+        torch.set_num_threads(1)
+        for name, spherical, attention in RUNS:
+            if name in args.runs.split(","):
+                img, pt = load_run(args.out, name, spherical, attention)
+                result = evaluate(img, pt, ds, query=ds.query_drives())
+                print(json.dumps({name: result}, indent=1), flush=True)
+        return
     cfg = dict(TRAIN, steps=args.steps, pretrain_steps=args.pretrain_steps, joint_lr=args.joint_lr)
     if not args.validate:
         os.makedirs(args.out, exist_ok=True)

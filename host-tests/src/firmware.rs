@@ -249,7 +249,7 @@ fn demo_queries_and_database(
         config.image_height,
         config.image_width
     );
-    let poses: Vec<_> = panoloc_demo::held_out(world, demo_world::Traversal::Query)
+    let poses: Vec<_> = panoloc_demo::held_out(world, demo_world::Traversal::Query(1))
         .into_iter()
         .take(QUERIES)
         .collect();

@@ -78,12 +78,17 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
     Ok(poses)
 }
 
-/// The rows of `traversals` (one name, or several separated by commas) in
-/// `split` (`all` for every split), in file order.
+/// The rows of `traversals` (one name, or several separated by commas; a name ending in
+/// `*` stands for every traversal it starts, e.g. `query*`) in `split` (`all` for every
+/// split), in file order.
 pub fn select<'p>(poses: &'p [Pose], traversals: &str, split: &str) -> Vec<&'p Pose> {
+    let matches = |name: &str, t: &str| match name.strip_suffix('*') {
+        Some(prefix) => t.starts_with(prefix),
+        None => t == name,
+    };
     poses
         .iter()
-        .filter(|p| traversals.split(',').any(|t| t == p.traversal))
+        .filter(|p| traversals.split(',').any(|t| matches(t, &p.traversal)))
         .filter(|p| split == "all" || p.split == split)
         .collect()
 }
@@ -163,6 +168,9 @@ mod tests {
         assert_eq!(select(&poses, "query", "test").len(), 0);
         assert_eq!(select(&poses, "query,map", "all").len(), 2);
         assert_eq!(select(&poses, "query,map", "train")[0].id, 4);
+        assert_eq!(select(&poses, "q*", "all")[0].id, 4);
+        assert_eq!(select(&poses, "*", "all").len(), 2);
+        assert_eq!(select(&poses, "query2*", "all").len(), 0);
         std::fs::write(&p, "id,x,y\n1,2,3\n").unwrap();
         assert!(read_poses(&p).unwrap_err().to_string().contains("header"));
         std::fs::write(&p, "id,x,y,heading,traversal,split\n1,nan,0,0,map,test\n").unwrap();

@@ -259,7 +259,8 @@ enum DbCommand {
         /// Descriptor storage.
         #[arg(long, value_enum, default_value = "f32")]
         precision: DbPrecisionArg,
-        /// Traversal whose rows make the database (several: comma-separated).
+        /// Traversal whose rows make the database (several: comma-separated; `name*`: every
+        /// traversal whose name starts with `name`).
         #[arg(long, default_value = "map")]
         traversal: String,
         /// Split of the rows.
@@ -310,10 +311,11 @@ enum DbCommand {
         /// The data set directory.
         #[arg(long)]
         data: PathBuf,
-        /// Traversal of the queries (several: comma-separated, e.g. `query,query2`).
+        /// Traversal of the queries (several: comma-separated, e.g. `query,query2`; `query*`:
+        /// every traversal whose name starts with `query`).
         #[arg(long, default_value = "query")]
         query_traversal: String,
-        /// Traversal of the database (several: comma-separated).
+        /// Traversal of the database (several: comma-separated; `name*` as above).
         #[arg(long, default_value = "map")]
         db_traversal: String,
         /// Split of both.

@@ -2,10 +2,11 @@
 //!
 //! - `world.json`: `seed`, `image_size` `[H, W]`, `points`, `positive_radius_m`,
 //!   `submap_radius_m`, `pose_spacing_m`, `camera_height_m`, `traversals`
-//!   (`["map", "query", "query2"]`), `test_region` `{x0, y0, x1, y1}`, `counts` (of the poses
-//!   written: per traversal `{train, test, total}`, and `total`), plus descriptive extras.
+//!   (`["map", "query", "query2"]`, then `query3`, ... with more query drives), `test_region`
+//!   `{x0, y0, x1, y1}`, `counts` (of the poses written: per traversal `{train, test, total}`,
+//!   and `total`), plus descriptive extras.
 //! - `poses.csv`: header `id,x,y,heading,traversal,split`, one row per pose written, in id
-//!   order; ids are unique over all traversals (map first, then query, query2) and do not
+//!   order; ids are unique over all traversals (map first, then query, query2, ...) and do not
 //!   change when only a subset is written.
 //! - `images/<id>.png`: RGB8, H x W (layout in [`crate::camera`]).
 //! - `submaps/<id>.bin`: exactly `points` little-endian float32 records (x, y, z, intensity)
@@ -104,7 +105,7 @@ pub fn write_dataset(world: &World, dir: &Path, filter: &PoseFilter) -> Result<S
             .save(&path)
             .with_context(|| format!("writing {}", path.display()))
     })?;
-    for t in Traversal::ALL {
+    for t in world.config().traversals() {
         let drive = world.poses_of(t);
         let wanted: Vec<&Pose> = selected
             .iter()
@@ -160,10 +161,10 @@ fn world_json(world: &World, filter: &PoseFilter, summary: &Summary) -> serde_js
     let c = world.config();
     let (l, r) = (c.lidar, world.test_region());
     let mut counts = serde_json::Map::new();
-    for t in Traversal::ALL {
+    for t in c.traversals() {
         let n = |s| summary.counts.get(&(t, s)).copied().unwrap_or(0);
         counts.insert(
-            t.name().into(),
+            t.name(),
             json!({"train": n(Split::Train), "test": n(Split::Test), "total": summary.of(t)}),
         );
     }
@@ -176,7 +177,7 @@ fn world_json(world: &World, filter: &PoseFilter, summary: &Summary) -> serde_js
         "submap_radius_m": num(c.submap_radius_m),
         "pose_spacing_m": num(c.pose_spacing_m),
         "camera_height_m": num(c.camera_height_m),
-        "traversals": Traversal::ALL.map(|t| t.name()),
+        "traversals": c.traversals().iter().map(|t| t.name()).collect::<Vec<_>>(),
         "test_region": {"x0": num(r.x0), "y0": num(r.y0), "x1": num(r.x1), "y1": num(r.y1)},
         "counts": counts,
         "filter": {

@@ -76,6 +76,8 @@ pub struct WorldConfig {
     pub lateral_offset_m: f32,
     /// Standard deviation of a query drive's heading noise, degrees.
     pub heading_noise_deg: f32,
+    /// Query drives (the canonical set has 2; more make a finer evaluation).
+    pub query_drives: u8,
     /// The LiDAR.
     pub lidar: LidarConfig,
 }
@@ -96,12 +98,19 @@ impl Default for WorldConfig {
             ground_z_m: 0.25,
             lateral_offset_m: 2.5,
             heading_noise_deg: 1.5,
+            query_drives: 2,
             lidar: LidarConfig::default(),
         }
     }
 }
 
 impl WorldConfig {
+    /// The drives in id order: the mapping drive, then the query drives.
+    pub fn traversals(&self) -> Vec<Traversal> {
+        let queries = (1..=self.query_drives).map(Traversal::Query);
+        std::iter::once(Traversal::Map).chain(queries).collect()
+    }
+
     fn camera(&self) -> CameraConfig {
         CameraConfig {
             height_px: self.image_height,
@@ -160,7 +169,7 @@ impl FromStr for Split {
 /// One place of one drive.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Pose {
-    /// Unique over all traversals: map poses first, then query, then query2.
+    /// Unique over all traversals: map poses first, then query drive 1, 2, ...
     pub id: u32,
     /// The drive.
     pub traversal: Traversal,
@@ -216,7 +225,7 @@ impl World {
         let mut lighting = Vec::new();
         let mut poses = Vec::new();
         let mut ranges = Vec::new();
-        for t in Traversal::ALL {
+        for t in config.traversals() {
             let mut prims = town.statics.clone();
             prims.extend(traversal::parked_cars(&town.slots, seed, t));
             scenes.push(Scene::new(prims, GRID_CELL_M));
@@ -224,15 +233,15 @@ impl World {
             let (offset, noise_deg) = match t {
                 Traversal::Map => (LateralOffset::ZERO, 0.0),
                 _ => (
-                    LateralOffset::random(seed, TAG_LATERAL + t as u64, config.lateral_offset_m),
+                    LateralOffset::random(seed, TAG_LATERAL + t.key(), config.lateral_offset_m),
                     config.heading_noise_deg,
                 ),
             };
-            let mut rng = rng_for(seed, TAG_HEADING, t as u64);
+            let mut rng = rng_for(seed, TAG_HEADING, t.key());
             let start = poses.len();
             let mut index = 0;
             loop {
-                let s = t.start_offset_m() + index as f32 * config.pose_spacing_m;
+                let s = t.start_offset_m(seed) + index as f32 * config.pose_spacing_m;
                 if s > route.length() {
                     break;
                 }
@@ -292,9 +301,11 @@ impl World {
         &self.poses
     }
 
-    /// The poses of one drive, in driving order.
+    /// The poses of one drive, in driving order (none for a drive the world lacks).
     pub fn poses_of(&self, t: Traversal) -> &[Pose] {
-        &self.poses[self.ranges[t.index()].clone()]
+        self.ranges
+            .get(t.index())
+            .map_or(&[], |r| &self.poses[r.clone()])
     }
 
     /// The held-out rectangle.

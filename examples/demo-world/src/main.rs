@@ -27,7 +27,12 @@ struct Cli {
     /// Write only this split (train or test).
     #[arg(long)]
     split: Option<Split>,
-    /// Write only these traversals (comma separated: map,query,query2).
+    /// Query drives: the canonical set's two, or more for a finer evaluation (the demo
+    /// models were trained on the first two; write further ones with `--split test`).
+    #[arg(long, default_value_t = WorldConfig::default().query_drives,
+          value_parser = clap::value_parser!(u8).range(1..))]
+    query_drives: u8,
+    /// Write only these traversals (comma separated: map,query,query2,...).
     #[arg(long, value_delimiter = ',', value_parser = parse_traversal)]
     traversals: Vec<Traversal>,
     /// Rays per pixel along each axis (anti-aliasing).
@@ -51,7 +56,8 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 fn parse_traversal(s: &str) -> Result<Traversal, String> {
-    Traversal::from_name(s).ok_or_else(|| format!("unknown traversal `{s}` (map, query or query2)"))
+    Traversal::from_name(s)
+        .ok_or_else(|| format!("unknown traversal `{s}` (map, query, query2, query3, ...)"))
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -71,6 +77,7 @@ fn run(cli: Cli) -> Result<()> {
         image_width: cli.image_size.1,
         points: cli.points,
         supersample: cli.supersample,
+        query_drives: cli.query_drives,
         ..WorldConfig::default()
     };
     let world = World::generate(&config);
@@ -85,14 +92,17 @@ fn run(cli: Cli) -> Result<()> {
         .filter(|(k, _)| k.1 == Split::Test)
         .map(|(_, v)| v)
         .sum();
+    let per_drive: Vec<String> = config
+        .traversals()
+        .into_iter()
+        .map(|t| format!("{} {}", t.name(), summary.of(t)))
+        .collect();
     println!(
-        "demo-world seed {}: {} places (map {}, query {}, query2 {}; test {}), {}x{} images, {} points, \
+        "demo-world seed {}: {} places ({}; test {}), {}x{} images, {} points, \
          route {:.0} m -> {} in {:.1} s",
         config.seed,
         summary.total(),
-        summary.of(Traversal::Map),
-        summary.of(Traversal::Query),
-        summary.of(Traversal::Query2),
+        per_drive.join(", "),
         test,
         config.image_height,
         config.image_width,
@@ -132,7 +142,9 @@ mod tests {
             "map,query",
         ]);
         assert_eq!(cli.split, Some(Split::Test));
-        assert_eq!(cli.traversals, vec![Traversal::Map, Traversal::Query]);
+        assert_eq!(cli.traversals, vec![Traversal::Map, Traversal::Query(1)]);
+        assert_eq!(cli.query_drives, 2);
+        assert!(parse_traversal("query12").is_ok() && parse_traversal("query1").is_err());
         assert_eq!(cli.image_size, (64, 128));
         assert!(parse_size("64by128").is_err());
     }

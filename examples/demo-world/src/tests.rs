@@ -63,9 +63,11 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
 #[test]
 fn poses_cover_the_route_and_the_held_out_region() {
     let w = world();
-    let counts: Vec<usize> = Traversal::ALL
-        .iter()
-        .map(|&t| w.poses_of(t).len())
+    let counts: Vec<usize> = w
+        .config()
+        .traversals()
+        .into_iter()
+        .map(|t| w.poses_of(t).len())
         .collect();
     assert!(
         counts.iter().all(|&n| (350..=500).contains(&n)),
@@ -83,7 +85,7 @@ fn poses_cover_the_route_and_the_held_out_region() {
     let first = map.iter().position(|p| p.split == Split::Test).unwrap();
     assert!(map[first..].iter().all(|p| p.split == Split::Test));
     // Query drives: off the map drive laterally by at most a few metres, never on a map pose.
-    for t in [Traversal::Query, Traversal::Query2] {
+    for t in [Traversal::Query(1), Traversal::Query(2)] {
         let mut max_off: f32 = 0.0;
         for q in w.poses_of(t) {
             let d = map
@@ -173,7 +175,7 @@ fn images_show_sky_above_and_ground_below() {
 fn query_images_look_more_like_the_same_place_than_far_places() {
     let w = world();
     let map = w.poses_of(Traversal::Map);
-    let query = w.poses_of(Traversal::Query2);
+    let query = w.poses_of(Traversal::Query(2));
     let (mut wins, mut near_sum, mut far_sum) = (0, 0.0, 0.0);
     let picks = [20usize, 70, 120, 170, 220, 270, 320, 370, 420];
     for &i in &picks {
@@ -227,7 +229,7 @@ fn dataset_files_match_poses_and_do_not_depend_on_threads() {
     let w = World::generate(&small());
     let filter = PoseFilter {
         split: Some(Split::Test),
-        traversals: vec![Traversal::Query],
+        traversals: vec![Traversal::Query(1)],
     };
     let write = |threads: usize| {
         let dir = tempfile::tempdir().unwrap();
@@ -242,7 +244,7 @@ fn dataset_files_match_poses_and_do_not_depend_on_threads() {
     };
     let (one, summary) = write(1);
     let (two, _) = write(2);
-    assert_eq!(summary.total(), summary.of(Traversal::Query));
+    assert_eq!(summary.total(), summary.of(Traversal::Query(1)));
     let csv = std::fs::read_to_string(one.path().join("poses.csv")).unwrap();
     let ids: Vec<u32> = csv
         .lines()
@@ -280,6 +282,49 @@ fn dataset_files_match_poses_and_do_not_depend_on_threads() {
     );
     assert_eq!(json["counts"]["query"]["test"], summary.total());
     assert!(one.path().join("map.png").exists());
+}
+
+#[test]
+fn further_query_drives_leave_the_canonical_drives_alone() {
+    let w = world();
+    let more = World::generate(&WorldConfig {
+        query_drives: 5,
+        ..WorldConfig::default()
+    });
+    let n = w.poses().len();
+    assert_eq!(&more.poses()[..n], w.poses());
+    for t in w.config().traversals() {
+        assert_eq!(more.lighting(t), w.lighting(t), "{t:?}");
+    }
+    let p = w.poses_of(Traversal::Query(2))[150];
+    assert_eq!(more.render_image(&p), w.render_image(&p));
+    assert!(w.poses_of(Traversal::Query(3)).is_empty());
+    // Further drives: as many poses, at other places and under another sun.
+    let (q1, q3) = (
+        more.poses_of(Traversal::Query(1)),
+        more.poses_of(Traversal::Query(3)),
+    );
+    assert!(q3.len().abs_diff(q1.len()) <= 1);
+    assert!(q3
+        .iter()
+        .all(|p| p.traversal == Traversal::Query(3) && p.id as usize >= n));
+    assert_ne!((q3[0].x, q3[0].y), (q1[0].x, q1[0].y));
+    assert_ne!(
+        more.lighting(Traversal::Query(3)),
+        more.lighting(Traversal::Query(1))
+    );
+    assert_eq!(
+        more.lighting(Traversal::Query(4)).sun_glow,
+        0.0,
+        "even drives are overcast"
+    );
+    for t in more.config().traversals() {
+        assert_eq!(Traversal::from_name(&t.name()), Some(t));
+    }
+    assert_eq!(Traversal::Query(12).name(), "query12");
+    for bad in ["query1", "query0", "query03", "queryx", "Map"] {
+        assert_eq!(Traversal::from_name(bad), None, "{bad}");
+    }
 }
 
 #[test]

@@ -1,4 +1,4 @@
-//! The three drives through the town and what differs between them: time of day (sun, sky),
+//! The drives through the town and what differs between them: time of day (sun, sky),
 //! parked cars (some removed, added or shifted), and the vehicle's lateral offset, heading noise
 //! and along-track start.
 
@@ -13,41 +13,54 @@ use rand::Rng;
 pub enum Traversal {
     /// The mapping drive: its LiDAR sub-maps form the database.
     Map,
-    /// A second drive at another time of day.
-    Query,
-    /// A third drive, overcast.
-    Query2,
+    /// Query drive `n` (from 1): the first at another time of day, the second overcast; the
+    /// further ones alternate between those two kinds, with other sun directions.
+    Query(u8),
 }
 
-impl Traversal {
-    /// All traversals in id order.
-    pub const ALL: [Traversal; 3] = [Traversal::Map, Traversal::Query, Traversal::Query2];
+const TAG_START: u64 = 0x5354_5254;
 
-    /// The name used in `poses.csv` and `world.json`.
-    pub fn name(self) -> &'static str {
+impl Traversal {
+    /// The name used in `poses.csv` and `world.json`: `map`, `query` (drive 1), `query2`, ...
+    pub fn name(self) -> String {
         match self {
-            Traversal::Map => "map",
-            Traversal::Query => "query",
-            Traversal::Query2 => "query2",
+            Traversal::Map => "map".into(),
+            Traversal::Query(1) => "query".into(),
+            Traversal::Query(n) => format!("query{n}"),
         }
     }
 
     /// Parses a name written by [`Traversal::name`].
     pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|t| t.name() == name)
+        let t = match name {
+            "map" => Traversal::Map,
+            "query" => Traversal::Query(1),
+            _ => Traversal::Query(name.strip_prefix("query")?.parse().ok()?),
+        };
+        (t != Traversal::Query(0) && t.name() == name).then_some(t)
     }
 
-    /// Position in [`Traversal::ALL`].
+    /// Position in a world's drives: 0 for the mapping drive, `n` for query drive `n`. Also
+    /// what the drive's random choices are keyed by.
     pub fn index(self) -> usize {
-        self as usize
+        match self {
+            Traversal::Map => 0,
+            Traversal::Query(n) => n as usize,
+        }
     }
 
-    /// Along-track distance of the first pose from the route start, metres.
-    pub fn start_offset_m(self) -> f32 {
+    pub(crate) fn key(self) -> u64 {
+        self.index() as u64
+    }
+
+    /// Along-track distance of the first pose from the route start, metres: fixed for the
+    /// first two query drives, under 2 m and drawn from the seed for further ones.
+    pub fn start_offset_m(self, seed: u64) -> f32 {
         match self {
             Traversal::Map => 0.0,
-            Traversal::Query => 1.0,
-            Traversal::Query2 => 0.6,
+            Traversal::Query(1) => 1.0,
+            Traversal::Query(2) => 0.6,
+            Traversal::Query(_) => (sub_seed(seed, TAG_START, self.key()) % 1000) as f32 / 500.0,
         }
     }
 }
@@ -70,30 +83,40 @@ pub struct Lighting {
 }
 
 impl Lighting {
-    /// The lighting of a traversal: late morning (map), late afternoon (query), overcast
-    /// morning (query2). Sun azimuths vary a little with the seed.
+    /// The lighting of a traversal: late morning (map), late afternoon (odd query drives),
+    /// overcast morning (even ones). Sun azimuths vary a little with the seed, and more (with
+    /// the elevation too) from the third query drive on.
     pub fn of(traversal: Traversal, seed: u64) -> Self {
-        let jitter = (sub_seed(seed, 0x0053_554E, traversal as u64) % 1000) as f32 / 1000.0 - 0.5;
-        let deg = |d: f32| d.to_radians();
+        let jitter = |tag| (sub_seed(seed, tag, traversal.key()) % 1000) as f32 / 1000.0 - 0.5;
+        let (azimuth_spread, elevation_spread) = match traversal {
+            Traversal::Query(n) if n > 2 => (80.0, 12.0),
+            _ => (20.0, 0.0),
+        };
+        let sun_dir = |azimuth: f32, elevation: f32| {
+            Vec3::from_angles(
+                (azimuth + azimuth_spread * jitter(TAG_SUN)).to_radians(),
+                (elevation + elevation_spread * jitter(TAG_ELEVATION)).to_radians(),
+            )
+        };
         match traversal {
             Traversal::Map => Self {
-                sun_dir: Vec3::from_angles(deg(140.0 + 20.0 * jitter), deg(50.0)),
+                sun_dir: sun_dir(140.0, 50.0),
                 sun: [1.0, 0.96, 0.88],
                 ambient: [0.36, 0.40, 0.48],
                 zenith: [0.22, 0.42, 0.82],
                 horizon: [0.70, 0.80, 0.94],
                 sun_glow: 1.0,
             },
-            Traversal::Query => Self {
-                sun_dir: Vec3::from_angles(deg(255.0 + 20.0 * jitter), deg(16.0)),
+            Traversal::Query(n) if n % 2 == 1 => Self {
+                sun_dir: sun_dir(255.0, 16.0),
                 sun: [1.15, 0.86, 0.58],
                 ambient: [0.52, 0.46, 0.47],
                 zenith: [0.26, 0.36, 0.66],
                 horizon: [0.96, 0.74, 0.52],
                 sun_glow: 1.0,
             },
-            Traversal::Query2 => Self {
-                sun_dir: Vec3::from_angles(deg(70.0 + 20.0 * jitter), deg(28.0)),
+            Traversal::Query(_) => Self {
+                sun_dir: sun_dir(70.0, 28.0),
                 sun: [0.22, 0.22, 0.23],
                 ambient: [0.72, 0.73, 0.76],
                 zenith: [0.55, 0.58, 0.64],
@@ -104,6 +127,8 @@ impl Lighting {
     }
 }
 
+const TAG_SUN: u64 = 0x0053_554E;
+const TAG_ELEVATION: u64 = 0x454C_4556;
 const TAG_CARS: u64 = 0x4341_5253;
 
 /// A parked car's look and place.
@@ -151,7 +176,7 @@ fn occupancy(slots: &[ParkingSlot], seed: u64, traversal: Traversal) -> Vec<Opti
             if traversal == Traversal::Map {
                 return map_car;
             }
-            let mut rng = rng_for(seed, TAG_CARS + traversal as u64, k as u64);
+            let mut rng = rng_for(seed, TAG_CARS + traversal.key(), k as u64);
             let r: f32 = rng.gen();
             match map_car {
                 Some(_) if r < 0.2 => None,
@@ -217,10 +242,10 @@ mod tests {
             })
             .collect();
         let map = occupancy(&slots, 3, Traversal::Map);
-        let query = occupancy(&slots, 3, Traversal::Query);
+        let query = occupancy(&slots, 3, Traversal::Query(1));
         let same = map.iter().zip(&query).filter(|(a, b)| a == b).count();
         assert!(same > 200 && same < 360, "{same} of 400 slots unchanged");
         assert_eq!(map, occupancy(&slots, 3, Traversal::Map));
-        assert_ne!(query, occupancy(&slots, 3, Traversal::Query2));
+        assert_ne!(query, occupancy(&slots, 3, Traversal::Query(2)));
     }
 }

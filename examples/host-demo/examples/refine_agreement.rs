@@ -23,8 +23,8 @@ const SHORTLISTS: [usize; 7] = [1, 2, 4, 8, 16, 32, 64];
 fn main() -> Result<()> {
     let world = World::generate(&WorldConfig::default());
     let radius = world.config().positive_radius_m;
-    let mut queries = held_out(&world, Traversal::Query);
-    queries.extend(held_out(&world, Traversal::Query2));
+    let mut queries = held_out(&world, Traversal::Query(1));
+    queries.extend(held_out(&world, Traversal::Query(2)));
     for (name, image, points) in [
         (
             "AE-Spherical",

@@ -249,7 +249,7 @@ pub fn run(opts: &Options) -> Result<Report> {
     let t0 = Instant::now();
     let config = WorldConfig::default();
     let world = World::generate(&config);
-    let mut queries = held_out(&world, Traversal::Query);
+    let mut queries = held_out(&world, Traversal::Query(1));
     if let Some(n) = opts.max_queries {
         queries.truncate(n);
     }
