@@ -362,19 +362,19 @@ impl World {
         &all[lo..hi]
     }
 
-    /// The normalised sub-map at a pose: exactly `points` records (x, y, z, intensity).
-    /// Scans every source pose; [`write_dataset`] shares scans between neighbours instead.
+    /// The normalised sub-map at a pose: exactly `points` records (x, y, z, intensity), from
+    /// the [`World::prefiltered_scan`] of every source pose. Scans every source pose;
+    /// [`write_dataset`] shares scans between neighbours instead.
     pub fn submap(&self, pose: &Pose) -> Vec<[f32; 4]> {
         let scans: Vec<Vec<[f32; 4]>> = self
             .submap_sources(pose)
             .iter()
-            .map(|p| self.scan(p))
+            .map(|p| self.prefiltered_scan(p))
             .collect();
         self.submap_from_scans(pose, scans.iter().map(|s| s.as_slice()))
     }
 
-    /// The sub-map at a pose from the world-frame scans of its [`World::submap_sources`]
-    /// (raw or passed through [`submap::prefilter`]).
+    /// The sub-map at a pose from the prefiltered scans of its [`World::submap_sources`].
     pub fn submap_from_scans<'a>(
         &self,
         pose: &Pose,
@@ -391,7 +391,7 @@ impl World {
         )
     }
 
-    /// A scan reduced to what any sub-map can use (see [`submap::prefilter`]).
+    /// A scan reduced to what it contributes to sub-maps (see [`submap::prefilter`]).
     pub fn prefiltered_scan(&self, pose: &Pose) -> Vec<[f32; 4]> {
         submap::prefilter(self.scan(pose), pose.x, pose.y, &self.config.submap())
     }

@@ -18,8 +18,11 @@ pub struct SubmapConfig {
     pub points: usize,
 }
 
-/// Keeps the points of a world-frame scan that can fall into some sub-map whose pose lies
-/// within `radius_m` of the scan's pose at (x, y): above the ground and within 2 radii.
+/// What a world-frame scan taken at (x, y) contributes to sub-maps: its points above the ground
+/// and within 2 radii of (x, y). Every point of a sub-map whose pose lies within `radius_m`
+/// of the scan's pose is among them; a source pose can lie farther in the plane (a query drive
+/// offset to the outside of a turn covers more than `radius_m` over `radius_m` of the route),
+/// and then this bound, part of the sub-map's definition, drops points at the far edge.
 pub fn prefilter(scan: Vec<[f32; 4]>, x: f32, y: f32, cfg: &SubmapConfig) -> Vec<[f32; 4]> {
     let r2 = (2.0 * cfg.radius_m).powi(2);
     scan.into_iter()

@@ -266,10 +266,13 @@ fn dataset_files_match_poses_and_do_not_depend_on_threads() {
         assert_eq!((img.height(), img.width()), (16, 32));
         assert!(matches!(img, image::DynamicImage::ImageRgb8(_)));
     }
-    // The lazily computed sub-map equals the one written from shared scans.
-    let p = w.poses()[ids[3] as usize];
-    let bin = std::fs::read(one.path().join(format!("submaps/{}.bin", p.id))).unwrap();
-    assert_eq!(bin, submap::to_bin(&w.submap(&p)));
+    // The lazily computed sub-maps equal the ones written from shared scans (the held-out
+    // stretch has a turn, where a query drive's sources reach past the cut).
+    for &id in &ids {
+        let bin = std::fs::read(one.path().join(format!("submaps/{id}.bin"))).unwrap();
+        let lazy = submap::to_bin(&w.submap(&w.poses()[id as usize]));
+        assert!(bin == lazy, "sub-map {id} differs from the written one");
+    }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(one.path().join("world.json")).unwrap())
             .unwrap();

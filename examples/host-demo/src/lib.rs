@@ -132,7 +132,7 @@ fn distance_m(a: [f32; 2], b: [f32; 2]) -> f32 {
 
 /// How the demo checkpoints convert: the world's image size and point count,
 /// the reference's image normalisation.
-fn import_options(world: &World) -> ImportOptions {
+pub fn import_options(world: &World) -> ImportOptions {
     let config = world.config();
     ImportOptions {
         input_size: (config.image_height as usize, config.image_width as usize),
@@ -170,6 +170,28 @@ pub fn convert_image(
     Ok(AlignedBytes::new(&blob))
 }
 
+/// The main job's point blob: `point_checkpoint` converted to int8,
+/// calibrated on the sub-maps of [`calibration_poses`] with
+/// `calibration_stride`.
+pub fn convert_points(
+    world: &World,
+    point_checkpoint: &Path,
+    calibration_stride: u32,
+) -> Result<AlignedBytes> {
+    let calib_submaps: Vec<Vec<f32>> = calibration_poses(world, calibration_stride)
+        .par_iter()
+        .map(|p| xyz(&world.submap(p)))
+        .collect();
+    let (blob, _, _) = convert_int8(
+        point_checkpoint,
+        &import_options(world),
+        &calib_submaps,
+        false,
+    )
+    .with_context(|| format!("converting {}", point_checkpoint.display()))?;
+    Ok(AlignedBytes::new(&blob))
+}
+
 /// The demo database and the point blob it was made with.
 pub struct DemoDatabase {
     /// The int8 point blob (calibrated on [`calibration_poses`]).
@@ -204,20 +226,8 @@ pub fn database_entries(
     calibration_stride: u32,
 ) -> Result<(AlignedBytes, DatabaseEntries)> {
     let map = held_out(world, Traversal::Map);
-    let calib = calibration_poses(world, calibration_stride);
-    let submaps = |poses: &[Pose]| -> Vec<Vec<f32>> {
-        poses.par_iter().map(|p| xyz(&world.submap(p))).collect()
-    };
-    let map_submaps = submaps(&map);
-    let calib_submaps = submaps(&calib);
-    let (point_blob, _, _) = convert_int8(
-        point_checkpoint,
-        &import_options(world),
-        &calib_submaps,
-        false,
-    )
-    .with_context(|| format!("converting {}", point_checkpoint.display()))?;
-    let point_blob = AlignedBytes::new(&point_blob);
+    let point_blob = convert_points(world, point_checkpoint, calibration_stride)?;
+    let map_submaps: Vec<Vec<f32>> = map.par_iter().map(|p| xyz(&world.submap(p))).collect();
     let point_model = Model::from_blob(point_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
     let d = point_model.descriptor_len();
     let descriptors: Vec<f32> = map_submaps
