@@ -83,9 +83,7 @@ fn int8_recall_stays_within_one_point_of_f32() {
         assert_eq!(report.tasks.len(), 4);
         for task in &report.tasks {
             let paired = task.against_baseline.as_ref().unwrap();
-            let change = 100.0
-                * (paired.found_only_here as f64 - paired.found_only_baseline as f64)
-                / paired.queries as f64;
+            let change = 100.0 * paired.recall_at_1_change();
             println!(
                 "{run} {}: int8 recall@1 {:.2} %, {change:+.2} points against f32 \
                  ({} queries, {} nearest entries differ, McNemar p {:.3})",

@@ -485,8 +485,6 @@ pub fn render_eval(r: &EvalReport) -> String {
             let Some(p) = &t.against_baseline else {
                 continue;
             };
-            let change =
-                (p.found_only_here as f64 - p.found_only_baseline as f64) / p.queries.max(1) as f64;
             s += &format!(
                 "{:<8} {:>9} {:>15} {:>10} {:>14} {:>+8.2} {:>10.3}\n",
                 t.task,
@@ -494,7 +492,7 @@ pub fn render_eval(r: &EvalReport) -> String {
                 p.nearest_differs,
                 p.found_only_here,
                 p.found_only_baseline,
-                100.0 * change,
+                100.0 * p.recall_at_1_change(),
                 p.p_value
             );
         }

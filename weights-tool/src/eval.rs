@@ -246,6 +246,13 @@ pub struct Paired {
     pub p_value: f64,
 }
 
+impl Paired {
+    /// This evaluation's recall@1 minus the baseline's, in `[-1, 1]`.
+    pub fn recall_at_1_change(&self) -> f64 {
+        (self.found_only_here as f64 - self.found_only_baseline as f64) / self.queries.max(1) as f64
+    }
+}
+
 /// Compares the [`outcomes`] of this evaluation with the baseline's, which
 /// must have evaluated the same queries.
 pub fn paired(here: &[Option<Outcome>], baseline: &[Option<Outcome>]) -> Result<Paired> {
