@@ -15,7 +15,7 @@ use crate::eval::{self, Paired, Recall};
 use crate::{embed_all, inputs, AlignedBytes};
 
 /// Inputs embedded per batch (bounds the memory of loaded inputs).
-const BATCH: usize = 32;
+const BATCH: usize = 128;
 
 /// The default positive radius when neither `--radius` nor `world.json`
 /// gives one (the reference's 20 m).

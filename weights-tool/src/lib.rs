@@ -188,7 +188,9 @@ pub fn embed_all_within(
     embed_all_with(blob, inputs, limits, panoloc::Kernels::detect())
 }
 
-/// [`embed_all_within`] running kernel variant `kernels`.
+/// [`embed_all_within`] running kernel variant `kernels`. The inputs are
+/// shared out over the machine's cores, each with its own arena; every
+/// descriptor depends on its input alone, so the split does not change them.
 pub fn embed_all_with(
     blob: &AlignedBytes,
     inputs: &[Vec<f32>],
@@ -198,12 +200,33 @@ pub fn embed_all_with(
     let model = panoloc::Model::from_blob_with(blob.bytes(), kernels)
         .map_err(|e| anyhow!("invalid blob: {e}"))?;
     check_limits(&model, inspect::inspect(blob.bytes())?.macs, limits)?;
+    let dim = model.descriptor_len();
+    let mut out = vec![0.0; inputs.len() * dim];
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per_core = inputs.len().div_ceil(cores).max(1);
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = inputs
+            .chunks(per_core)
+            .zip(out.chunks_mut(per_core * dim))
+            .map(|(inputs, out)| scope.spawn(|| embed_into(&model, inputs, out)))
+            .collect();
+        workers.into_iter().try_for_each(|worker| {
+            worker
+                .join()
+                .map_err(|_| anyhow!("an inference thread panicked"))?
+        })
+    })?;
+    Ok(out)
+}
+
+/// Runs `model` on each input, one after the other in one arena, writing the
+/// descriptors into `out` (`inputs.len() * descriptor_len` floats).
+fn embed_into(model: &panoloc::Model<'_>, inputs: &[Vec<f32>], out: &mut [f32]) -> Result<()> {
     let mut arena = Vec::new();
     arena
         .try_reserve_exact(model.arena_bytes())
         .map_err(|e| anyhow!("allocating the {} byte arena: {e}", model.arena_bytes()))?;
     arena.resize(model.arena_bytes(), 0u8);
-    let mut out = vec![0.0; inputs.len() * model.descriptor_len()];
     for (input, desc) in inputs
         .iter()
         .zip(out.chunks_exact_mut(model.descriptor_len()))
@@ -220,18 +243,15 @@ pub fn embed_all_with(
         }
         .map_err(|e| anyhow!("inference failed: {e}"))?;
     }
-    Ok(out)
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// An int8 conversion runs the float network once per calibration input:
-    /// the activation ranges, channel means and NetVLAD feature ranges come
-    /// from one pass (there were two).
-    #[test]
-    fn int8_conversion_calibrates_in_one_pass() {
+    /// The small golden point branch (64 points) and its import options.
+    fn small_point_branch() -> (checkpoint::StateDict, ImportOptions) {
         let golden = Path::new(env!("CARGO_MANIFEST_DIR")).join("../host-tests/golden");
         let sd = load_model_checkpoint(&golden.join("point_plain.ckpt")).unwrap();
         let opts = ImportOptions {
@@ -241,6 +261,15 @@ mod tests {
             max_memory: import::DEFAULT_MAX_MEMORY,
             normalisation: inputs::REFERENCE_NORMALISATION,
         };
+        (sd, opts)
+    }
+
+    /// An int8 conversion runs the float network once per calibration input:
+    /// the activation ranges, channel means and NetVLAD feature ranges come
+    /// from one pass (there were two).
+    #[test]
+    fn int8_conversion_calibrates_in_one_pass() {
+        let (sd, opts) = small_point_branch();
         let inputs: Vec<Vec<f32>> = (0..5)
             .map(|k| {
                 (0..64 * 3)
@@ -263,5 +292,27 @@ mod tests {
             .flatten()
             .all(|(lo, hi)| lo.is_finite() && lo <= hi));
         assert!(panoloc::Model::from_blob(AlignedBytes::new(&blob).bytes()).is_ok());
+    }
+
+    /// [`embed_all`] shares the inputs out over threads: each descriptor is
+    /// the one its input gets alone, in the inputs' order.
+    #[test]
+    fn embedding_in_parallel_keeps_each_descriptor() {
+        let (sd, opts) = small_point_branch();
+        let blob = AlignedBytes::new(&convert_state_dict(&sd, &opts, Precision::F32).unwrap().0);
+        let inputs: Vec<Vec<f32>> = (0..7)
+            .map(|k| {
+                (0..64 * 3)
+                    .map(|i| ((i * 5 + k * 11) % 23) as f32 * 0.05)
+                    .collect()
+            })
+            .collect();
+        let all = embed_all(&blob, &inputs).unwrap();
+        let alone: Vec<f32> = inputs
+            .iter()
+            .flat_map(|input| embed_all(&blob, std::slice::from_ref(input)).unwrap())
+            .collect();
+        assert_eq!(all, alone);
+        assert!(embed_all(&blob, &[]).unwrap().is_empty());
     }
 }
