@@ -264,19 +264,24 @@ mod tests {
         (sd, opts)
     }
 
+    /// `n` patterned point inputs of 64 points for [`small_point_branch`].
+    fn patterned_points(n: usize) -> Vec<Vec<f32>> {
+        (0..n)
+            .map(|k| {
+                (0..64 * 3)
+                    .map(|i| ((i * 7 + k * 13) % 17) as f32 * 0.1)
+                    .collect()
+            })
+            .collect()
+    }
+
     /// An int8 conversion runs the float network once per calibration input:
     /// the activation ranges, channel means and NetVLAD feature ranges come
     /// from one pass (there were two).
     #[test]
     fn int8_conversion_calibrates_in_one_pass() {
         let (sd, opts) = small_point_branch();
-        let inputs: Vec<Vec<f32>> = (0..5)
-            .map(|k| {
-                (0..64 * 3)
-                    .map(|i| ((i * 7 + k * 13) % 17) as f32 * 0.1)
-                    .collect()
-            })
-            .collect();
+        let inputs = patterned_points(5);
         let net = import::import(&sd, &opts).unwrap();
         assert!(
             !features::unseen(&net).is_empty(),
@@ -300,13 +305,7 @@ mod tests {
     fn embedding_in_parallel_keeps_each_descriptor() {
         let (sd, opts) = small_point_branch();
         let blob = AlignedBytes::new(&convert_state_dict(&sd, &opts, Precision::F32).unwrap().0);
-        let inputs: Vec<Vec<f32>> = (0..7)
-            .map(|k| {
-                (0..64 * 3)
-                    .map(|i| ((i * 5 + k * 11) % 23) as f32 * 0.05)
-                    .collect()
-            })
-            .collect();
+        let inputs = patterned_points(7);
         let all = embed_all(&blob, &inputs).unwrap();
         let alone: Vec<f32> = inputs
             .iter()
