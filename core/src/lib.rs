@@ -20,14 +20,15 @@ pub mod error;
 pub mod format;
 pub mod graph;
 pub mod kernels;
+pub mod localizer;
 pub mod matcher;
 pub mod model;
-pub mod sequence;
 pub mod sphere;
 
 pub use aligned::Aligned;
 pub use error::{Error, Result};
 pub use format::{Branch, Header, Precision};
 pub use kernels::isa::{Isa, Kernels};
+pub use localizer::{Estimate, Localizer, LocalizerConfig, Motion};
 pub use matcher::{Database, Match};
 pub use model::Model;

@@ -1,12 +1,15 @@
-"""Trains the demo models on the demo world, as the reference trains on KITTI-360.
+"""Trains the demo models on demo towns, as the reference trains on KITTI-360.
 
     pip install torch numpy
     python3 host-tests/reference/train_demo.py            # both runs, writes examples/demo-world/models/
 
-The data set is the default demo world (`cargo run --release -p demo-world -- --out DIR`);
-the script generates it under target/demo-world when `--data` is not given and it does not
-exist yet. Two joint runs, each an image branch trained together with an AE point branch
-with the reference's loss (mytrain.py / mycode/train_epoch.py of the public code):
+The protocol: the models train on every place of every drive of the training towns
+(`demo-world --seed 101` to `108`, merged into one data set with the towns 100 km apart),
+training is watched on the validation town (seed 100), and they are evaluated in towns
+1-8, which neither training nor any choice sees (`--evaluate`). The towns are generated
+under target/demo-towns/<seed> when missing. Two joint runs, each an image branch trained
+together with an AE point branch with the reference's loss (mytrain.py /
+mycode/train_epoch.py of the public code):
 
     loss = L_cm + 0.1 * L_sm + L_je
     L_cm = triplet(img_q, pts_pos, pts_neg) + triplet(pts_q, img_pos, img_neg)   (2D->3D, 3D->2D)
@@ -16,27 +19,25 @@ with the reference's loss (mytrain.py / mycode/train_epoch.py of the public code
 with TripletMarginLoss(margin sqrt(0.1)) on the raw (not normalised) descriptors (mytrain.py
 passes train.ini's margin 0.1 through `** 0.5`), 5 negatives per query summed and divided by
 their count. The tuples are MSLS's: the query is a place of a query drive, its positive a
-place of the mapping drive within the world's positive radius (the MSLS posDistThr of
-20 m, scaled), its negatives random places of the mapping drive beyond 25 m (negDistThr;
-train_epoch.py builds its cache with `update_subcache(net=None)`, so the reference mines no
-hard negatives). Both branches train with Adam at lr 1e-5 in this stage (the reference: SGD at
-0.005 with 64 tuples accumulated for the image, Adam at 1e-4 for the points; SGD at 0.005
-wrecked the pretrained image branch here within 100 steps). The learning rate was chosen on a
-validation stretch held out of the training split (the first 100 m of the mapping drive and
-the query-drive places nearest to them), by the reference's criterion, recall@5: 2D->3D
-76-78 % at 1e-5 against 62-63 % at 1e-4 after 500 steps, in three runs each (the default
-draws, `--joint-seed 1` and `--joint-seed 2`). That stretch predicted the held-out region
-poorly, and `--validate` now holds out the leg of `split_validation` instead (the README has
-what it said of the pretraining's length).
+place of the same town's mapping drive within the world's positive radius (the MSLS
+posDistThr of 20 m, scaled), its negatives random places of that mapping drive beyond 25 m
+(negDistThr; train_epoch.py builds its cache with `update_subcache(net=None)`, so the
+reference mines no hard negatives). Both branches train with Adam at lr 1e-5 in this stage
+(the reference: SGD at 0.005 with 64 tuples accumulated for the image, Adam at 1e-4 for the
+points; SGD at 0.005 wrecked the pretrained image branch here within 100 steps). Before it,
+both branches are pretrained together with a symmetric InfoNCE loss over images and
+sub-maps of the same places seen from two drives, each batch from one town (see
+`pretrain`).
 
 Runs: `ae_spherical` (AE-Spherical image + AE points, the paper's model) and `resnet` (ResNet
 baseline image + AE points, the paper's baseline).
 
 Writes, per run, the checkpoints in the reference's torch.save format (image: dict with
 epoch, state_dict, recalls, best_score, not_improved, optimizer, parallel; points: epoch,
-state_dict, optimizer), `eval_<run>.json` (PyTorch's recall table on the held-out region)
-and, for the golden tests, `host-tests/golden/demo/` (a few held-out world inputs and
-PyTorch's single-threaded eval descriptors for every committed checkpoint).
+state_dict, optimizer), `eval_pytorch.json` (PyTorch's recall table in the validation town)
+and, for the golden tests, `host-tests/golden/demo/` (a few query inputs of the validation
+town, calibration inputs of its mapping drive, and PyTorch's single-threaded eval
+descriptors of the queries for every committed checkpoint).
 """
 
 import argparse
@@ -73,7 +74,13 @@ TRAIN = {"pretrain_steps": 3000, "pretrain_batch": 16, "tau": 0.1, "lr": 1e-3,
          "steps": 500, "batch": 4, "n_neg": 5, "margin": math.sqrt(0.1), "joint_lr": 1e-5,
          "weight_decay": 1e-4, "neg_dist_m": 25.0, "train_points": 512}
 TRAIN_THREADS = 2  # the thread count of the committed run (see --threads)
-VAL_MAP_PLACES = 112  # mapping-drive places of the validation leg (--validate): the first 224 m
+# The towns (`demo-world --seed N`): the models train on TRAIN_TOWNS, training is watched on
+# VAL_TOWN, and they are evaluated on TEST_TOWNS (town 1 is the main job's), which no training
+# or choice ever sees. Each town is used whole: every pose of every drive, both splits.
+TRAIN_TOWNS = tuple(range(101, 109))
+VAL_TOWN = 100
+TEST_TOWNS = tuple(range(1, 9))
+TOWN_GAP_M = 1e5  # towns are placed this far apart in the merged data set
 N_GOLDEN = 6  # held-out query inputs with PyTorch's descriptors
 N_CALIB = 16  # training-split inputs for int8 calibration in the tests
 
@@ -132,30 +139,42 @@ def read_submap(path, n):
 
 
 class DataSet:
-    """The demo world's poses, images (u8 HWC) and sub-maps ([N, 3])."""
+    """The poses, images (u8 HWC) and sub-maps ([N, 3]) of one or more demo-world towns.
 
-    def __init__(self, root):
-        with open(os.path.join(root, "world.json")) as f:
-            self.world = json.load(f)
-        self.H, self.W = self.world["image_size"]
-        self.N = self.world["points"]
-        self.radius = float(self.world["positive_radius_m"])
-        rows = []
-        with open(os.path.join(root, "poses.csv")) as f:
-            header = f.readline().strip().split(",")
-            assert header == ["id", "x", "y", "heading", "traversal", "split"], header
-            for line in f:
-                i, x, y, hd, trav, split = line.strip().split(",")
-                rows.append((int(i), float(x), float(y), float(hd), trav, split))
-        self.ids = np.array([r[0] for r in rows])
-        self.xy = np.array([[r[1], r[2]] for r in rows])
-        self.traversal = np.array([r[4] for r in rows])
-        self.split = np.array([r[5] for r in rows])
+    Town k of `roots` is shifted TOWN_GAP_M * k metres along x, so that no place of one town
+    is near a place of another; `town` holds each place's index into `roots`."""
+
+    def __init__(self, roots):
+        roots = [roots] if isinstance(roots, str) else list(roots)
+        ids, xy, traversal, split, town, images, points = [], [], [], [], [], [], []
         t0 = time.time()
-        self.images = np.stack([read_png_rgb(os.path.join(root, "images", f"{i}.png")) for i in self.ids])
-        self.points = np.stack([read_submap(os.path.join(root, "submaps", f"{i}.bin"), self.N) for i in self.ids])
+        for k, root in enumerate(roots):
+            with open(os.path.join(root, "world.json")) as f:
+                world = json.load(f)
+            if k == 0:
+                self.world = world
+                self.H, self.W = world["image_size"]
+                self.N = world["points"]
+                self.radius = float(world["positive_radius_m"])
+            assert world["image_size"] == [self.H, self.W] and world["points"] == self.N, root
+            with open(os.path.join(root, "poses.csv")) as f:
+                header = f.readline().strip().split(",")
+                assert header[:6] == ["id", "x", "y", "heading", "traversal", "split"], header
+                rows = [line.strip().split(",") for line in f]
+            for r in rows:
+                ids.append(int(r[0]))
+                xy.append([float(r[1]) + TOWN_GAP_M * k, float(r[2])])
+                traversal.append(r[4])
+                split.append(r[5])
+                town.append(k)
+            images += [read_png_rgb(os.path.join(root, "images", f"{r[0]}.png")) for r in rows]
+            points += [read_submap(os.path.join(root, "submaps", f"{r[0]}.bin"), self.N) for r in rows]
+        self.ids, self.xy = np.array(ids), np.array(xy)
+        self.traversal, self.split, self.town = np.array(traversal), np.array(split), np.array(town)
+        self.images, self.points = np.stack(images), np.stack(points)
         assert self.images.shape[1:] == (self.H, self.W, 3)
-        print(f"data set {root}: {len(self.ids)} places, read in {time.time() - t0:.0f} s", flush=True)
+        print(f"data set {', '.join(roots)}: {len(self.ids)} places, read in {time.time() - t0:.0f} s",
+              flush=True)
 
     def select(self, split=None, traversal=None):
         """Indices of the places of `split` and `traversal` (a name or a list of names)."""
@@ -169,6 +188,15 @@ class DataSet:
     def query_drives(self):
         """The names of the query drives (every traversal but the mapping drive)."""
         return sorted(set(self.traversal) - {"map"})
+
+
+def town_dir(seed):
+    """Where town `seed` is written (generated by demo-world when missing)."""
+    path = os.path.join(REPO, "target", "demo-towns", str(seed))
+    if not os.path.exists(os.path.join(path, "poses.csv")):
+        subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--seed", str(seed),
+                        "--out", path], cwd=REPO, check=True)
+    return path
 
 
 def image_tensor(u8):
@@ -212,9 +240,11 @@ def recalls(q_desc, q_xy, db_desc, db_xy, radius, ns=(1, 5, 10, 20)):
     return out
 
 
-def evaluate(img_model, pt_model, ds, query="query", database="map"):
-    q = ds.select("test", query)
-    d = ds.select("test", database)
+def evaluate(img_model, pt_model, ds, queries=None):
+    """The recall table of one town: every query drive (or the drives `queries`) against the
+    town's whole mapping drive, as a user's map holds all of it."""
+    q = ds.select(None, queries or ds.query_drives())
+    d = ds.select(None, "map")
     qi, qp = embed(img_model, ds, q, "image"), embed(pt_model, ds, q, "points")
     di, dp = embed(img_model, ds, d, "image"), embed(pt_model, ds, d, "points")
     r = ds.radius
@@ -227,30 +257,6 @@ def evaluate(img_model, pt_model, ds, query="query", database="map"):
     return {"queries": int(len(q)), "database": int(len(d)), "radius_m": r, "recall": res}
 
 
-def split_validation(ds, cfg):
-    """(train, val) for `--validate`: the validation leg is the first VAL_MAP_PLACES
-    training places of the mapping drive (the route's first leg and most of its turn, as the
-    held-out region is the last leg and its turn; both legs see one row of blocks that no
-    other leg sees) and every training place whose nearest mapping-drive place is one of
-    them; training places within neg_dist_m of it are left out too, so that no tuple
-    reaches into it."""
-    train = ds.select("train")
-    mapping = ds.select("train", "map")
-    nearest = mapping[np.linalg.norm(ds.xy[train][:, None] - ds.xy[mapping][None], axis=-1).argmin(1)]
-    val = train[np.isin(nearest, mapping[:VAL_MAP_PLACES])]
-    gap = np.linalg.norm(ds.xy[train][:, None] - ds.xy[val][None], axis=-1).min(1)
-    return train[~np.isin(train, val) & (gap > cfg["neg_dist_m"])], val
-
-
-def report_validation(name, when, img, pt, ds, val):
-    """2D->3D recall of the validation leg: its query-drive images against its
-    mapping-drive sub-maps."""
-    q, d = val[ds.traversal[val] != "map"], val[ds.traversal[val] == "map"]
-    r = recalls(embed(img, ds, q, "image"), ds.xy[q], embed(pt, ds, d, "points"), ds.xy[d], ds.radius)
-    print(f"  {name}: {when}: validation 2D->3D ({len(q)} queries, {len(d)} places) "
-          f"@1 {r['@1']:.1f} @5 {r['@5']:.1f} @10 {r['@10']:.1f}", flush=True)
-
-
 # ----------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------
@@ -258,8 +264,7 @@ def report_validation(name, when, img, pt, ds, val):
 def build_models(ds, spherical, attention, rng):
     """The reference's initialisation as generate.py does it: Kaiming convs, BN statistics
     measured on real inputs, NetVLAD clusters from k-means of real local features."""
-    train = ds.select("train")
-    pick = rng.choice(train, 64, replace=False)
+    pick = rng.choice(len(ds.ids), 64, replace=False)
     cfg_i = dict(IMAGE_CFG, H=ds.H, W=ds.W)
     x = image_tensor(ds.images[pick])
     img, _ = build_image_model(cfg_i, spherical, attention, rng, x[:32], x)
@@ -274,8 +279,10 @@ def build_models(ds, spherical, attention, rng):
 def make_tuples(ds, train, rng, cfg):
     """B (query, positive, negatives) index tuples into `train`, as MSLS builds them without a
     network: the query from a query drive, a random positive of the mapping drive within the
-    positive radius, and `n_neg` random places of the mapping drive beyond neg_dist_m."""
+    positive radius, and `n_neg` random places of the same town's mapping drive beyond
+    neg_dist_m."""
     xy = ds.xy[train]
+    town = ds.town[train]
     queries = np.nonzero(ds.traversal[train] != "map")[0]
     database = np.nonzero(ds.traversal[train] == "map")[0]
     tuples = []
@@ -284,14 +291,16 @@ def make_tuples(ds, train, rng, cfg):
         pos = database[dist <= ds.radius]
         if len(pos) == 0:
             continue
-        negs = database[dist > cfg["neg_dist_m"]]
+        negs = database[(dist > cfg["neg_dist_m"]) & (town[database] == town[a])]
         tuples.append((a, rng.choice(pos), rng.choice(negs, cfg["n_neg"], replace=False)))
     return tuples
 
 
-def report(name, when, img, pt, ds):
-    r = evaluate(img, pt, ds)["recall"]
-    print(f"  {name}: {when}: " + ", ".join(f"{k} @1 {v['@1']:.1f}" for k, v in r.items()), flush=True)
+def report(name, when, img, pt, val):
+    """Recall@1 of the validation town, whole map."""
+    r = evaluate(img, pt, val)["recall"]
+    print(f"  {name}: {when}: validation town " + ", ".join(f"{k} @1 {v['@1']:.1f}" for k, v in r.items()),
+          flush=True)
 
 
 def info_nce(za, zb, mask, tau):
@@ -300,7 +309,7 @@ def info_nce(za, zb, mask, tau):
     return (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target)) / 2
 
 
-def pretrain(img, pt, ds, train, cfg, rng, name):
+def pretrain(img, pt, ds, val, train, cfg, rng, name):
     """Both branches first, on normalised descriptors: the reference starts its image encoder
     from a place-recognition model pretrained on Mapillary (train.ini resumepath), and random
     encoders trained with the joint loss alone collapse (the image descriptor goes constant,
@@ -314,9 +323,12 @@ def pretrain(img, pt, ds, train, cfg, rng, name):
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg["pretrain_steps"])
     xy = ds.xy[train]
     trav = ds.traversal[train]
+    # Each batch from one town, so that the in-batch negatives are places of the same town
+    # (another town's places would be easy ones).
+    by_town = [np.nonzero(ds.town[train] == t)[0] for t in np.unique(ds.town[train])]
     t0 = time.time()
     for step in range(cfg["pretrain_steps"]):
-        a = rng.choice(len(train), cfg["pretrain_batch"], replace=False)
+        a = rng.choice(by_town[rng.integers(len(by_town))], cfg["pretrain_batch"], replace=False)
         b = []
         for i in a:
             near = np.nonzero((np.linalg.norm(xy - xy[i], axis=1) <= ds.radius / 2) & (trav != trav[i]))[0]
@@ -343,7 +355,7 @@ def pretrain(img, pt, ds, train, cfg, rng, name):
         if step % 100 == 0 or step == cfg["pretrain_steps"] - 1:
             print(f"  {name}: pretrain step {step}, loss {loss.item():.4f} [{time.time() - t0:.0f} s]", flush=True)
         if step % 500 == 499:
-            report(name, f"pretrain step {step}", img, pt, ds)
+            report(name, f"pretrain step {step}", img, pt, val)
 
 
 def turned(images, points, shift):
@@ -374,21 +386,19 @@ def subsample(points, cfg, rng):
     return np.take_along_axis(points, keep[:, :, None], axis=1)
 
 
-def train_run(name, spherical, attention, ds, cfg, threads, validate=False, joint_seed=None,
-              seed=SEED):
-    """Pretraining, then the paper's loss. With `validate`, the validation leg is held
-    out of training and its recall printed every 100 joint steps; `seed` seeds the whole run
-    (initialisation, pretraining, joint stage) and `joint_seed` reseeds the random draws of
-    the joint stage (tuples, turns, point subsets)."""
+def train_run(name, spherical, attention, ds, val, cfg, threads, joint_seed=None, seed=SEED,
+              report_every=250):
+    """Pretraining, then the paper's loss, on every place of `ds`; the recall of the validation
+    town `val` is printed along the way (every `report_every` joint steps). `seed` seeds the
+    whole run (initialisation, pretraining, joint stage) and `joint_seed` reseeds the random
+    draws of the joint stage (tuples, turns, point subsets)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     torch.set_num_threads(threads)
     img, pt = build_models(ds, spherical, attention, rng)
-    train, val = split_validation(ds, cfg) if validate else (ds.select("train"), None)
-    pretrain(img, pt, ds, train, cfg, rng, name)
-    report(name, "after pretraining", img, pt, ds)
-    if val is not None:
-        report_validation(name, "joint step 0", img, pt, ds, val)
+    train = np.arange(len(ds.ids))
+    pretrain(img, pt, ds, val, train, cfg, rng, name)
+    report(name, "after pretraining", img, pt, val)
     if joint_seed is not None:
         torch.manual_seed(joint_seed)
         rng = np.random.default_rng(joint_seed)
@@ -429,10 +439,8 @@ def train_run(name, spherical, attention, ds, cfg, threads, validate=False, join
             print(f"  {name}: step {step}, loss {loss.item():.4f} (cm {l_cm.item() / (B * nn_):.4f}, "
                   f"sm {l_sm.item() / (B * nn_):.4f}, je {l_je.item() / B:.4f}) [{time.time() - t0:.0f} s]",
                   flush=True)
-        if step % 250 == 249:
-            report(name, f"step {step}", img, pt, ds)
-        if val is not None and step % 100 == 99:
-            report_validation(name, f"joint step {step + 1}", img, pt, ds, val)
+        if step % report_every == report_every - 1:
+            report(name, f"joint step {step + 1}", img, pt, val)
     img.eval()
     pt.eval()
     return img, pt, opt_i, opt_p, time.time() - t0
@@ -463,14 +471,15 @@ def load_run(out, name, spherical, attention):
 
 
 def write_goldens(ds, out_dir, models):
-    """A few held-out query inputs and PyTorch's single-threaded eval descriptors."""
+    """A few query inputs of the validation town `ds`, inputs for int8 calibration (places of
+    its mapping drive) and PyTorch's single-threaded eval descriptors of the query inputs."""
     os.makedirs(out_dir, exist_ok=True)
-    q = ds.select("test", "query")
+    q = ds.select(None, "query")
     pick = q[np.linspace(0, len(q) - 1, N_GOLDEN).round().astype(int)]
     np.save(os.path.join(out_dir, "images.npy"), ds.images[pick])
     np.save(os.path.join(out_dir, "points.npy"), ds.points[pick].astype(np.float32))
-    train = ds.select("train", "map")
-    calib = train[np.linspace(0, len(train) - 1, N_CALIB).round().astype(int)]
+    mapping = ds.select(None, "map")
+    calib = mapping[np.linspace(0, len(mapping) - 1, N_CALIB).round().astype(int)]
     np.save(os.path.join(out_dir, "calib_images.npy"), ds.images[calib])
     np.save(os.path.join(out_dir, "calib_points.npy"), ds.points[calib].astype(np.float32))
     torch.set_num_threads(1)
@@ -478,48 +487,68 @@ def write_goldens(ds, out_dir, models):
         np.save(os.path.join(out_dir, f"expected_image_{name}.npy"), embed(img, ds, pick, "image"))
         np.save(os.path.join(out_dir, f"expected_point_{name}.npy"), embed(pt, ds, pick, "points"))
     with open(os.path.join(out_dir, "manifest.json"), "w") as f:
-        json.dump({"ids": [int(i) for i in ds.ids[pick]], "calib_ids": [int(i) for i in ds.ids[calib]],
-                   "torch": torch.__version__,
+        json.dump({"town": ds.world["seed"], "ids": [int(i) for i in ds.ids[pick]],
+                   "calib_ids": [int(i) for i in ds.ids[calib]], "torch": torch.__version__,
                    "image": dict(IMAGE_CFG, H=ds.H, W=ds.W), "point": dict(POINT_CFG, N=ds.N)},
                   f, indent=1)
 
 
+def towns(spec):
+    """Town seeds from "1-8" or "1,3,5"."""
+    out = []
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        out += range(int(lo), int(hi or lo) + 1)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", help="demo-world data set (default: generate target/demo-world)")
+    ap.add_argument("--train-towns", default=f"{TRAIN_TOWNS[0]}-{TRAIN_TOWNS[-1]}",
+                    help="seeds of the training towns (generated under target/demo-towns)")
+    ap.add_argument("--val-town", type=int, default=VAL_TOWN, help="seed of the validation town")
     ap.add_argument("--out", default=os.path.join(REPO, "examples", "demo-world", "models"))
     ap.add_argument("--golden", default=os.path.join(REPO, "host-tests", "golden", "demo"))
     ap.add_argument("--steps", type=int, default=TRAIN["steps"])
     ap.add_argument("--pretrain-steps", type=int, default=TRAIN["pretrain_steps"])
     ap.add_argument("--runs", default=",".join(r[0] for r in RUNS))
-    # The committed models were trained with 2 threads. torch's float sums depend on the thread
-    # count, and a 1-thread run gives other models (with the earlier 1500-step pretraining,
-    # held-out 2D->3D recall@1 30.5 against 50.4 after it), so the default stays 2 on any machine.
+    # torch's float sums depend on the thread count, so the committed models' thread count is
+    # the default on any machine.
     ap.add_argument("--threads", type=int, default=TRAIN_THREADS)
     ap.add_argument("--joint-lr", type=float, default=TRAIN["joint_lr"])
     ap.add_argument("--seed", type=int, default=SEED,
                     help="seed of the whole run (default: the committed run's)")
     ap.add_argument("--joint-seed", type=int, help="reseed the joint stage's random draws")
-    ap.add_argument("--evaluate", action="store_true",
-                    help="print the recall table of the checkpoints in --out on the held-out "
-                         "region of --data, over all its query drives; trains and writes nothing")
+    ap.add_argument("--evaluate", default=None, metavar="TOWNS", nargs="?",
+                    const=f"{TEST_TOWNS[0]}-{TEST_TOWNS[-1]}",
+                    help="print the recall tables of the checkpoints in --out in these towns "
+                         f"(default {TEST_TOWNS[0]}-{TEST_TOWNS[-1]}, whole map, every query "
+                         "drive); trains and writes nothing")
+    ap.add_argument("--data", help="with --evaluate: a demo-world data set to evaluate instead")
+    ap.add_argument("--goldens", action="store_true",
+                    help="write host-tests/golden/demo/ for the checkpoints in --out; trains nothing")
     ap.add_argument("--validate", action="store_true",
-                    help="hold the validation leg out of training and print its recall; "
+                    help="train and print the validation town's recall every 100 joint steps; "
                          "writes no checkpoints or goldens")
     args = ap.parse_args()
-    data = args.data or os.path.join(REPO, "target", "demo-world")
-    if not os.path.exists(os.path.join(data, "poses.csv")):
-        subprocess.run(["cargo", "run", "--release", "-p", "demo-world", "--", "--out", data],
-                       cwd=REPO, check=True)
-    ds = DataSet(data)
-    if args.evaluate:
+    if args.evaluate is not None:
         torch.set_num_threads(1)
-        for name, spherical, attention in RUNS:
-            if name in args.runs.split(","):
-                img, pt = load_run(args.out, name, spherical, attention)
-                result = evaluate(img, pt, ds, query=ds.query_drives())
-                print(json.dumps({name: result}, indent=1), flush=True)
+        dirs = [args.data] if args.data else [town_dir(t) for t in towns(args.evaluate)]
+        for d in dirs:
+            ds = DataSet(d)
+            for name, spherical, attention in RUNS:
+                if name in args.runs.split(","):
+                    img, pt = load_run(args.out, name, spherical, attention)
+                    result = dict(evaluate(img, pt, ds), town=ds.world["seed"])
+                    print(json.dumps({name: result}, indent=1), flush=True)
         return
+    if args.goldens:
+        runs = [r for r in RUNS if r[0] in args.runs.split(",")]
+        write_goldens(DataSet(town_dir(args.val_town)), args.golden,
+                      {name: load_run(args.out, name, sph, att) for name, sph, att in runs})
+        return
+    ds = DataSet([town_dir(t) for t in towns(args.train_towns)])
+    val = DataSet(town_dir(args.val_town))
     cfg = dict(TRAIN, steps=args.steps, pretrain_steps=args.pretrain_steps, joint_lr=args.joint_lr)
     if not args.validate:
         os.makedirs(args.out, exist_ok=True)
@@ -528,12 +557,13 @@ def main():
         if name not in args.runs.split(","):
             continue
         print(f"run {name}: spherical={spherical} attention={attention}", flush=True)
-        img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, cfg, args.threads,
-                                                args.validate, args.joint_seed, args.seed)
+        img, pt, opt_i, opt_p, secs = train_run(name, spherical, attention, ds, val, cfg, args.threads,
+                                                args.joint_seed, args.seed,
+                                                100 if args.validate else 250)
         if args.validate:
             continue
         torch.set_num_threads(1)
-        result = evaluate(img, pt, ds)
+        result = dict(evaluate(img, pt, val), town=args.val_town, train_towns=towns(args.train_towns))
         result["train_seconds"] = secs
         result["steps"] = cfg["steps"]
         print(json.dumps(result, indent=1), flush=True)
@@ -544,7 +574,7 @@ def main():
         return
     with open(os.path.join(args.out, "eval_pytorch.json"), "w") as f:
         json.dump(summary, f, indent=1)
-    write_goldens(ds, args.golden, models)
+    write_goldens(val, args.golden, models)
 
 
 if __name__ == "__main__":

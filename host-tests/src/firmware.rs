@@ -1,6 +1,6 @@
 //! What the firmware example (`examples/firmware/`) includes: the int8 image
-//! blob, its `--emit-rs` constants, the int8 database of the demo world's
-//! held-out map and a few held-out query images, all generated from committed
+//! blob, its `--emit-rs` constants, the int8 database of demo town 1's whole
+//! map and its query drive's first images, all generated from committed
 //! files (the demo checkpoints and the demo world's generator; the committed
 //! small models take golden calibration and query images).
 //!
@@ -32,9 +32,9 @@ pub struct FirmwareModel {
 /// Where a firmware model's calibration, queries and database come from.
 pub enum FirmwareData {
     /// The demo world (the demo models): calibrated as the main job
-    /// (`panoloc_demo::convert_image`), the first [`QUERIES`] held-out
-    /// images of the query drive, and the main job's int8 database of the
-    /// held-out mapping drive (`panoloc_demo::build_database`).
+    /// (`panoloc_demo::convert_image`), the first [`QUERIES`] images of
+    /// town 1's query drive, and the main job's int8 database of its whole
+    /// mapping drive (`panoloc_demo::build_database`).
     DemoWorld,
     /// Files in `host-tests/golden/` (u8 `[m, H, W, 3]`): calibration images
     /// (the first [`CALIBRATION`] used) and query images (the first
@@ -155,7 +155,7 @@ pub fn write_firmware_files_for(
                 float_blob()?
             } else {
                 panoloc_demo::convert_image(
-                    &world,
+                    &panoloc_demo::calibration_world(),
                     &golden(model.checkpoint),
                     panoloc_demo::CALIBRATION_STRIDE,
                 )?
@@ -235,9 +235,9 @@ pub fn write_firmware_files_for(
     })
 }
 
-/// The demo world's first [`QUERIES`] held-out query-drive images (raw u8
-/// RGB), the place ids of the map places nearest to them, and the main job's
-/// int8 database of the held-out mapping drive.
+/// Demo town 1's first [`QUERIES`] query-drive images (raw u8 RGB), the
+/// place ids of the map places nearest to them, and the main job's int8
+/// database of the whole mapping drive.
 fn demo_queries_and_database(
     world: &demo_world::World,
     (h, w): (usize, usize),
@@ -249,22 +249,20 @@ fn demo_queries_and_database(
         config.image_height,
         config.image_width
     );
-    let poses: Vec<_> = panoloc_demo::held_out(world, demo_world::Traversal::Query(1))
-        .into_iter()
-        .take(QUERIES)
-        .collect();
-    ensure!(poses.len() == QUERIES, "{} held-out queries", poses.len());
+    let poses = world.poses_of(demo_world::Traversal::Query(1));
+    let poses = poses.get(..QUERIES).context("too few queries")?;
     let queries = poses
         .iter()
         .map(|p| world.render_image(p).into_raw())
         .collect();
     let database = panoloc_demo::build_database(
         world,
+        &panoloc_demo::calibration_world(),
         &golden(DEMO_POINT_CHECKPOINT),
         panoloc_demo::CALIBRATION_STRIDE,
     )?
     .blob;
-    let map = panoloc_demo::held_out(world, demo_world::Traversal::Map);
+    let map = world.poses_of(demo_world::Traversal::Map);
     let nearest = poses
         .iter()
         .map(|q| {

@@ -1,7 +1,9 @@
 //! A localization data set on disk: `poses.csv` (header
-//! `id,x,y,heading,traversal,split`), `images/<id>.png`, `submaps/<id>.bin`
-//! (KITTI float32 x, y, z, intensity) and an optional `world.json` whose
-//! `positive_radius_m` is the positive radius.
+//! `id,x,y,heading,traversal,split`, then optional columns, of which
+//! `odometry_m` is read), `images/<id>.png`, `submaps/<id>.bin` (KITTI
+//! float32 x, y, z, intensity) and an optional `world.json` whose
+//! `positive_radius_m` is the positive radius and whose `kidnap_index` says
+//! where drives were carried elsewhere.
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +24,9 @@ pub struct Pose {
     pub traversal: String,
     /// Split name (`train`, `test`).
     pub split: String,
+    /// The distance the wheels report since the drive's previous row,
+    /// metres (the `odometry_m` column, if there is one).
+    pub odometry_m: Option<f32>,
 }
 
 /// The columns `poses.csv` must start with.
@@ -45,6 +50,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
         path.display(),
         POSES_HEADER.join(",")
     );
+    let odometry_col = cols.iter().position(|c| *c == "odometry_m");
     let mut poses = Vec::new();
     for (n, line) in lines {
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
@@ -58,12 +64,17 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
             );
         }
         let num = |i: usize| -> Result<f32> {
-            let v: f32 = f[i]
+            let field = f.get(i).copied().unwrap_or("");
+            let v: f32 = field
                 .parse()
-                .with_context(|| format!("{}: {} `{}`", at(), POSES_HEADER[i], f[i]))?;
-            ensure!(v.is_finite(), "{}: {} is not finite", at(), POSES_HEADER[i]);
+                .with_context(|| format!("{}: {} `{field}`", at(), cols[i]))?;
+            ensure!(v.is_finite(), "{}: {} is not finite", at(), cols[i]);
             Ok(v)
         };
+        let odometry_m = odometry_col.map(num).transpose()?;
+        if let Some(d) = odometry_m {
+            ensure!(d >= 0.0, "{}: odometry_m is negative", at());
+        }
         poses.push(Pose {
             id: f[0]
                 .parse()
@@ -73,6 +84,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
             heading: num(3)?,
             traversal: f[4].to_string(),
             split: f[5].to_string(),
+            odometry_m,
         });
     }
     Ok(poses)
@@ -119,6 +131,31 @@ pub fn world_radius(dir: &Path) -> Result<Option<f32>> {
     }
 }
 
+/// `kidnap_index` of `world.json` in `dir`: per drive, the index (within
+/// the drive) of its first row after a kidnapping. Empty without the file or
+/// the field.
+pub fn world_kidnaps(dir: &Path) -> Result<std::collections::BTreeMap<String, usize>> {
+    let path = dir.join("world.json");
+    if !path.exists() {
+        return Ok(Default::default());
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let Some(map) = v.get("kidnap_index").and_then(|k| k.as_object()) else {
+        return Ok(Default::default());
+    };
+    map.iter()
+        .map(|(drive, k)| {
+            let k = k
+                .as_u64()
+                .with_context(|| format!("{}: kidnap_index of {drive}", path.display()))?;
+            Ok((drive.clone(), k as usize))
+        })
+        .collect()
+}
+
 /// The image of row `id`: `images/<id>.png` (or `.jpg`).
 pub fn image_path(dir: &Path, id: u32) -> PathBuf {
     let png = dir.join("images").join(format!("{id}.png"));
@@ -161,7 +198,8 @@ mod tests {
                 y: -2.0,
                 heading: 0.25,
                 traversal: "map".into(),
-                split: "test".into()
+                split: "test".into(),
+                odometry_m: None,
             }
         );
         assert_eq!(select(&poses, "map", "all").len(), 1);

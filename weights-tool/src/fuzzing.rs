@@ -104,18 +104,11 @@ fn run_database(bytes: &[u8]) {
     let _ = db.top_k::<8>(&query, &mut scratch);
     let _ = db.top_k_refined_within::<2, 4>(&query, &mut scratch, 1.0);
     let _ = db.exact_distance(&query, db.len() - 1);
-    let mut buffer = vec![0.0f32; panoloc::sequence::Localizer::buffer_len(db.len())];
-    let config = panoloc::sequence::FilterConfig {
-        temperature: 0.5,
-        floor: 0.01,
-    };
-    if let Ok(mut filter) = panoloc::sequence::Localizer::new(db, &mut buffer, config) {
+    let mut buffer = vec![0.0f32; panoloc::Localizer::buffer_len(db.len())];
+    let config = panoloc::LocalizerConfig::DEFAULT;
+    if let Ok(mut filter) = panoloc::Localizer::new(db, &mut buffer, config) {
         let _ = filter.step(&query, &mut scratch, None);
-        let _ = filter.step(
-            &query,
-            &mut scratch,
-            Some(panoloc::sequence::Motion::MaxTravel(5.0)),
-        );
+        let _ = filter.step(&query, &mut scratch, Some(panoloc::Motion::MaxTravel(5.0)));
     }
 }
 

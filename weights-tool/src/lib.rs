@@ -16,6 +16,7 @@ pub mod fuzzing;
 pub mod import;
 pub mod inputs;
 pub mod inspect;
+pub mod localize;
 pub mod network;
 pub mod output;
 pub mod plan;

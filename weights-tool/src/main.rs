@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use panoloc::format::Precision;
 use weights_tool::output::Outputs;
@@ -263,8 +263,8 @@ enum DbCommand {
         /// traversal whose name starts with `name`).
         #[arg(long, default_value = "map")]
         traversal: String,
-        /// Split of the rows.
-        #[arg(long, value_enum, default_value = "test")]
+        /// Split of the rows (`all`: the whole map).
+        #[arg(long, visible_alias = "db-split", value_enum, default_value = "test")]
         split: SplitArg,
         /// Positive radius in metres stored in the database (default:
         /// `positive_radius_m` of world.json beside poses.csv, else 20).
@@ -318,9 +318,12 @@ enum DbCommand {
         /// Traversal of the database (several: comma-separated; `name*` as above).
         #[arg(long, default_value = "map")]
         db_traversal: String,
-        /// Split of both.
+        /// Split of the queries (and of the database, without --db-split).
         #[arg(long, value_enum, default_value = "test")]
         split: SplitArg,
+        /// Split of the database (`all`: the whole map).
+        #[arg(long, value_enum)]
+        db_split: Option<SplitArg>,
         /// Positive radius in metres (default: world.json, else 20).
         #[arg(long)]
         radius: Option<f32>,
@@ -338,6 +341,71 @@ enum DbCommand {
         #[arg(long)]
         baseline_point_model: Option<PathBuf>,
         /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Runs the sequence filter over query drives of one or more data sets
+    /// (one town each), frame by frame in poses.csv order, against a
+    /// database of each town's map: per frame the single-shot match and the
+    /// filter's estimate, confidence and report; per drive and overall the
+    /// recall over every frame, reports, runs of wrong estimates and
+    /// kidnap recovery. Several values of a filter parameter run each
+    /// combination (descriptors are computed once): the way to choose them.
+    Localize {
+        /// The image model blob (the queries).
+        #[arg(long)]
+        image_model: PathBuf,
+        /// The point-cloud model blob (the database).
+        #[arg(long)]
+        point_model: PathBuf,
+        /// Data set directories (comma-separated or repeated), one town each.
+        #[arg(long, required = true, value_delimiter = ',')]
+        data: Vec<PathBuf>,
+        /// Traversals of the query drives (comma-separated; `name*`: every traversal whose
+        /// name starts with `name`).
+        #[arg(long, default_value = "query*")]
+        query_traversal: String,
+        /// Split of the query rows.
+        #[arg(long, value_enum, default_value = "all")]
+        split: SplitArg,
+        /// Traversal of the database.
+        #[arg(long, default_value = "map")]
+        db_traversal: String,
+        /// Split of the database rows (`all`: the whole map).
+        #[arg(long, value_enum, default_value = "all")]
+        db_split: SplitArg,
+        /// Positive radius in metres (default: world.json, else 20).
+        #[arg(long)]
+        radius: Option<f32>,
+        /// Storage of the database.
+        #[arg(long, value_enum, default_value = "int8")]
+        precision: DbPrecisionArg,
+        /// Likelihood temperature, relative to each frame's distance spread (comma-separated:
+        /// each value).
+        #[arg(long, value_delimiter = ',', default_values_t = [panoloc::LocalizerConfig::DEFAULT.temperature])]
+        temperature: Vec<f32>,
+        /// Likelihood floor, in (0, 1] (comma-separated: each value).
+        #[arg(long, value_delimiter = ',', default_values_t = [panoloc::LocalizerConfig::DEFAULT.likelihood_floor])]
+        likelihood_floor: Vec<f32>,
+        /// Share of the belief spread uniformly each step, in [0, 1) (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [panoloc::LocalizerConfig::DEFAULT.uniform_mix])]
+        uniform_mix: Vec<f32>,
+        /// Share of the belief that changes direction each step, in [0, 1] (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [panoloc::LocalizerConfig::DEFAULT.turn_probability])]
+        turn_probability: Vec<f32>,
+        /// The confidence from which an estimate is reported (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [panoloc::LocalizerConfig::DEFAULT.report_threshold])]
+        report_threshold: Vec<f32>,
+        /// Odometry error: the standard deviation's constant part, metres.
+        #[arg(long, default_value_t = weights_tool::localize::OdometryError::DEFAULT.sigma_m)]
+        odometry_sigma: f32,
+        /// Odometry error: the standard deviation's part proportional to the distance.
+        #[arg(long, default_value_t = weights_tool::localize::OdometryError::DEFAULT.fraction)]
+        odometry_fraction: f32,
+        /// Exit non-zero if the filter's recall@1 over every frame (in %) is below this.
+        #[arg(long)]
+        min_recall: Option<f64>,
+        /// Print JSON (every frame).
         #[arg(long)]
         json: bool,
     },
@@ -815,6 +883,7 @@ fn run_db(command: DbCommand) -> Result<()> {
             query_traversal,
             db_traversal,
             split,
+            db_split,
             radius,
             precision,
             baseline_image_model,
@@ -828,6 +897,7 @@ fn run_db(command: DbCommand) -> Result<()> {
                 query_traversal,
                 db_traversal,
                 split: split.name().into(),
+                db_split: db_split.unwrap_or(split).name().into(),
                 radius,
                 storage: precision.storage(),
                 baseline_image_model,
@@ -837,6 +907,88 @@ fn run_db(command: DbCommand) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", db::render_eval(&report));
+            }
+        }
+        DbCommand::Localize {
+            image_model,
+            point_model,
+            data,
+            query_traversal,
+            split,
+            db_traversal,
+            db_split,
+            radius,
+            precision,
+            temperature,
+            likelihood_floor,
+            uniform_mix,
+            turn_probability,
+            report_threshold,
+            odometry_sigma,
+            odometry_fraction,
+            min_recall,
+            json,
+        } => {
+            // Every combination of the values given.
+            let mut configs = vec![panoloc::LocalizerConfig::DEFAULT];
+            type Setter = fn(&mut panoloc::LocalizerConfig, f32);
+            let grid: [(&[f32], Setter); 5] = [
+                (&temperature, |c, v| c.temperature = v),
+                (&likelihood_floor, |c, v| c.likelihood_floor = v),
+                (&uniform_mix, |c, v| c.uniform_mix = v),
+                (&turn_probability, |c, v| c.turn_probability = v),
+                (&report_threshold, |c, v| c.report_threshold = v),
+            ];
+            for (values, set) in grid {
+                configs = configs
+                    .iter()
+                    .flat_map(|c| {
+                        values.iter().map(move |&v| {
+                            let mut c = *c;
+                            set(&mut c, v);
+                            c
+                        })
+                    })
+                    .collect();
+            }
+            ensure!(
+                odometry_sigma.is_finite()
+                    && odometry_sigma >= 0.0
+                    && odometry_fraction.is_finite()
+                    && odometry_fraction >= 0.0,
+                "--odometry-sigma and --odometry-fraction must be finite and >= 0"
+            );
+            let report = db::localize(&db::LocalizeOptions {
+                image_model,
+                point_model,
+                data,
+                query_traversal,
+                query_split: split.name().into(),
+                db_traversal,
+                db_split: db_split.name().into(),
+                radius,
+                storage: precision.storage(),
+                configs,
+                odometry: weights_tool::localize::OdometryError {
+                    sigma_m: odometry_sigma,
+                    fraction: odometry_fraction,
+                },
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", db::render_localize(&report));
+            }
+            if let Some(min) = min_recall {
+                let worst = report
+                    .configs
+                    .iter()
+                    .map(|c| c.recall * 100.0)
+                    .fold(f64::INFINITY, f64::min);
+                ensure!(
+                    worst >= min,
+                    "filter recall@1 {worst:.1} % is below --min-recall {min} %"
+                );
             }
         }
     }

@@ -3,11 +3,13 @@
 //! - `world.json`: `seed`, `image_size` `[H, W]`, `points`, `positive_radius_m`,
 //!   `submap_radius_m`, `pose_spacing_m`, `camera_height_m`, `traversals`
 //!   (`["map", "query", "query2"]`, then `query3`, ... with more query drives), `test_region`
-//!   `{x0, y0, x1, y1}`, `counts` (of the poses written: per traversal `{train, test, total}`,
+//!   `{x0, y0, x1, y1}`, `odometry` (`scale_sd`, `noise_m`), `kidnap_index` (per kidnapped
+//!   drive, the index of its first pose after the kidnapping), `counts` (of the poses written: per traversal `{train, test, total}`,
 //!   and `total`), plus descriptive extras.
-//! - `poses.csv`: header `id,x,y,heading,traversal,split`, one row per pose written, in id
-//!   order; ids are unique over all traversals (map first, then query, query2, ...) and do not
-//!   change when only a subset is written.
+//! - `poses.csv`: header `id,x,y,heading,traversal,split,odometry_m`, one row per pose
+//!   written, in id order; ids are unique over all traversals (map first, then query, query2,
+//!   ...) and do not change when only a subset is written. `odometry_m` is the distance the
+//!   wheels report since the drive's previous pose (see [`crate::Pose::odometry_m`]).
 //! - `images/<id>.png`: RGB8, H x W (layout in [`crate::camera`]).
 //! - `submaps/<id>.bin`: exactly `points` little-endian float32 records (x, y, z, intensity)
 //!   (frame and normalisation in [`crate::submap::build`]).
@@ -74,17 +76,18 @@ impl Summary {
 
 /// The `poses.csv` text of some poses.
 pub fn poses_csv(poses: &[&Pose]) -> String {
-    let mut s = String::from("id,x,y,heading,traversal,split\n");
+    let mut s = String::from("id,x,y,heading,traversal,split,odometry_m\n");
     for p in poses {
         let _ = writeln!(
             s,
-            "{},{:.4},{:.4},{:.6},{},{}",
+            "{},{:.4},{:.4},{:.6},{},{},{:.4}",
             p.id,
             p.x,
             p.y,
             p.heading,
             p.traversal.name(),
-            p.split.name()
+            p.split.name(),
+            p.odometry_m
         );
     }
     s
@@ -105,37 +108,22 @@ pub fn write_dataset(world: &World, dir: &Path, filter: &PoseFilter) -> Result<S
             .save(&path)
             .with_context(|| format!("writing {}", path.display()))
     })?;
+    // One drive at a time, so that the sub-maps in memory are one drive's.
     for t in world.config().traversals() {
-        let drive = world.poses_of(t);
-        let wanted: Vec<&Pose> = selected
+        let wanted: Vec<Pose> = selected
             .iter()
-            .copied()
             .filter(|p| p.traversal == t)
+            .map(|&&p| p)
             .collect();
-        if wanted.is_empty() {
-            continue;
-        }
-        // Scan each needed pose once; neighbouring sub-maps share scans.
-        let mut needed = vec![false; drive.len()];
-        for p in &wanted {
-            for q in world.submap_sources(p) {
-                needed[q.index] = true;
-            }
-        }
-        let scans: Vec<Option<Vec<[f32; 4]>>> = drive
+        let points = world.submaps(&wanted);
+        wanted
             .par_iter()
-            .map(|q| needed[q.index].then(|| world.prefiltered_scan(q)))
-            .collect();
-        wanted.par_iter().try_for_each(|p| -> Result<()> {
-            let sources = world
-                .submap_sources(p)
-                .iter()
-                .filter_map(|q| scans[q.index].as_deref());
-            let points = world.submap_from_scans(p, sources);
-            let path = submaps.join(format!("{}.bin", p.id));
-            std::fs::write(&path, to_bin(&points))
-                .with_context(|| format!("writing {}", path.display()))
-        })?;
+            .zip(&points)
+            .try_for_each(|(p, points)| -> Result<()> {
+                let path = submaps.join(format!("{}.bin", p.id));
+                std::fs::write(&path, to_bin(points))
+                    .with_context(|| format!("writing {}", path.display()))
+            })?;
     }
     let mut counts = BTreeMap::new();
     for p in &selected {
@@ -190,6 +178,10 @@ fn world_json(world: &World, filter: &PoseFilter, summary: &Summary) -> serde_js
         "ground_z_m": num(c.ground_z_m),
         "lateral_offset_m": num(c.lateral_offset_m),
         "heading_noise_deg": num(c.heading_noise_deg),
+        "odometry": {"scale_sd": num(c.odometry_scale_sd), "noise_m": num(c.odometry_noise_m)},
+        "kidnap_index": c.traversals().iter()
+            .filter_map(|&t| world.kidnap_index(t).map(|k| (t.name(), json!(k))))
+            .collect::<serde_json::Map<_, _>>(),
         "lidar": {
             "beams": l.beams,
             "elevation_max_deg": num(l.elevation_max_deg),

@@ -37,6 +37,8 @@ use camera::CameraConfig;
 use image::RgbImage;
 use lidar::LidarConfig;
 use noise::{gaussian, rng_for};
+use rand::Rng;
+use rayon::prelude::*;
 use route::{LateralOffset, Route};
 use scene::Scene;
 pub(crate) use std::f32::consts::PI;
@@ -78,6 +80,14 @@ pub struct WorldConfig {
     pub heading_noise_deg: f32,
     /// Query drives (the canonical set has 2; more make a finer evaluation).
     pub query_drives: u8,
+    /// Carry every query drive once to another part of the route, the
+    /// odometry unaware (see [`World::kidnap_index`]).
+    pub kidnap: bool,
+    /// Standard deviation of a drive's odometry scale error (wheel radius),
+    /// as a fraction of the distance.
+    pub odometry_scale_sd: f32,
+    /// Standard deviation of each odometry reading's own error, metres.
+    pub odometry_noise_m: f32,
     /// The LiDAR.
     pub lidar: LidarConfig,
 }
@@ -99,6 +109,9 @@ impl Default for WorldConfig {
             lateral_offset_m: 2.5,
             heading_noise_deg: 1.5,
             query_drives: 2,
+            kidnap: false,
+            odometry_scale_sd: 0.02,
+            odometry_noise_m: 0.03,
             lidar: LidarConfig::default(),
         }
     }
@@ -185,6 +198,11 @@ pub struct Pose {
     pub heading: f32,
     /// Train or held out.
     pub split: Split,
+    /// The distance the wheels report since the previous pose of the drive,
+    /// metres (0 for the first): the distance driven, scaled by the drive's
+    /// odometry scale error, plus a reading error
+    /// ([`WorldConfig::odometry_scale_sd`], [`WorldConfig::odometry_noise_m`]).
+    pub odometry_m: f32,
 }
 
 /// The town, its drives and their poses.
@@ -196,12 +214,18 @@ pub struct World {
     lighting: Vec<Lighting>,
     poses: Vec<Pose>,
     ranges: Vec<Range<usize>>,
+    kidnaps: Vec<Option<usize>>,
 }
 
 const TAG_HEADING: u64 = 0x4845_4144;
 const TAG_SCAN: u64 = 0x5343_414E;
 const TAG_SUBMAP: u64 = 0x5355_424D;
 const TAG_LATERAL: u64 = 0x4F46_4653;
+const TAG_ODOMETRY: u64 = 0x4F44_4F4D;
+const TAG_KIDNAP: u64 = 0x4B49_444E;
+
+/// A kidnapping carries the drive back at least this far along the route, metres.
+const KIDNAP_MIN_JUMP_M: f32 = 200.0;
 
 /// Grid cell edge of the ray-casting acceleration structure, metres.
 const GRID_CELL_M: f32 = 4.0;
@@ -215,6 +239,46 @@ fn wrap_angle(a: f32) -> f32 {
     }
 }
 
+/// Where drive `t` is kidnapped: at its middle pose, to an arc length drawn
+/// uniformly between the route's start and `KIDNAP_MIN_JUMP_M` before that
+/// pose (none if the route is too short).
+fn kidnapping(seed: u64, t: Traversal, spacing: f32, length: f32) -> Option<(usize, f32)> {
+    let start = t.start_offset_m(seed);
+    let poses = ((length - start) / spacing) as usize + 1;
+    let at = poses / 2;
+    let reach = start + at as f32 * spacing - KIDNAP_MIN_JUMP_M;
+    if at == 0 || reach <= 0.0 {
+        return None;
+    }
+    let mut rng = rng_for(seed, TAG_KIDNAP, t.key());
+    Some((at, rng.gen::<f32>() * reach))
+}
+
+/// Fills in the odometry of one drive's poses: the distance between
+/// consecutive poses (the pose spacing across a kidnapping, which the
+/// wheels do not see), scaled by the drive's scale error, plus a reading
+/// error, never negative.
+fn add_odometry(
+    drive: &mut [Pose],
+    config: &WorldConfig,
+    seed: u64,
+    t: Traversal,
+    kidnap: Option<usize>,
+) {
+    let mut rng = rng_for(seed, TAG_ODOMETRY, t.key());
+    let scale = 1.0 + config.odometry_scale_sd * gaussian(&mut rng);
+    for i in 1..drive.len() {
+        let (a, b) = (drive[i - 1], drive[i]);
+        let driven = if kidnap == Some(i) {
+            config.pose_spacing_m
+        } else {
+            ((b.x - a.x).powi(2) + (b.y - a.y).powi(2)).sqrt()
+        };
+        let reading = scale * driven + config.odometry_noise_m * gaussian(&mut rng);
+        drive[i].odometry_m = reading.max(0.0);
+    }
+}
+
 impl World {
     /// Lays out the town, the route and every drive's poses (no rendering).
     pub fn generate(config: &WorldConfig) -> Self {
@@ -225,6 +289,7 @@ impl World {
         let mut lighting = Vec::new();
         let mut poses = Vec::new();
         let mut ranges = Vec::new();
+        let mut kidnaps = Vec::new();
         for t in config.traversals() {
             let mut prims = town.statics.clone();
             prims.extend(traversal::parked_cars(&town.slots, seed, t));
@@ -239,9 +304,17 @@ impl World {
             };
             let mut rng = rng_for(seed, TAG_HEADING, t.key());
             let start = poses.len();
+            let kidnap = (config.kidnap && t != Traversal::Map)
+                .then(|| kidnapping(seed, t, config.pose_spacing_m, route.length()))
+                .flatten();
             let mut index = 0;
             loop {
-                let s = t.start_offset_m(seed) + index as f32 * config.pose_spacing_m;
+                let s = match kidnap {
+                    Some((at, to)) if index >= at => {
+                        to + (index - at) as f32 * config.pose_spacing_m
+                    }
+                    _ => t.start_offset_m(seed) + index as f32 * config.pose_spacing_m,
+                };
                 if s > route.length() {
                     break;
                 }
@@ -265,9 +338,12 @@ impl World {
                     y,
                     heading,
                     split,
+                    odometry_m: 0.0,
                 });
                 index += 1;
             }
+            add_odometry(&mut poses[start..], config, seed, t, kidnap.map(|k| k.0));
+            kidnaps.push(kidnap.map(|k| k.0));
             ranges.push(start..poses.len());
         }
         Self {
@@ -278,7 +354,16 @@ impl World {
             lighting,
             poses,
             ranges,
+            kidnaps,
         }
+    }
+
+    /// The index of the pose at which drive `t` was carried elsewhere (with
+    /// [`WorldConfig::kidnap`]): it and the poses after it continue from an
+    /// earlier part of the route, at least 200 m back, while the odometry
+    /// reports the usual spacing.
+    pub fn kidnap_index(&self, t: Traversal) -> Option<usize> {
+        self.kidnaps.get(t.index()).copied().flatten()
     }
 
     /// The configuration the world was generated from.
@@ -354,8 +439,14 @@ impl World {
 
     /// The poses of the same drive whose scans make up the sub-map at `pose`: those within
     /// `submap_radius_m` along the route.
+    /// A kidnapped drive's sources come from the pose's side of the kidnapping.
     pub fn submap_sources(&self, pose: &Pose) -> &[Pose] {
-        let all = self.poses_of(pose.traversal);
+        let drive = self.poses_of(pose.traversal);
+        let all = match self.kidnap_index(pose.traversal) {
+            Some(k) if pose.index >= k => drive.get(k..).unwrap_or(&[]),
+            Some(k) => drive.get(..k).unwrap_or(drive),
+            None => drive,
+        };
         let r = self.config.submap_radius_m;
         let lo = all.partition_point(|p| p.s < pose.s - r);
         let hi = all.partition_point(|p| p.s <= pose.s + r);
@@ -372,6 +463,40 @@ impl World {
             .map(|p| self.prefiltered_scan(p))
             .collect();
         self.submap_from_scans(pose, scans.iter().map(|s| s.as_slice()))
+    }
+
+    /// The sub-maps of `poses` (of any drives), as [`World::submap`] makes
+    /// them, scanning each source pose once: neighbouring sub-maps share
+    /// scans. Uses all threads of the current rayon pool.
+    pub fn submaps(&self, poses: &[Pose]) -> Vec<Vec<[f32; 4]>> {
+        let global = |p: &Pose| {
+            self.ranges
+                .get(p.traversal.index())
+                .map(|r| r.start + p.index)
+        };
+        let mut needed = vec![false; self.poses.len()];
+        for q in poses.iter().flat_map(|p| self.submap_sources(p)) {
+            if let Some(n) = global(q).and_then(|i| needed.get_mut(i)) {
+                *n = true;
+            }
+        }
+        let scans: Vec<Option<Vec<[f32; 4]>>> = self
+            .poses
+            .par_iter()
+            .zip(&needed)
+            .map(|(q, &n)| n.then(|| self.prefiltered_scan(q)))
+            .collect();
+        poses
+            .par_iter()
+            .map(|p| {
+                let sources = self.submap_sources(p).iter().filter_map(|q| {
+                    global(q)
+                        .and_then(|i| scans.get(i))
+                        .and_then(|s| s.as_deref())
+                });
+                self.submap_from_scans(p, sources)
+            })
+            .collect()
     }
 
     /// The sub-map at a pose from the prefiltered scans of its [`World::submap_sources`].

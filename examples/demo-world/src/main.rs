@@ -35,6 +35,10 @@ struct Cli {
     /// Write only these traversals (comma separated: map,query,query2,...).
     #[arg(long, value_delimiter = ',', value_parser = parse_traversal)]
     traversals: Vec<Traversal>,
+    /// Carry each query drive once, at its middle, to a part of the route at least 200 m
+    /// back, the odometry unaware (world.json's kidnap_index says where).
+    #[arg(long)]
+    kidnap: bool,
     /// Rays per pixel along each axis (anti-aliasing).
     #[arg(long, default_value_t = WorldConfig::default().supersample)]
     supersample: u32,
@@ -78,6 +82,7 @@ fn run(cli: Cli) -> Result<()> {
         points: cli.points,
         supersample: cli.supersample,
         query_drives: cli.query_drives,
+        kidnap: cli.kidnap,
         ..WorldConfig::default()
     };
     let world = World::generate(&config);

@@ -208,17 +208,21 @@ fn poses_csv_has_the_contract_format() {
     let all: Vec<&Pose> = w.poses().iter().collect();
     let csv = poses_csv(&all);
     let mut lines = csv.lines();
-    assert_eq!(lines.next(), Some("id,x,y,heading,traversal,split"));
+    assert_eq!(
+        lines.next(),
+        Some("id,x,y,heading,traversal,split,odometry_m")
+    );
     let mut n = 0;
     for (i, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
-        assert_eq!(f.len(), 6, "{line}");
+        assert_eq!(f.len(), 7, "{line}");
         assert_eq!(f[0], i.to_string());
         for v in &f[1..4] {
             v.parse::<f64>().unwrap_or_else(|_| panic!("{line}"));
         }
         assert!(Traversal::from_name(f[4]).is_some(), "{line}");
         assert!(f[5] == "train" || f[5] == "test", "{line}");
+        assert!(f[6].parse::<f64>().is_ok_and(|d| d >= 0.0), "{line}");
         n += 1;
     }
     assert_eq!(n, w.poses().len());
@@ -341,4 +345,50 @@ fn top_down_transform_round_trips() {
     );
     let (x, y) = td.transform.inverse(c as u32, r as u32);
     assert!((x - p.x).abs() <= 0.5 && (y - p.y).abs() <= 0.5);
+}
+
+#[test]
+fn odometry_reads_the_distance_driven_with_a_small_error() {
+    let w = world();
+    for t in w.config().traversals() {
+        let drive = w.poses_of(t);
+        assert_eq!(drive[0].odometry_m, 0.0);
+        let driven: f32 = drive
+            .windows(2)
+            .map(|p| ((p[1].x - p[0].x).powi(2) + (p[1].y - p[0].y).powi(2)).sqrt())
+            .sum();
+        let read: f32 = drive.iter().map(|p| p.odometry_m).sum();
+        // A 2 % scale error (one standard deviation) over the whole drive.
+        assert!(
+            (read / driven - 1.0).abs() < 0.08,
+            "{t:?}: {read} m read, {driven} m driven"
+        );
+        assert!(drive.iter().all(|p| p.odometry_m >= 0.0));
+    }
+}
+
+#[test]
+fn kidnapped_drives_jump_once_and_the_odometry_does_not_see_it() {
+    let config = WorldConfig {
+        kidnap: true,
+        ..WorldConfig::default()
+    };
+    let w = World::generate(&config);
+    assert_eq!(w.kidnap_index(Traversal::Map), None);
+    for t in config.traversals().into_iter().skip(1) {
+        let k = w.kidnap_index(t).expect("a query drive is kidnapped");
+        let drive = w.poses_of(t);
+        let (a, b) = (drive[k - 1], drive[k]);
+        assert!(a.s - b.s >= 200.0, "{t:?}: jump from s {} to {}", a.s, b.s);
+        assert!((b.odometry_m - config.pose_spacing_m).abs() < 0.5, "{t:?}");
+        // Elsewhere the drive moves on by the pose spacing.
+        for (i, p) in drive.windows(2).enumerate() {
+            if i + 1 != k {
+                assert!(
+                    (p[1].s - p[0].s - config.pose_spacing_m).abs() < 1e-3,
+                    "{t:?} {i}"
+                );
+            }
+        }
+    }
 }

@@ -1,7 +1,7 @@
 //! Top-1 agreement of compact database storages with exact f32 search on
-//! the demo world: the main job's int8 blobs (image blob on raw u8 RGB,
-//! point blob for the database), the held-out region of the mapping drive
-//! as the database, the held-out images of both query drives as queries.
+//! demo town 1: the main job's int8 blobs (image blob on raw u8 RGB, point
+//! blob for the database), the whole mapping drive as the database, every
+//! image of both query drives as queries.
 //!
 //! For each model pair: the f32 database searched exactly (the reference),
 //! plain int8, f16, and int8-refine with shortlists R = 1 ..= 64 (and, as
@@ -13,7 +13,9 @@ use anyhow::{anyhow, Result};
 use demo_world::{Traversal, World, WorldConfig};
 use panoloc::format::database::Storage;
 use panoloc::{Database, Model};
-use panoloc_demo::{convert_image, database_entries, held_out, model_path, CALIBRATION_STRIDE};
+use panoloc_demo::{
+    calibration_world, convert_image, database_entries, model_path, CALIBRATION_STRIDE,
+};
 use rayon::prelude::*;
 use weights_tool::database::build_blob;
 use weights_tool::eval::{nearest, nearest_refined};
@@ -23,8 +25,9 @@ const SHORTLISTS: [usize; 7] = [1, 2, 4, 8, 16, 32, 64];
 fn main() -> Result<()> {
     let world = World::generate(&WorldConfig::default());
     let radius = world.config().positive_radius_m;
-    let mut queries = held_out(&world, Traversal::Query(1));
-    queries.extend(held_out(&world, Traversal::Query(2)));
+    let calib = calibration_world();
+    let mut queries = world.poses_of(Traversal::Query(1)).to_vec();
+    queries.extend_from_slice(world.poses_of(Traversal::Query(2)));
     for (name, image, points) in [
         (
             "AE-Spherical",
@@ -33,8 +36,9 @@ fn main() -> Result<()> {
         ),
         ("ResNet", "image_resnet.pth.tar", "point_resnet.ckpt"),
     ] {
-        let image_blob = convert_image(&world, &model_path(image), CALIBRATION_STRIDE)?;
-        let (_, entries) = database_entries(&world, &model_path(points), CALIBRATION_STRIDE)?;
+        let image_blob = convert_image(&calib, &model_path(image), CALIBRATION_STRIDE)?;
+        let (_, entries) =
+            database_entries(&world, &calib, &model_path(points), CALIBRATION_STRIDE)?;
         let model = Model::from_blob(image_blob.bytes()).map_err(|e| anyhow!("{e}"))?;
         let d = model.descriptor_len();
         let desc: Vec<Vec<f32>> = queries

@@ -1,13 +1,20 @@
-//! A short version of the main job (the first queries of the held-out drive),
-//! as CI runs it: the int8 blobs must still localize, far above chance.
+//! A short version of the main job (the first frames of town 1's query
+//! drive against its whole map), as CI runs it: the int8 blobs must still
+//! localize far above chance, and the filter must be right on most frames
+//! and report only right ones.
 
 use panoloc_demo::{run, Options};
 
-/// Queries of the short run.
-const QUERIES: usize = 40;
-/// Smallest single-shot recall@1 accepted, in % (the full run measures the
-/// int8 path within a point of PyTorch; chance is 7.5 %).
-const MIN_RECALL_AT_1: f64 = 30.0;
+/// Frames of the short run (the cost is the database of the whole map, not
+/// the frames).
+const QUERIES: usize = 120;
+/// Smallest single-shot recall@1 accepted, in % (26.7 % measured; chance
+/// 2.2 %).
+const MIN_SINGLE_RECALL: f64 = 15.0;
+/// Smallest filter recall@1 over all frames accepted, in %: the first
+/// frames, before the filter has found itself, included (80.0 % measured:
+/// right from frame 24 on).
+const MIN_FILTER_RECALL: f64 = 70.0;
 
 #[test]
 fn short_main_job_localizes() {
@@ -16,19 +23,31 @@ fn short_main_job_localizes() {
         ..Options::default()
     })
     .unwrap();
-    assert_eq!(report.queries.len(), QUERIES);
-    let at1 = report.recall.at(1).unwrap() * 100.0;
+    let s = &report.summary;
+    assert_eq!(s.frames, QUERIES);
+    let single = report.recall.at(1).unwrap() * 100.0;
+    let filter = s.recall() * 100.0;
     println!(
-        "short run: recall@1 {at1:.1} %, sequence {:.1} %, chance {:.1} %",
-        report.sequence_recall_at_1 * 100.0,
+        "short run: single shot @1 {single:.1} %, filter @1 {filter:.1} %, reported {:.1} % \
+         ({:.1} % right), chance {:.1} %",
+        s.reported_fraction() * 100.0,
+        s.reported_precision() * 100.0,
         report.recall.chance * 100.0
     );
     assert!(
-        at1 >= MIN_RECALL_AT_1,
-        "single-shot recall@1 {at1:.1} % < {MIN_RECALL_AT_1} %"
+        single >= MIN_SINGLE_RECALL,
+        "single-shot recall@1 {single:.1} % < {MIN_SINGLE_RECALL} %"
     );
     assert!(
-        report.recall.chance < 0.15,
+        filter >= MIN_FILTER_RECALL,
+        "filter recall@1 {filter:.1} % < {MIN_FILTER_RECALL} %"
+    );
+    assert_eq!(
+        s.reported_right, s.reported,
+        "a wrong position was reported"
+    );
+    assert!(
+        report.recall.chance < 0.05,
         "chance level {:.3} makes the recall meaningless",
         report.recall.chance
     );
