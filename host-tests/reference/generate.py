@@ -2,7 +2,7 @@
 """Deterministic golden generator for panoloc.
 
 Builds the AE-CrossModal reference architecture exactly as described in
-../shared/reference-model.md, beside this repository (an independent re-implementation: module
+docs/reference-model.md (an independent re-implementation: module
 structure and state-dict names follow the public reference code, the code
 itself is written from the document), gives it realistic weights (measured BN
 statistics, k-means NetVLAD clusters, then, for the small set, a brief

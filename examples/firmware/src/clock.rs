@@ -1,6 +1,7 @@
 //! Instruction counting with SysTick on the core clock. Under QEMU's
 //! `-icount shift=0` SysTick advances once per 40 instructions on
-//! `mps2-an386` (`../shared/anchors.md`): the 24-bit counter counts down from
+//! `mps2-an386` (checked against loops of known length, 2 M to 700 M
+//! instructions; see the firmware README): the 24-bit counter counts down from
 //! [`RELOAD`] and wraps, so an interval up to `RELOAD * 40` (671 M)
 //! instructions is measured exactly to 40 instructions.
 

@@ -98,7 +98,7 @@ fn main() -> Result<()> {
         gaps.sort_by(f32::total_cmp);
         let tight = gaps.iter().filter(|&&g| g < 1e-3).count();
         println!(
-            "{name}: {} database entries of {d} values, {n} queries (Query + Query2 held out); \
+            "{name}: {} database entries of {d} values, {n} queries (both query drives); \
              f32 top-2 gap < 0.1 %: {tight} queries, smallest {:.2e}",
             entries.place_ids.len(),
             gaps[0]
