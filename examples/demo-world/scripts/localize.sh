@@ -26,7 +26,7 @@ W=target/release/weights-tool
 # town SEED [--kidnap]: the directory of a demo town, generated when missing.
 town() {
     local dir=$TOWNS/${2:+k}$1
-    [ -f "$dir/poses.csv" ] || target/release/demo-world --seed "$1" $2 --out "$dir" >&2
+    [ -f "$dir/poses.csv" ] || target/release/demo-world --seed "$1" ${2:-} --out "$dir" >&2
     echo "$dir"
 }
 
