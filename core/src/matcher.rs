@@ -181,10 +181,12 @@ impl<'a> Database<'a> {
 
     /// Entry `index`'s position (`[0, 0]` past the end; callers pass valid
     /// indices).
-    fn position(&self, index: usize) -> [f32; 2] {
-        match self.blob.positions.get(2 * index..2 * index + 2) {
-            Some(p) => [p[0], p[1]],
-            None => [0.0; 2],
+    /// Entry `index`'s position (`None` past the end).
+    fn position(&self, index: usize) -> Option<[f32; 2]> {
+        let start = index.checked_mul(2)?;
+        match self.blob.positions.get(start..start.checked_add(2)?) {
+            Some(&[x, y]) => Some([x, y]),
+            _ => None,
         }
     }
 
@@ -449,7 +451,9 @@ impl<'a> Database<'a> {
 
     /// The confidence of candidate `rank` of `candidates` (index, squared
     /// distance, nearest first), as the module docs define it: `exhaustive`
-    /// says whether the candidates are every entry of the database.
+    /// says whether the candidates are every entry of the database. A rank
+    /// past the candidates or an index past the database gives 0; other
+    /// candidates past the database are ignored.
     pub fn confidence(
         &self,
         candidates: &[(usize, f32)],
@@ -460,12 +464,15 @@ impl<'a> Database<'a> {
         let Some(&(index, distance)) = candidates.get(rank) else {
             return 0.0;
         };
-        let here = self.position(index);
+        let Some(here) = self.position(index) else {
+            return 0.0;
+        };
         let r2 = radius * radius;
         let elsewhere = candidates.iter().find(|(j, _)| {
-            let p = self.position(*j);
-            let (dx, dy) = (p[0] - here[0], p[1] - here[1]);
-            dx * dx + dy * dy > r2
+            self.position(*j).is_some_and(|p| {
+                let (dx, dy) = (p[0] - here[0], p[1] - here[1]);
+                dx * dx + dy * dy > r2
+            })
         });
         let d_else = match (elsewhere, candidates.last()) {
             (Some(&(_, d)), _) => d,
@@ -564,6 +571,24 @@ mod tests {
             .collect();
         d.sort_by(|a, b| a.1.total_cmp(&b.1));
         d
+    }
+
+    #[test]
+    fn confidence_of_indices_past_the_database_is_zero_and_never_panics() {
+        let dim = 8;
+        let data = random(4, dim, 5);
+        let b = blob(&data, dim, Storage::F32);
+        let db = Database::from_blob(b.bytes()).unwrap();
+        // Entry 0 with entry 3 (30 m away, beyond the 15 m radius) elsewhere.
+        let good = [(0, 1.0), (3, 4.0)];
+        assert_eq!(db.confidence(&good, 0, 15.0, false), 0.5);
+        for bad in [4, usize::MAX / 2 + 1, usize::MAX] {
+            assert_eq!(db.confidence(&[(bad, 1.0), (3, 4.0)], 0, 15.0, false), 0.0);
+            // Ignored as a candidate elsewhere: the last distance stands in.
+            let with_bad = [(0, 1.0), (bad, 2.0), (3, 4.0)];
+            assert_eq!(db.confidence(&with_bad, 0, 15.0, false), 0.5);
+        }
+        assert_eq!(db.confidence(&good, 2, 15.0, false), 0.0);
     }
 
     #[test]

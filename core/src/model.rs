@@ -82,7 +82,8 @@ impl<'a> Model<'a> {
     /// need: the planned size plus up to [`ALIGN`]` - 1` bytes to reach a
     /// cache line (an arena in an [`crate::Aligned`] needs none of them).
     pub fn arena_bytes(&self) -> usize {
-        self.header().arena_bytes + ALIGN - 1
+        // `Header::parse` keeps `arena_bytes` at most `isize::MAX - ALIGN`.
+        self.header().arena_bytes.saturating_add(ALIGN - 1)
     }
 
     /// Number of floats in a descriptor.

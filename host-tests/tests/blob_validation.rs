@@ -492,6 +492,21 @@ fn bad_offsets_dims_descriptor_reserved_are_bad_header() {
     }
 }
 
+/// The largest arena the header can declare loads where a slice can be that
+/// long (64-bit) and is `BadHeader` where it cannot (32-bit); either way
+/// `Model::arena_bytes` does not overflow.
+#[test]
+fn largest_arena_loads_or_is_bad_header_and_never_overflows() {
+    for (name, blob) in all_blobs() {
+        let b = edit(blob, |b| put(b, field::ARENA_BYTES, u32::MAX));
+        let aligned = AlignedBytes::new(&b);
+        match panoloc::Model::from_blob(aligned.bytes()) {
+            Ok(model) => assert!(model.arena_bytes() >= u32::MAX as usize, "{name}"),
+            Err(e) => assert_eq!(e, Error::BadHeader, "{name}"),
+        }
+    }
+}
+
 /// KNOWN CORE GAP: the header's input dims, input offset, output offset and
 /// descriptor length are only checked against the arena size, not against the
 /// op graph, so a blob whose header disagrees with its ops loads and runs,

@@ -383,7 +383,10 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
             .and_then(|b| b.checked_add(offset))
             .is_some_and(|end| end <= header.arena_bytes && offset.is_multiple_of(ALIGN))
     };
+    // No slice is longer than `isize::MAX` bytes, so no arena could hold more
+    // (this also keeps `Model::arena_bytes`, which adds `ALIGN - 1`, in range).
     if !dims_ok
+        || header.arena_bytes > isize::MAX as usize - ALIGN
         || header.descriptor_len == 0
         || !norm_ok
         || !fits(header.input_offset, input_len, elem_bytes)
