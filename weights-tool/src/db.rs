@@ -539,7 +539,7 @@ fn config_summary(
         v.get(v.len() / 2).copied()
     };
     let firsts: Option<Vec<usize>> = drives.iter().map(|d| d.first_right).collect();
-    let runs_: Vec<usize> = drives.iter().map(|d| d.longest_wrong_run).collect();
+    let wrong_runs: Vec<usize> = drives.iter().map(|d| d.longest_wrong_run).collect();
     let kidnapped: Vec<&&localize::DriveSummary> =
         drives.iter().filter(|d| d.kidnap_index.is_some()).collect();
     let worst_relocalization = kidnapped
@@ -573,8 +573,8 @@ fn config_summary(
         },
         median_first_right: firsts.and_then(median_of),
         longest_wrong_run: [
-            median_of(runs_.clone()).unwrap_or(0),
-            runs_.iter().copied().max().unwrap_or(0),
+            median_of(wrong_runs.clone()).unwrap_or(0),
+            wrong_runs.iter().copied().max().unwrap_or(0),
         ],
         kidnapped: kidnapped.len(),
         worst_relocalization,
