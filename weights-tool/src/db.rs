@@ -531,7 +531,7 @@ fn config_summary(
     let drives: Vec<&localize::DriveSummary> = runs.iter().map(|r| &r.0).collect();
     let frames: usize = drives.iter().map(|d| d.frames).sum();
     let sum = |f: fn(&localize::DriveSummary) -> usize| drives.iter().map(|d| f(d)).sum::<usize>();
-    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    let ratio = localize::ratio;
     let mut recalls: Vec<f64> = drives.iter().map(|d| d.recall()).collect();
     recalls.sort_by(f64::total_cmp);
     let median_of = |mut v: Vec<usize>| {
@@ -566,11 +566,7 @@ fn config_summary(
             recalls.first().copied().unwrap_or(0.0),
         ],
         reported_fraction: ratio(sum(|d| d.reported), frames),
-        reported_precision: if sum(|d| d.reported) == 0 {
-            1.0
-        } else {
-            ratio(sum(|d| d.reported_right), sum(|d| d.reported))
-        },
+        reported_precision: localize::precision(sum(|d| d.reported_right), sum(|d| d.reported)),
         median_first_right: firsts.and_then(median_of),
         longest_wrong_run: [
             median_of(wrong_runs.clone()).unwrap_or(0),

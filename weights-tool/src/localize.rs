@@ -140,11 +140,7 @@ impl DriveSummary {
 
     /// Fraction of reported frames that are right (1 when none is).
     pub fn reported_precision(&self) -> f64 {
-        if self.reported == 0 {
-            1.0
-        } else {
-            ratio(self.reported_right, self.reported)
-        }
+        precision(self.reported_right, self.reported)
     }
 }
 
@@ -266,8 +262,18 @@ pub fn threshold_for_precision(frames: &[(f32, bool)], precision: f64) -> Option
     best
 }
 
+/// The fraction `right / reported` of reported frames that are right (1
+/// when none is).
+pub fn precision(right: usize, reported: usize) -> f64 {
+    if reported == 0 {
+        1.0
+    } else {
+        ratio(right, reported)
+    }
+}
+
 /// `a / b` (0 when `b` is 0).
-fn ratio(a: usize, b: usize) -> f64 {
+pub fn ratio(a: usize, b: usize) -> f64 {
     if b == 0 {
         0.0
     } else {
