@@ -28,7 +28,9 @@ pub fn carve<const N: usize>(arena: &mut [u8], regions: [Region; N]) -> Result<[
         let (mine, after) = after.split_at_mut_checked(len).ok_or(Error::BadGraph)?;
         *parts.get_mut(i).ok_or(Error::BadGraph)? = Some(mine);
         rest = after;
-        base = offset + len;
+        // Never fails: both splits succeeded, so `offset + len` is at most
+        // `arena.len()`.
+        base = offset.checked_add(len).ok_or(Error::BadGraph)?;
     }
     let mut failed = false;
     let out = parts.map(|p| {
@@ -69,5 +71,31 @@ mod tests {
             carve(&mut arena, [(usize::MAX, 2)]).err(),
             Some(Error::BadGraph)
         );
+    }
+
+    /// Offsets and lengths near `usize::MAX` (whose sums overflow) are
+    /// errors, never panics; empty regions are granted wherever they are.
+    #[test]
+    fn rejects_absurd_regions() {
+        let mut arena = [0u8; 64];
+        let half = usize::MAX / 2 + 1;
+        for regions in [
+            [(0, usize::MAX), (0, 0)],
+            [(8, 8), (usize::MAX, 1)],
+            [(usize::MAX, usize::MAX), (0, 8)],
+            [(half, half), (0, 8)],
+            [(1, usize::MAX), (0, 1)],
+            [(usize::MAX - 1, 2), (16, 0)],
+            [(0, 1 << 32), (0, 0)],
+        ] {
+            assert_eq!(
+                carve(&mut arena, regions).err(),
+                Some(Error::BadGraph),
+                "{regions:?}"
+            );
+        }
+        let [a, b] = carve(&mut arena, [(usize::MAX, 0), (60, 4)]).unwrap();
+        assert_eq!((a.len(), b.len()), (0, 4));
+        assert!(carve(&mut [], [(0, 0), (usize::MAX, 0)]).is_ok());
     }
 }

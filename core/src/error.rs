@@ -39,6 +39,9 @@ pub enum Error {
     WrongOutputSize,
     /// The input contains NaN or infinity.
     NonFiniteInput,
+    /// The descriptor came out NaN or infinite: the blob's constants are too
+    /// large for f32 arithmetic on this input.
+    NonFiniteOutput,
     /// The arena is smaller than [`crate::Model::arena_bytes`].
     ArenaTooSmall,
     /// The model is for the other branch (image vs point cloud).
@@ -78,6 +81,7 @@ impl Error {
             Error::WrongInputSize => "input has the wrong size",
             Error::WrongOutputSize => "output has the wrong size",
             Error::NonFiniteInput => "input contains NaN or infinity",
+            Error::NonFiniteOutput => "descriptor came out NaN or infinite",
             Error::ArenaTooSmall => "arena smaller than the model needs",
             Error::WrongBranch => "model is for the other branch",
             Error::WrongInputType => "model takes the other input type (u8 RGB or f32)",

@@ -1,7 +1,9 @@
 //! The op list of a blob (section 0) and the loop that runs it.
 //!
 //! This file holds what every op shares: the decode loop, the check that
-//! each op's arena regions are disjoint and the dispatch that runs an op.
+//! each op's arena regions are disjoint and the dispatch that runs an op;
+//! `dataflow` proves, as the loop decodes, that each op reads what an
+//! earlier op wrote, as it was written ([`Graph::check`]).
 //! `record` names the record's words ([`word`], [`opcode`], [`flag`]; used
 //! from here). Each op family keeps its decode, scratch size, regions and
 //! run, float and int8 side by side, in a file of its own: `conv`, `pool`
@@ -73,13 +75,14 @@
 
 use crate::arena::Region;
 use crate::error::{Error, Result};
-use crate::format::{Blob, DType, Precision, Section};
+use crate::format::{Blob, Branch, DType, Header, Precision, Section};
 use crate::kernels::gemm::Act;
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::isa::Isa;
 use crate::kernels::isa::Kernels;
 
 mod conv;
+mod dataflow;
 mod dense;
 mod gating;
 mod max_rows;
@@ -94,6 +97,8 @@ mod sampler;
 mod squeeze_excite;
 
 use conv::{Conv, ConvI8};
+pub use dataflow::Fault;
+use dataflow::{overlaps, Dataflow, Shape, Tensor};
 use dense::{Dense, DenseI8, Transform};
 use gating::{Gating, GatingI8};
 use max_rows::MaxRows;
@@ -178,26 +183,59 @@ impl<'a> Graph<'a> {
     /// its float ops [reproducibly](Kernels::reproducible), so that its
     /// descriptors are the same bits in every variant).
     pub fn with_kernels(blob: Blob<'a>, kernels: Kernels) -> Result<Self> {
+        Self::check(blob, kernels).map_err(|r| r.error)
+    }
+
+    /// [`Graph::with_kernels`], saying why a blob is refused: which op, and
+    /// for a break of the dataflow, what the op reads wrong.
+    ///
+    /// Every op must decode (its operands, sizes and ranges valid) and read
+    /// only tensors that the input or an earlier op wrote, with the element
+    /// type and shape written, not overwritten since (an op's regions are
+    /// disjoint; one that works in place says so). The first op reads the
+    /// header's input, the last op writes its descriptor (f32), and the
+    /// header's arena is the plan's size: no byte more.
+    pub fn check(blob: Blob<'a>, kernels: Kernels) -> core::result::Result<Self, Refusal> {
         let kernels = Self::kernels_for(blob, kernels);
-        let ops = blob.section(0)?;
+        let whole = |error| Refusal {
+            op: None,
+            error,
+            fault: None,
+        };
+        let ops = blob.section(0).map_err(whole)?;
         if ops.dtype != DType::Ops || ops.elems == 0 {
-            return Err(Error::BadGraph);
+            return Err(whole(Error::BadGraph));
         }
         let graph = Graph { blob, ops, kernels };
-        let mut first_src = None;
-        let mut last_dst = None;
-        for i in 0..ops.elems {
-            let (src, dst) = graph.op(i)?.io();
-            first_src = first_src.or(Some(src));
-            last_dst = Some(dst);
-        }
-        // The header's input and output must be what the first op reads and
-        // the last op writes.
         let h = blob.header();
         let input = (h.input_offset, h.input_bytes());
-        let output = (h.output_offset, prod(&[h.descriptor_len, 4])?);
-        if first_src != Some(input) || last_dst != Some(output) {
-            return Err(Error::BadHeader);
+        let output = (
+            h.output_offset,
+            prod(&[h.descriptor_len, 4]).map_err(whole)?,
+        );
+        let mut flow = Dataflow::new(input_tensor(h, input));
+        for i in 0..ops.elems {
+            let at = |error| Refusal {
+                op: Some(i),
+                error,
+                fault: None,
+            };
+            let op = graph.op(i, true).map_err(at)?;
+            let (src, dst) = op.io();
+            // The header's input and output must be what the first op reads
+            // and the last op writes.
+            if (i == 0 && src != input) || (i + 1 == ops.elems && dst != output) {
+                return Err(at(Error::BadHeader));
+            }
+            let (op_flow, regions) = each_op!(op, op => (op.flow(), op.regions()));
+            flow.apply(&op_flow.map_err(at)?, &regions.map_err(at)?)
+                .map_err(|fault| Refusal {
+                    fault: Some(fault),
+                    ..at(Error::BadGraph)
+                })?;
+        }
+        if !flow.ends_with(output, h.arena_bytes) {
+            return Err(whole(Error::BadHeader));
         }
         Ok(graph)
     }
@@ -250,17 +288,19 @@ impl<'a> Graph<'a> {
 
     /// Runs op `index` alone (for calibration and per-layer checks on the host).
     pub fn run_op(&self, index: usize, arena: &mut [u8]) -> Result<()> {
-        run_op(self.op(index)?, self.kernels, arena)
+        run_op(self.op(index, false)?, self.kernels, arena)
     }
 
-    /// Decodes and validates op `index`.
-    fn op(&self, index: usize) -> Result<Op<'a>> {
+    /// Decodes and validates op `index`; with `check_values` (once, at
+    /// load) also every float constant it reads.
+    fn op(&self, index: usize, check_values: bool) -> Result<Op<'a>> {
         let r = self.record(index)?;
         let [code, flags, ..] = r.0;
         if opcode::since(code) > self.blob.header().version {
             return Err(Error::BadGraph);
         }
-        if code <= opcode::GATING && r.0[word::QPARAMS] != 0 {
+        if (code <= opcode::GATING && r.0[word::QPARAMS] != 0) || flags & !flag::allowed(code) != 0
+        {
             return Err(Error::BadGraph);
         }
         let act = match flags & (flag::RELU | flag::SIGMOID) {
@@ -275,7 +315,10 @@ impl<'a> Graph<'a> {
         // Each family's `decode` is `inline(always)`: merged into this one
         // match, the decoders make a smaller Cortex-M image (about 1 KB of
         // .text) than as functions of their own.
-        let g = &Operands { blob: self.blob };
+        let g = &Operands {
+            blob: self.blob,
+            check_values,
+        };
         let op = match code {
             opcode::CONV => Op::Conv(Conv::decode(g, &r, act)?),
             opcode::MAX_POOL => Op::MaxPool(MaxPool::decode(g, &r)?),
@@ -298,6 +341,29 @@ impl<'a> Graph<'a> {
         };
         check_disjoint(&op)?;
         Ok(op)
+    }
+}
+
+/// Why [`Graph::check`] refused a blob.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Refusal {
+    /// The op refused (`None`: the op list as a whole, its input, output or
+    /// arena size).
+    pub op: Option<usize>,
+    /// The error [`Graph::with_kernels`] returns.
+    pub error: Error,
+    /// What the op reads wrong, when it breaks the dataflow.
+    pub fault: Option<Fault>,
+}
+
+/// The input tensor a blob with header `h` starts from, at `region`: an
+/// image `[H][W][3]` (f32, or int8 from u8 pixels) or points `[N][3]`.
+fn input_tensor(h: &Header, region: Region) -> Tensor {
+    let [a, b, _] = h.input_dims;
+    match (h.branch, h.u8_input) {
+        (Branch::Image, true) => Tensor::i8(region, Shape::Image(b, h.input_dims[2], 3)),
+        (Branch::Image, false) => Tensor::f32(region, Shape::Image(b, h.input_dims[2], 3)),
+        (Branch::Points, _) => Tensor::f32(region, Shape::Matrix(a, 3)),
     }
 }
 
@@ -330,11 +396,6 @@ impl Op<'_> {
     fn io(&self) -> (Region, Region) {
         each_op!(self, op => op.io())
     }
-}
-
-/// Whether regions `a` and `b` share a byte.
-fn overlaps(a: Region, b: Region) -> bool {
-    a.0 < b.0 + b.1 && b.0 < a.0 + a.1
 }
 
 /// `BadGraph` unless the arena regions that `op` touches are disjoint.
@@ -428,5 +489,32 @@ fn run_op_body(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
         // Ops this build leaves out (never decoded: `op_set`).
         #[allow(unreachable_patterns)]
         _ => Err(Error::Unsupported),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The planner's entry point takes records not yet validated: extreme
+    /// dims and geometry give an error or a size, never a panic (this runs
+    /// with overflow checks).
+    #[test]
+    fn scratch_bytes_of_any_record_never_panics() {
+        let extremes = [0, 1, 3, 255, MAX_DIM as u32, MAX_DIM as u32 + 1, u32::MAX];
+        for code in 0..=opcode::NETVLAD_I8 + 1 {
+            for &d in &extremes {
+                for &g in &[0, 0x0003_0107, 0x00FF_FFFF, u32::MAX] {
+                    for flags in [0, flag::SPHERICAL] {
+                        let mut r = OpRecord([0; 16]);
+                        r.0[word::OPCODE] = code;
+                        r.0[word::FLAGS] = flags;
+                        r.0[word::DIMS..word::DIMS + word::DIM_COUNT].fill(d);
+                        r.0[word::GEOMETRY] = g;
+                        let _ = scratch_bytes(&r);
+                    }
+                }
+            }
+        }
     }
 }

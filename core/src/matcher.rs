@@ -841,12 +841,18 @@ mod tests {
     #[test]
     fn huge_values_never_give_nan_distances() {
         let dim = 4;
+        let max = crate::format::database::MAX_VALUE;
         let data = (
-            std::vec![3e38, -3e38, 3e38, -3e38, 0.0, 0.0, 0.0, 1.0],
+            std::vec![max, -max, max, -max, 0.0, 0.0, 0.0, 1.0],
             std::vec![1, 2],
             std::vec![0.0; 4],
         );
+        let mut beyond = data.clone();
+        beyond.0[0] = 3e38;
         for storage in [Storage::F32, Storage::I8, Storage::I8Refine] {
+            let b = blob(&beyond, dim, storage);
+            let err = Database::from_blob(b.bytes()).map(|_| ());
+            assert_eq!(err, Err(Error::BadValue), "{storage:?}: a stored 3e38");
             let b = blob(&data, dim, storage);
             let db = Database::from_blob(b.bytes()).unwrap();
             let mut scratch = [0i8; 4];

@@ -93,8 +93,9 @@ impl<'a> Model<'a> {
 
     /// Number of floats of input: `3 * H * W` or `N * 3`.
     pub fn input_len(&self) -> usize {
+        // `Header::parse` checked that the product fits the arena.
         let [a, b, c] = self.header().input_dims;
-        a * b * c.max(1)
+        a.saturating_mul(b).saturating_mul(c.max(1))
     }
 
     /// Embeds one image given as the normalised float tensor `[3][H][W]` the
@@ -207,7 +208,8 @@ impl<'a> Model<'a> {
 
     /// Checks `out`, writes the input with `write_input` (given the arena
     /// from the input's offset), runs every op, calling `after_op`, and
-    /// copies the descriptor to `out`.
+    /// copies the descriptor to `out` (`NonFiniteOutput`, `out` untouched,
+    /// if it is not finite).
     fn run(
         &self,
         arena: &mut [u8],
@@ -232,7 +234,14 @@ impl<'a> Model<'a> {
         let result = arena
             .get(header.output_offset..header.output_offset + out.len() * 4)
             .ok_or(Error::BadHeader)?;
-        out.copy_from_slice(cast(result)?);
+        let descriptor: &[f32] = cast(result)?;
+        if !descriptor.iter().all(|v| v.is_finite()) {
+            return Err(Error::NonFiniteOutput);
+        }
+        // `descriptor` is `out.len()` long (a zip: no length check to fail).
+        for (o, &d) in out.iter_mut().zip(descriptor) {
+            *o = d;
+        }
         Ok(())
     }
 }

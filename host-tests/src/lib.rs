@@ -7,6 +7,16 @@ use anyhow::Result;
 
 pub mod firmware;
 
+/// The conversion options of the golden checkpoints: 64 x 128 images, 512
+/// points, the reference's normalisation.
+pub const GOLDEN_OPTS: weights_tool::ImportOptions = weights_tool::ImportOptions {
+    input_size: (64, 128),
+    points: 512,
+    no_attention: false,
+    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
+    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+};
+
 /// The committed golden folder.
 pub fn golden(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

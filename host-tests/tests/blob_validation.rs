@@ -25,13 +25,7 @@ use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
 /// A 16-byte aligned offset far beyond any blob or arena.
 const FAR: u32 = !15;
 
-const OPTS: ImportOptions = ImportOptions {
-    input_size: (64, 128),
-    points: 512,
-    no_attention: false,
-    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
-};
+const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
 // ---------------------------------------------------------------------------
 // Blobs and helpers
@@ -554,7 +548,7 @@ fn header_inconsistent_with_graph_is_bad_header() {
 }
 
 /// An arena that holds the input and output but not the plan is `BadGraph`;
-/// a larger arena than planned is accepted.
+/// one larger than planned is `BadHeader` (the header states the plan's).
 #[test]
 fn arena_smaller_than_plan_is_bad_graph() {
     for (name, blob) in all_blobs() {
@@ -569,8 +563,8 @@ fn arena_smaller_than_plan_is_bad_graph() {
         assert!(minimal < arena, "{name}: plan uses more than in/out");
         let b = edit(blob, |b| put(b, field::ARENA_BYTES, minimal as u32));
         expect(&b, Error::BadGraph, &format!("{name} arena {minimal}"));
-        let b = edit(blob, |b| put(b, field::ARENA_BYTES, arena as u32 + 4096));
-        assert_eq!(load(&b), Ok(()), "{name}: larger arena");
+        let b = edit(blob, |b| put(b, field::ARENA_BYTES, arena as u32 + 16));
+        expect(&b, Error::BadHeader, &format!("{name} arena {arena} + 16"));
     }
 }
 

@@ -8,13 +8,7 @@ use panoloc::format::{self, field, HEADER_BYTES};
 use panoloc::{Error, Model};
 use weights_tool::{convert, AlignedBytes, ImportOptions};
 
-const OPTS: ImportOptions = ImportOptions {
-    input_size: (64, 128),
-    points: 512,
-    no_attention: false,
-    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
-};
+const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
 fn golden(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -124,6 +118,25 @@ fn inference_errors() {
     assert_eq!(
         m.embed_image(&nan, &mut arena, &mut out),
         Err(Error::NonFiniteInput)
+    );
+    // Finite constants too large for f32 arithmetic (every NetVLAD centroid
+    // f32::MAX): the residual sums overflow and the descriptor is NaN.
+    let mut huge = blob("image_resnet.pth.tar");
+    let ops = u32_at(&huge, HEADER_BYTES + 12) as usize;
+    let netvlad = (0..ops)
+        .find(|&i| u32_at(&huge, op_word(&huge, i, 0)) == panoloc::graph::opcode::NETVLAD)
+        .unwrap();
+    let centroids = u32_at(&huge, op_word(&huge, netvlad, 13)) as usize;
+    let entry = HEADER_BYTES + centroids * format::SECTION_ENTRY_BYTES;
+    let (at, n) = (u32_at(&huge, entry + 4) as usize, u32_at(&huge, entry + 12));
+    for i in 0..n as usize {
+        huge[at + 4 * i..at + 4 * i + 4].copy_from_slice(&f32::MAX.to_le_bytes());
+    }
+    let huge = AlignedBytes::new(&patch(huge, field::CRC, 0));
+    let overflowing = Model::from_blob(huge.bytes()).unwrap();
+    assert_eq!(
+        overflowing.embed_image(&input, &mut arena, &mut out),
+        Err(Error::NonFiniteOutput)
     );
     let mut small = vec![0u8; m.arena_bytes() / 2];
     assert_eq!(

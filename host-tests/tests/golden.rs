@@ -5,13 +5,7 @@ use host_tests::{agreement, golden, read_f32, Agreement};
 use panoloc::format::Precision;
 use weights_tool::{convert, embed_all, AlignedBytes, ImportOptions};
 
-const OPTS: ImportOptions = ImportOptions {
-    input_size: (64, 128),
-    points: 512,
-    no_attention: false,
-    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
-};
+const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
 fn image_inputs() -> Vec<Vec<f32>> {
     host_tests::image_inputs(&golden("images.npy")).unwrap()

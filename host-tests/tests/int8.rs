@@ -8,13 +8,7 @@ use host_tests::{distance, golden, image_inputs, norm, point_inputs};
 use panoloc::format::Precision;
 use weights_tool::{convert, convert_int8, embed_all, AlignedBytes, ImportOptions};
 
-const OPTS: ImportOptions = ImportOptions {
-    input_size: (64, 128),
-    points: 512,
-    no_attention: false,
-    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
-};
+const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 const IMAGES: [&str; 4] = [
     "image_resnet.pth.tar",
     "image_scnn.pth.tar",

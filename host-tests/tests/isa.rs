@@ -11,13 +11,7 @@ use weights_tool::{
     convert, convert_int8_with, embed_all_with, AlignedBytes, ImportOptions, RunLimits,
 };
 
-const OPTS: ImportOptions = ImportOptions {
-    input_size: (64, 128),
-    points: 512,
-    no_attention: false,
-    max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
-};
+const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 const CALIBRATION: usize = 24;
 /// The int8 models and whether their blob takes raw u8 RGB.
 const INT8: [(&str, bool); 4] = [

@@ -181,7 +181,7 @@ pub fn run(blob: &AlignedBytes, input: Option<&Input>, options: &Options) -> Res
     let synthetic_input = input.is_none();
     ensure!(options.iters >= 1, "--iters must be at least 1");
     ensure!(options.threads >= 1, "--threads must be at least 1");
-    let mut model = Model::from_blob(blob.bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let mut model = blob.model()?;
     if let Some(isa) = options.isa {
         model = model.with_isa(isa).map_err(|e| {
             anyhow!(

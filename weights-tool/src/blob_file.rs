@@ -4,7 +4,8 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{anyhow, Result};
+use panoloc::{Kernels, Model};
 
 /// A byte buffer whose start is 64-byte aligned.
 #[derive(Clone, Debug)]
@@ -27,6 +28,31 @@ unsafe impl bytemuck::Zeroable for Line {}
 unsafe impl bytemuck::Pod for Line {}
 
 impl AlignedBytes {
+    /// The model blob these bytes hold, running `kernels`; an error that
+    /// names the op the loader refused and what it reads wrong.
+    pub fn model_with(&self, kernels: Kernels) -> Result<Model<'_>> {
+        Model::from_blob_with(self.bytes(), kernels).map_err(|e| {
+            let refusal = panoloc::format::Blob::parse(self.bytes())
+                .ok()
+                .and_then(|blob| panoloc::graph::Graph::check(blob, kernels).err());
+            match refusal {
+                Some(r) => {
+                    let op = r.op.map_or(String::new(), |i| format!(" at op {i}"));
+                    let why = r
+                        .fault
+                        .map_or(String::new(), |f| format!(": {}", f.as_str()));
+                    anyhow!("invalid blob: {e}{op}{why}")
+                }
+                None => anyhow!("invalid blob: {e}"),
+            }
+        })
+    }
+
+    /// [`AlignedBytes::model_with`] the fastest kernels of this CPU.
+    pub fn model(&self) -> Result<Model<'_>> {
+        self.model_with(Kernels::detect())
+    }
+
     /// Copies `bytes` into aligned memory.
     pub fn new(bytes: &[u8]) -> Self {
         let mut words = vec![Line([0; 64]); bytes.len().div_ceil(64)];
@@ -45,9 +71,10 @@ impl AlignedBytes {
         }
     }
 
-    /// Reads a file into aligned memory.
+    /// Reads a blob file into aligned memory (a regular file of at most
+    /// [`MAX_BLOB_BYTES`](crate::input_file::MAX_BLOB_BYTES)).
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = crate::input_file::read_limited(path, crate::input_file::MAX_BLOB_BYTES)?;
         Ok(Self::new(&bytes))
     }
 

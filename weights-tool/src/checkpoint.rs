@@ -41,7 +41,8 @@ pub const MAX_PICKLE_OBJECTS: usize = 1 << 20;
 
 /// Reads `path`: a torch.save zip file (any file name: .pth, .pth.tar, .ckpt, .pt) or a
 /// `.safetensors` file (told apart by content, not by name: zip magic `PK\x03\x04` vs
-/// safetensors' 8-byte header length + `{`).
+/// safetensors' 8-byte header length + `{`). It must be a regular file of at
+/// most [`MAX_CHECKPOINT_BYTES`](crate::input_file::MAX_CHECKPOINT_BYTES).
 pub fn load(path: &std::path::Path) -> anyhow::Result<StateDict> {
     load_filtered(path, &|_| true)
 }
@@ -49,7 +50,7 @@ pub fn load(path: &std::path::Path) -> anyhow::Result<StateDict> {
 /// Reads `path` like [`load`], keeping (and decoding the data of) only the
 /// tensors whose name (after a leading `module.`) `keep` accepts.
 pub fn load_filtered(path: &std::path::Path, keep: &dyn Fn(&str) -> bool) -> Result<StateDict> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = crate::input_file::read_limited(path, crate::input_file::MAX_CHECKPOINT_BYTES)?;
     load_bytes_filtered(&bytes, keep)
         .with_context(|| format!("loading checkpoint {}", path.display()))
 }

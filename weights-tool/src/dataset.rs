@@ -5,9 +5,10 @@
 //! `positive_radius_m` is the positive radius and whose `kidnap_index` says
 //! where drives were carried elsewhere.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 
 /// One row of `poses.csv`.
 #[derive(Clone, Debug, PartialEq)]
@@ -32,29 +33,54 @@ pub struct Pose {
 /// The columns `poses.csv` must start with.
 pub const POSES_HEADER: [&str; 6] = ["id", "x", "y", "heading", "traversal", "split"];
 
-/// Reads `poses.csv`.
+/// Reads `poses.csv` (a regular file of at most
+/// [`MAX_POSES_BYTES`](crate::input_file::MAX_POSES_BYTES)): comma-separated,
+/// with optional quotes, a UTF-8 byte-order mark and CRLF line endings
+/// accepted, blank lines skipped, fields trimmed. Ids must be unique.
 pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, header) = lines
+    let bytes = crate::input_file::read_limited(path, crate::input_file::MAX_POSES_BYTES)?;
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&bytes);
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .from_reader(bytes);
+    // The records that are not blank lines, with their line numbers.
+    let mut records = Vec::new();
+    let mut lines = LineCounter::default();
+    for r in reader.byte_records() {
+        let r = r.with_context(|| format!("{}: not CSV", path.display()))?;
+        // A record's position is where the reader stood before it skipped
+        // empty lines and the rest of a CRLF: its line is counted here.
+        let mut start = r.position().map_or(0, |p| p.byte() as usize);
+        while matches!(bytes.get(start), Some(b'\r' | b'\n')) {
+            start += 1;
+        }
+        let line = lines.line_at(bytes, start);
+        let mut r = csv::StringRecord::from_byte_record(r)
+            .map_err(|_| anyhow!("{} line {line}: not UTF-8", path.display()))?;
+        r.trim();
+        if !(r.len() == 1 && r[0].is_empty()) {
+            records.push((line, r));
+        }
+    }
+    let mut records = records.into_iter();
+    let (_, header) = records
         .next()
         .with_context(|| format!("{}: empty", path.display()))?;
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let cols: Vec<&str> = header.iter().collect();
     ensure!(
         cols.len() >= POSES_HEADER.len() && cols[..POSES_HEADER.len()] == POSES_HEADER,
-        "{}: header must be `{}`, found `{header}`",
+        "{}: header must be `{}`, found `{}`",
         path.display(),
-        POSES_HEADER.join(",")
+        POSES_HEADER.join(","),
+        cols.join(",")
     );
     let odometry_col = cols.iter().position(|c| *c == "odometry_m");
     let mut poses = Vec::new();
-    for (n, line) in lines {
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let at = || format!("{} line {}", path.display(), n + 1);
+    let mut first_line: HashMap<u32, u64> = HashMap::new();
+    for record in records {
+        let (n, f) = record;
+        let at = || format!("{} line {n}", path.display());
         if f.len() < POSES_HEADER.len() {
             bail!(
                 "{}: expected {} fields, found {}",
@@ -64,7 +90,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
             );
         }
         let num = |i: usize| -> Result<f32> {
-            let field = f.get(i).copied().unwrap_or("");
+            let field = f.get(i).unwrap_or("");
             let v: f32 = field
                 .parse()
                 .with_context(|| format!("{}: {} `{field}`", at(), cols[i]))?;
@@ -75,10 +101,14 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
         if let Some(d) = odometry_m {
             ensure!(d >= 0.0, "{}: odometry_m is negative", at());
         }
+        let id: u32 = f[0]
+            .parse()
+            .with_context(|| format!("{}: id `{}`", at(), &f[0]))?;
+        if let Some(first) = first_line.insert(id, n) {
+            bail!("{}: id {id} repeats line {first}", at());
+        }
         poses.push(Pose {
-            id: f[0]
-                .parse()
-                .with_context(|| format!("{}: id `{}`", at(), f[0]))?,
+            id,
             x: num(1)?,
             y: num(2)?,
             heading: num(3)?,
@@ -88,6 +118,28 @@ pub fn read_poses(path: &Path) -> Result<Vec<Pose>> {
         });
     }
     Ok(poses)
+}
+
+/// Line numbers of byte offsets asked in increasing order: `\n`, `\r\n` and
+/// a lone `\r` each end a line, as for the `csv` reader.
+#[derive(Default)]
+struct LineCounter {
+    offset: usize,
+    line: u64,
+}
+
+impl LineCounter {
+    /// The line (from 1) of byte `offset` of `text`.
+    fn line_at(&mut self, text: &[u8], offset: usize) -> u64 {
+        let end = offset.min(text.len());
+        for i in self.offset..end {
+            if text[i] == b'\n' || (text[i] == b'\r' && text.get(i + 1) != Some(&b'\n')) {
+                self.line += 1;
+            }
+        }
+        self.offset = self.offset.max(end);
+        self.line + 1
+    }
 }
 
 /// The rows of `traversals` (one name, or several separated by commas; a name ending in
@@ -105,16 +157,30 @@ pub fn select<'p>(poses: &'p [Pose], traversals: &str, split: &str) -> Vec<&'p P
         .collect()
 }
 
-/// `positive_radius_m` of `world.json` in `dir`, if the file exists.
-pub fn world_radius(dir: &Path) -> Result<Option<f32>> {
-    let path = dir.join("world.json");
+/// `world.json` in `dir`.
+pub fn world_path(dir: &Path) -> PathBuf {
+    dir.join("world.json")
+}
+
+/// `world.json` in `dir` (a regular file of at most
+/// [`MAX_WORLD_BYTES`](crate::input_file::MAX_WORLD_BYTES)) and its path, if
+/// the file exists.
+fn read_world(dir: &Path) -> Result<Option<(PathBuf, serde_json::Value)>> {
+    let path = world_path(dir);
     if !path.exists() {
         return Ok(None);
     }
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let bytes = crate::input_file::read_limited(&path, crate::input_file::MAX_WORLD_BYTES)?;
+    let v =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}: not JSON", path.display()))?;
+    Ok(Some((path, v)))
+}
+
+/// `positive_radius_m` of `world.json` in `dir`, if the file exists.
+pub fn world_radius(dir: &Path) -> Result<Option<f32>> {
+    let Some((path, v)) = read_world(dir)? else {
+        return Ok(None);
+    };
     match v.get("positive_radius_m") {
         None => Ok(None),
         Some(r) => {
@@ -135,14 +201,9 @@ pub fn world_radius(dir: &Path) -> Result<Option<f32>> {
 /// the drive) of its first row after a kidnapping. Empty without the file or
 /// the field.
 pub fn world_kidnaps(dir: &Path) -> Result<std::collections::BTreeMap<String, usize>> {
-    let path = dir.join("world.json");
-    if !path.exists() {
+    let Some((path, v)) = read_world(dir)? else {
         return Ok(Default::default());
-    }
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    };
     let Some(map) = v.get("kidnap_index").and_then(|k| k.as_object()) else {
         return Ok(Default::default());
     };
@@ -228,5 +289,105 @@ mod tests {
         )
         .unwrap();
         assert!(world_radius(dir.path()).is_err());
+    }
+
+    /// `read_poses` of `text` written to a temporary `poses.csv`.
+    fn poses_of(text: &[u8]) -> Result<Vec<Pose>> {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("poses.csv");
+        std::fs::write(&p, text).unwrap();
+        read_poses(&p)
+    }
+
+    fn error_of(text: &[u8]) -> String {
+        format!("{:#}", poses_of(text).unwrap_err())
+    }
+
+    const PLAIN: &str =
+        "id,x,y,heading,traversal,split\n3,1.5,-2,0.25,map,test\n4,2,3,0,query,train\n";
+
+    #[test]
+    fn poses_accept_a_bom_quotes_and_crlf() {
+        let plain = poses_of(PLAIN.as_bytes()).unwrap();
+        assert_eq!(plain.len(), 2);
+        let mut bom = b"\xEF\xBB\xBF".to_vec();
+        bom.extend_from_slice(PLAIN.as_bytes());
+        assert_eq!(poses_of(&bom).unwrap(), plain);
+        let quoted = "\"id\",\"x\",y,heading,traversal,\"split\"\n\
+                      \"3\",1.5,\"-2\",0.25,\"map\",test\n4, 2 ,3,0,\" query \",\"train\"\n";
+        assert_eq!(poses_of(quoted.as_bytes()).unwrap(), plain);
+        let crlf = PLAIN.replace('\n', "\r\n");
+        assert_eq!(poses_of(crlf.as_bytes()).unwrap(), plain);
+        // All three, with blank and whitespace-only lines.
+        let mut all = b"\xEF\xBB\xBF".to_vec();
+        all.extend_from_slice(
+            "id,x,y,heading,traversal,split,odometry_m\r\n\r\n  \r\n\
+             \"3\",1.5,-2,0.25,\"map\",test,0\r\n4,2,3,0,query,train,\"1.25\"\r\n\r\n"
+                .as_bytes(),
+        );
+        let poses = poses_of(&all).unwrap();
+        assert_eq!(poses.len(), 2);
+        assert_eq!(poses[0].traversal, "map");
+        assert_eq!(poses[1].odometry_m, Some(1.25));
+        // Line numbers count the blank lines, with CRLF too.
+        let e = error_of(
+            b"\xEF\xBB\xBFid,x,y,heading,traversal,split\r\n\r\n1,0,0,0,map,test\r\n2,x,0,0,map,test\r\n",
+        );
+        assert!(
+            e.ends_with("poses.csv line 4: x `x`: invalid float literal"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn poses_refuse_repeated_ids_naming_both_lines() {
+        let e = error_of(
+            b"id,x,y,heading,traversal,split\n12,0,0,0,map,test\n\n3,0,0,0,map,test\n\
+              4,0,0,0,map,test\n5,0,0,0,map,test\n12,1,1,0,query,test\n",
+        );
+        assert!(e.ends_with("poses.csv line 7: id 12 repeats line 2"), "{e}");
+        let e = error_of(
+            b"id,x,y,heading,traversal,split\n\"7\",0,0,0,map,test\r\n7,0,0,0,map,test\r\n",
+        );
+        assert!(e.ends_with("poses.csv line 3: id 7 repeats line 2"), "{e}");
+        // A quoted field may span lines.
+        let e =
+            error_of(b"id,x,y,heading,traversal,split\n5,0,0,0,\"ma\np\",test\n5,0,0,0,map,test\n");
+        assert!(e.ends_with("poses.csv line 4: id 5 repeats line 2"), "{e}");
+    }
+
+    #[test]
+    fn poses_errors_name_the_file_and_line() {
+        let e = error_of(b"");
+        assert!(e.ends_with("poses.csv: empty"), "{e}");
+        let e = error_of(b"\n  \n");
+        assert!(e.ends_with("poses.csv: empty"), "{e}");
+        let e = error_of(b"id;x;y;heading;traversal;split\n");
+        assert!(
+            e.ends_with("header must be `id,x,y,heading,traversal,split`, found `id;x;y;heading;traversal;split`"),
+            "{e}"
+        );
+        let head = "id,x,y,heading,traversal,split,odometry_m\n";
+        let e = error_of(format!("{head}1,0,0,0,map,test,-1\n").as_bytes());
+        assert!(
+            e.ends_with("poses.csv line 2: odometry_m is negative"),
+            "{e}"
+        );
+        let e = error_of(format!("{head}1,0,0,inf,map,test,0\n").as_bytes());
+        assert!(
+            e.ends_with("poses.csv line 2: heading is not finite"),
+            "{e}"
+        );
+        let e = error_of(format!("{head}1,0,0,0,map,test\n").as_bytes());
+        assert!(e.contains("poses.csv line 2: odometry_m ``"), "{e}");
+        let e = error_of(format!("{head}\n-1,0,0,0,map,test,0\n").as_bytes());
+        assert!(e.contains("poses.csv line 3: id `-1`"), "{e}");
+        let e = error_of(format!("{head}1,0,0,0,map\n").as_bytes());
+        assert!(
+            e.ends_with("poses.csv line 2: expected 6 fields, found 5"),
+            "{e}"
+        );
+        let e = error_of(b"id,x,y,heading,traversal,split\n1,0,0,0,m\xFFp,test\n");
+        assert!(e.ends_with("poses.csv line 2: not UTF-8"), "{e}");
     }
 }

@@ -6,12 +6,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, ensure, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use panoloc::format::database::Storage;
-use panoloc::{Branch, Database, Model};
+use panoloc::{Branch, Database};
 use serde::Serialize;
 
 use crate::database::{build_blob, DatabaseEntries};
 use crate::dataset::{self, Pose};
 use crate::eval::{self, Paired, Recall};
+use crate::output::Outputs;
 use crate::{embed_all, inputs, localize, AlignedBytes};
 
 /// Inputs embedded per batch (bounds the memory of loaded inputs).
@@ -38,8 +39,9 @@ impl Embedder {
     /// Reads and validates the model blob at `path`.
     pub fn open(path: &Path) -> Result<Self> {
         let blob = AlignedBytes::read(path)?;
-        let model =
-            Model::from_blob(blob.bytes()).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let model = blob
+            .model()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
         let h = *model.header();
         let size = match h.branch {
             Branch::Image => [h.input_dims[1], h.input_dims[2]],
@@ -128,9 +130,14 @@ pub struct BuildOptions {
     pub split: String,
     /// Positive radius (else `world.json` beside `poses.csv`, else 20 m).
     pub radius: Option<f32>,
+    /// Where to write the database.
+    pub output: PathBuf,
 }
 
-/// `db build`: embeds the selected sub-maps and returns the database blob.
+/// `db build`: embeds the selected sub-maps and writes the database blob to
+/// `opts.output` atomically (see [`crate::output`]), which must not be one
+/// of the files read: the model, `poses.csv`, a sub-map or `world.json`.
+/// Returns the blob.
 pub fn build(opts: &BuildOptions) -> Result<AlignedBytes> {
     let model = Embedder::open(&opts.model)?;
     ensure!(
@@ -151,9 +158,23 @@ pub fn build(opts: &BuildOptions) -> Result<AlignedBytes> {
         .iter()
         .map(|p| dataset::submap_path(&opts.submaps, p.id))
         .collect();
+    let world = opts
+        .poses
+        .parent()
+        .map(dataset::world_path)
+        .filter(|w| opts.radius.is_none() && w.exists());
+    let mut read: Vec<&Path> = vec![&opts.model, &opts.poses];
+    read.extend(world.as_deref());
+    read.extend(paths.iter().map(PathBuf::as_path));
+    let mut outputs = Outputs::new(&read);
+    // Refused before the embedding, not after it.
+    outputs.check(&opts.output)?;
     let desc = model.embed_paths(&paths, "embedding sub-maps")?;
     let radius = radius_for(opts.radius, opts.poses.parent())?;
-    build_blob(&entries_of(&rows, desc, model.dim), opts.storage, radius)
+    let blob = build_blob(&entries_of(&rows, desc, model.dim), opts.storage, radius)?;
+    outputs.add(&opts.output, blob.bytes())?;
+    outputs.commit()?;
+    Ok(blob)
 }
 
 /// One result of `db query`.
@@ -307,6 +328,34 @@ pub struct EvalReport {
     pub radius_m: f32,
     /// The tasks the given models allow.
     pub tasks: Vec<TaskRecall>,
+    /// What makes the figures doubtful (also printed on stderr): query rows
+    /// that are database rows too.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+}
+
+/// Query rows that are database rows too (the same id; ids are unique in
+/// `poses.csv`), described for a warning; `None` if there are none.
+pub fn shared_rows(queries: &[&Pose], map: &[&Pose]) -> Option<String> {
+    let in_map: std::collections::HashSet<u32> = map.iter().map(|p| p.id).collect();
+    let shared: Vec<u32> = queries
+        .iter()
+        .map(|q| q.id)
+        .filter(|id| in_map.contains(id))
+        .collect();
+    match shared.len() {
+        0 => None,
+        n if n == queries.len() => Some("every query row is also a database row".into()),
+        n => {
+            let ids: Vec<String> = shared.iter().take(5).map(u32::to_string).collect();
+            let more = if n > 5 { ", ..." } else { "" };
+            Some(format!(
+                "{n} of {} query rows are also database rows (ids {}{more})",
+                queries.len(),
+                ids.join(", ")
+            ))
+        }
+    }
 }
 
 /// `db eval`: every task the given models allow (both: 2D->3D, 3D->2D,
@@ -331,6 +380,20 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport> {
         opts.db_traversal,
         opts.db_split
     );
+    let warnings: Vec<String> = shared_rows(&queries, &map)
+        .map(|shared| {
+            format!(
+                "{shared}: the same-modal tasks find such a query itself (recall 100 % \
+                 trivially) and the cross-modal ones its own place; give queries and a \
+                 database of different traversals or splits (--query-traversal, --split, \
+                 --db-traversal, --db-split)"
+            )
+        })
+        .into_iter()
+        .collect();
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
     let radius = radius_for(opts.radius, Some(&opts.data))?;
     let open = |p: &Option<PathBuf>, branch: Branch| -> Result<Option<Embedder>> {
         p.as_ref()
@@ -429,6 +492,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport> {
         precision: crate::database::storage_name(opts.storage).into(),
         radius_m: radius,
         tasks,
+        warnings,
     })
 }
 
@@ -617,6 +681,12 @@ pub fn localize(opts: &LocalizeOptions) -> Result<LocalizeReport> {
             opts.query_traversal,
             opts.query_split
         );
+        if let Some(shared) = shared_rows(&queries, &map) {
+            eprintln!(
+                "warning: {}: {shared}: such a frame is matched against its own place",
+                data.display()
+            );
+        }
         let radius = radius_for(opts.radius, Some(data))?;
         let kidnaps = dataset::world_kidnaps(data)?;
         let submaps = data.join("submaps");
@@ -855,4 +925,52 @@ pub fn render_eval(r: &EvalReport) -> String {
         s += "found here / baseline: queries found at 1 by only one of the two; R@1 +-: the recall@1 change in points\n";
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pose(id: u32, traversal: &str, split: &str) -> Pose {
+        Pose {
+            id,
+            x: id as f32,
+            y: 0.0,
+            heading: 0.0,
+            traversal: traversal.into(),
+            split: split.into(),
+            odometry_m: None,
+        }
+    }
+
+    #[test]
+    fn shared_rows_are_query_ids_in_the_database() {
+        let poses: Vec<Pose> = (0..4)
+            .map(|i| pose(i, "map", "test"))
+            .chain((10..17).map(|i| pose(i, "query", "test")))
+            .chain([pose(20, "map", "train")])
+            .collect();
+        let sel = |t, s| dataset::select(&poses, t, s);
+        assert_eq!(
+            shared_rows(&sel("query", "test"), &sel("map", "test")),
+            None
+        );
+        assert_eq!(shared_rows(&sel("map", "test"), &sel("map", "train")), None);
+        let every = Some("every query row is also a database row".to_string());
+        assert_eq!(shared_rows(&sel("map", "test"), &sel("map", "test")), every);
+        assert_eq!(shared_rows(&sel("map", "test"), &sel("map", "all")), every);
+        assert_eq!(shared_rows(&sel("query", "all"), &sel("q*", "test")), every);
+        assert_eq!(
+            shared_rows(&sel("map", "all"), &sel("map", "train")).as_deref(),
+            Some("1 of 5 query rows are also database rows (ids 20)")
+        );
+        assert_eq!(
+            shared_rows(&sel("query,map", "test"), &sel("*", "test")),
+            every
+        );
+        assert_eq!(
+            shared_rows(&sel("*", "all"), &sel("query", "test")).as_deref(),
+            Some("7 of 12 query rows are also database rows (ids 10, 11, 12, 13, 14, ...)")
+        );
+    }
 }

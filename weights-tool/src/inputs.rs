@@ -9,6 +9,8 @@ use rand::SeedableRng;
 
 use panoloc::format::Normalisation;
 
+use crate::input_file::{read_limited, MAX_ARRAY_BYTES, MAX_IMAGE_BYTES, MAX_SUBMAP_BYTES};
+
 /// The reference's image normalisation (its `mean_std.txt`, computed from its
 /// training images): the default of `convert --mean/--std`, and what blobs
 /// older than format version 3, which do not record theirs, are taken to use.
@@ -37,9 +39,10 @@ pub fn blob_normalisation(model: &panoloc::Model) -> Normalisation {
 }
 
 /// Reads an `.npy` file of `T` values (e.g. `f32`, `u8`) with its shape, in
-/// row-major (C) order: a Fortran-order file is transposed on reading.
+/// row-major (C) order: a Fortran-order file is transposed on reading. The
+/// file may have at most [`MAX_ARRAY_BYTES`] bytes.
 pub fn read_npy<T: npyz::Deserialize + Copy>(path: &Path) -> Result<(Vec<usize>, Vec<T>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = read_limited(path, MAX_ARRAY_BYTES)?;
     npy_from_bytes(&bytes).with_context(|| format!("{}", path.display()))
 }
 
@@ -189,10 +192,11 @@ pub fn denormalize_rgb(chw: &[f32], norm: &Normalisation) -> Vec<u8> {
 /// u8 RGB image `[h, w, 3]` or batch `[B, h, w, 3]`, or a PNG/JPEG file
 /// (decoded strictly, resized to `h x w` with a warning if needed, bilinear).
 /// u8 pixels are normalised with `norm` (`.npy` float tensors are taken as
-/// normalised already).
+/// normalised already). Files are limited to [`MAX_ARRAY_BYTES`] (`.npy`)
+/// and [`MAX_IMAGE_BYTES`] (PNG/JPEG).
 pub fn load_images(path: &Path, h: usize, w: usize, norm: &Normalisation) -> Result<Vec<Vec<f32>>> {
     if has_ext(path, &["npy"]) {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = read_limited(path, MAX_ARRAY_BYTES)?;
         let is_u8 = npyz::NpyFile::new(&bytes[..])
             .with_context(|| format!("{}: not an .npy file", path.display()))?
             .dtype()
@@ -239,7 +243,7 @@ pub fn load_images(path: &Path, h: usize, w: usize, norm: &Normalisation) -> Res
         "{}: unknown input type ({IMAGE_INPUTS})",
         path.display()
     );
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = read_limited(path, MAX_IMAGE_BYTES)?;
     let img =
         decode_strict(&bytes).with_context(|| format!("decoding image {}", path.display()))?;
     let img = if img.dimensions() != (w as u32, h as u32) {
@@ -352,7 +356,8 @@ pub fn load_image(path: &Path, h: usize, w: usize, norm: &Normalisation) -> Resu
 /// (x, y, z, intensity) records from which a random subset of `n` is drawn
 /// without replacement with `seed` (intensity dropped), as the reference's
 /// loader does. Other extensions are refused: any file whose length is a
-/// multiple of 16 would otherwise pass for a scan.
+/// multiple of 16 would otherwise pass for a scan. Files are limited to
+/// [`MAX_ARRAY_BYTES`] (`.npy`) and [`MAX_SUBMAP_BYTES`] (`.bin`).
 pub fn load_clouds(path: &Path, n: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
     if has_ext(path, &["npy"]) {
         let (shape, data) =
@@ -378,7 +383,7 @@ pub fn load_clouds(path: &Path, n: usize, seed: u64) -> Result<Vec<Vec<f32>>> {
         "{}: unknown input type ({POINT_INPUTS})",
         path.display()
     );
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = read_limited(path, MAX_SUBMAP_BYTES)?;
     let (cloud, total) = kitti_from_bytes(path, &bytes, n, seed)?;
     if total > n {
         eprintln!(

@@ -14,6 +14,7 @@ pub mod features;
 pub mod fold;
 pub mod fuzzing;
 pub mod import;
+pub mod input_file;
 pub mod inputs;
 pub mod inspect;
 pub mod localize;
@@ -198,8 +199,7 @@ pub fn embed_all_with(
     limits: &RunLimits,
     kernels: panoloc::Kernels,
 ) -> Result<Vec<f32>> {
-    let model = panoloc::Model::from_blob_with(blob.bytes(), kernels)
-        .map_err(|e| anyhow!("invalid blob: {e}"))?;
+    let model = blob.model_with(kernels)?;
     check_limits(&model, inspect::inspect(blob.bytes())?.macs, limits)?;
     let dim = model.descriptor_len();
     let mut out = vec![0.0; inputs.len() * dim];

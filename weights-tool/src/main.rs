@@ -749,7 +749,8 @@ fn run(cli: Cli) -> Result<()> {
             max_macs,
         } => {
             let bytes = AlignedBytes::read(&blob)?;
-            let model = panoloc::Model::from_blob(bytes.bytes())
+            let model = bytes
+                .model()
                 .map_err(|e| anyhow::anyhow!("{}: {e}", blob.display()))?;
             let h = *model.header();
             let tensors = load_inputs(
@@ -839,9 +840,8 @@ fn run_db(command: DbCommand) -> Result<()> {
                 traversal,
                 split: split.name().into(),
                 radius,
+                output: output.clone(),
             })?;
-            std::fs::write(&output, blob.bytes())
-                .with_context(|| format!("writing {}", output.display()))?;
             let r = database::inspect(blob.bytes())?;
             println!(
                 "wrote {}: {} entries of {} values ({}), {} bytes",

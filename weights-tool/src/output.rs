@@ -32,15 +32,22 @@ impl Outputs {
         }
     }
 
-    /// Writes `bytes` to a temporary file next to `path`; refuses a `path`
-    /// that is one of the inputs or an earlier output.
-    pub fn add(&mut self, path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
-        if let Some(input) = self.inputs.iter().find(|i| same_file(i, path)) {
-            bail!(
-                "output {} is also an input ({}); refusing to overwrite it",
-                path.display(),
-                input.display()
-            );
+    /// Refuses a `path` that is one of the inputs or an earlier output (as
+    /// [`Outputs::add`] does), before the work that makes the output.
+    pub fn check(&self, path: &Path) -> Result<()> {
+        // A path that does not exist names no input.
+        if let Ok(target) = std::fs::canonicalize(path) {
+            let input = self
+                .inputs
+                .iter()
+                .find(|i| std::fs::canonicalize(i).is_ok_and(|i| i == target));
+            if let Some(input) = input {
+                bail!(
+                    "output {} is also an input ({}); refusing to overwrite it",
+                    path.display(),
+                    input.display()
+                );
+            }
         }
         if self
             .pending
@@ -49,6 +56,13 @@ impl Outputs {
         {
             bail!("{} is given as two outputs", path.display());
         }
+        Ok(())
+    }
+
+    /// Writes `bytes` to a temporary file next to `path`; refuses a `path`
+    /// that is one of the inputs or an earlier output.
+    pub fn add(&mut self, path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+        self.check(path)?;
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
@@ -104,6 +118,9 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 3);
 
         let mut out = Outputs::new(&[&input]);
+        let err = out.check(&dir.path().join("./in")).unwrap_err();
+        assert!(format!("{err}").contains("is also an input"), "{err}");
+        out.check(&a).unwrap();
         let err = out.add(&dir.path().join("./in"), b"x").unwrap_err();
         assert!(format!("{err}").contains("is also an input"), "{err}");
         assert_eq!(std::fs::read(&input).unwrap(), b"input");

@@ -130,7 +130,7 @@ impl Runner {
         input: &[f32],
         mut seen: impl FnMut(usize, &[u8], &BlobStats),
     ) -> Result<Vec<f32>> {
-        let model = panoloc::Model::from_blob(self.blob.bytes()).map_err(|e| anyhow!("{e}"))?;
+        let model = self.blob.model()?;
         let mut arena = vec![0u8; model.arena_bytes()];
         let mut out = vec![0.0; model.descriptor_len()];
         let seen = |i, a: &[u8]| seen(i, a, &self.stats);

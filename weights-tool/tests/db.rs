@@ -640,3 +640,223 @@ fn errors_are_reported() {
     assert!(err.contains("invalid database"), "{err}");
     assert!(!d.join("never.bin").exists());
 }
+
+/// A data set of three map places copied from the fixture's (sub-maps 0, 1,
+/// 2, `poses.csv`, `world.json`) with a copy of the point blob, `point.blob`.
+fn tiny_dataset(f: &Fixture) -> TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::create_dir(d.join("submaps")).unwrap();
+    for i in 0..3 {
+        let name = format!("submaps/{i}.bin");
+        std::fs::copy(f.data().join(&name), d.join(&name)).unwrap();
+    }
+    std::fs::copy(&f.point_blob, d.join("point.blob")).unwrap();
+    std::fs::write(
+        d.join("poses.csv"),
+        "id,x,y,heading,traversal,split\n0,0,0,0,map,test\n1,30,0,0,map,test\n2,60,0,0,map,test\n",
+    )
+    .unwrap();
+    std::fs::write(d.join("world.json"), r#"{"positive_radius_m": 20.0}"#).unwrap();
+    dir
+}
+
+/// `db build` of the tiny data set in `d` to `output`.
+fn build_tiny(d: &Path, output: &Path) -> std::process::Output {
+    run(&[
+        "db",
+        "build",
+        "--model",
+        s(&d.join("point.blob")),
+        "--submaps",
+        s(&d.join("submaps")),
+        "--poses",
+        s(&d.join("poses.csv")),
+        "-o",
+        s(output),
+    ])
+}
+
+/// The names and contents of every file under `dir`.
+fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            files.extend(tree(&p));
+        } else {
+            files.push((p.clone(), std::fs::read(&p).unwrap_or_default()));
+        }
+    }
+    files.sort();
+    files
+}
+
+#[test]
+fn build_refuses_an_output_that_is_an_input() {
+    let f = fixture();
+    let dir = tiny_dataset(f);
+    let d = dir.path();
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(d.join("poses.csv"), d.join("link.csv")).unwrap();
+    let before = tree(d);
+    let cases = [
+        (d.join("poses.csv"), d.join("poses.csv")),
+        (d.join("point.blob"), d.join("point.blob")),
+        (d.join("submaps/1.bin"), d.join("submaps").join("1.bin")),
+        (d.join("world.json"), d.join("world.json")),
+        (d.join("submaps/../poses.csv"), d.join("poses.csv")),
+        #[cfg(unix)]
+        (d.join("link.csv"), d.join("poses.csv")),
+    ];
+    for (output, input) in &cases {
+        let o = build_tiny(d, output);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "-o {}: {err}", output.display());
+        assert!(
+            err.contains(&format!(
+                "output {} is also an input ({}); refusing to overwrite it",
+                output.display(),
+                input.display()
+            )),
+            "{err}"
+        );
+        assert_eq!(tree(d), before, "-o {}", output.display());
+    }
+    // Refused before the embedding: a bad sub-map is not reached.
+    let good = std::fs::read(d.join("submaps/2.bin")).unwrap();
+    std::fs::write(d.join("submaps/2.bin"), b"short").unwrap();
+    let o = build_tiny(d, &d.join("poses.csv"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("is also an input") && !err.contains("KITTI"),
+        "{err}"
+    );
+    std::fs::write(d.join("submaps/2.bin"), good).unwrap();
+    // A new file is written, atomically.
+    let out = d.join("map.db");
+    let o = build_tiny(d, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = json(&["db", "inspect", s(&out), "--json"]);
+    assert_eq!(r["entries"], 3);
+    assert_eq!(tree(d).len(), before.len() + 1);
+}
+
+/// Runs the tool with `args` and fails the test if it takes more than a
+/// minute (a read that blocks).
+fn run_soon(args: &[&str]) -> std::process::Output {
+    let args: Vec<String> = args.iter().map(|a| a.to_string()).collect();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let _ = tx.send(run(&args));
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(60))
+        .expect("weights-tool did not finish within a minute")
+}
+
+#[test]
+fn build_refuses_submaps_that_are_not_small_regular_files() {
+    let f = fixture();
+    let dir = tiny_dataset(f);
+    let d = dir.path();
+    let submap = d.join("submaps/1.bin");
+    let out = d.join("map.db");
+    let build = || {
+        run_soon(&[
+            "db",
+            "build",
+            "--model",
+            s(&d.join("point.blob")),
+            "--submaps",
+            s(&d.join("submaps")),
+            "--poses",
+            s(&d.join("poses.csv")),
+            "-o",
+            s(&out),
+        ])
+    };
+    let refused = |what: &str| {
+        let o = build();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{what}: {err}");
+        assert!(err.contains(what), "{err}");
+        assert!(!out.exists());
+    };
+    std::fs::remove_file(&submap).unwrap();
+    std::fs::create_dir(&submap).unwrap();
+    refused("1.bin: a directory; expected a regular file");
+    std::fs::remove_dir(&submap).unwrap();
+    // A sparse sub-map of 1 GiB.
+    std::fs::File::create(&submap)
+        .unwrap()
+        .set_len(1 << 30)
+        .unwrap();
+    refused("1.bin: 1073741824 bytes, more than the limit of 64 MiB");
+    std::fs::remove_file(&submap).unwrap();
+    #[cfg(unix)]
+    {
+        if Path::new("/dev/zero").exists() {
+            std::os::unix::fs::symlink("/dev/zero", &submap).unwrap();
+            refused("1.bin: a character device");
+            std::fs::remove_file(&submap).unwrap();
+        }
+        let made = std::process::Command::new("mkfifo").arg(&submap).status();
+        if made.is_ok_and(|s| s.success()) {
+            refused("1.bin: a FIFO");
+            std::fs::remove_file(&submap).unwrap();
+        } else {
+            eprintln!("FIFO case skipped: mkfifo is not available");
+        }
+    }
+    // The poses and world.json are read under the same rules.
+    std::fs::copy(f.data().join("submaps/1.bin"), &submap).unwrap();
+    std::fs::remove_file(d.join("world.json")).unwrap();
+    std::fs::create_dir(d.join("world.json")).unwrap();
+    refused("world.json: a directory");
+    std::fs::remove_dir(d.join("world.json")).unwrap();
+    let o = build();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn eval_warns_when_the_queries_are_database_rows() {
+    let f = fixture();
+    let eval = |query_traversal: &str| {
+        let o = run(&[
+            "db",
+            "eval",
+            "--point-model",
+            s(&f.point_blob),
+            "--data",
+            s(f.data()),
+            "--query-traversal",
+            query_traversal,
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: Value = serde_json::from_slice(&o.stdout).unwrap();
+        (String::from_utf8_lossy(&o.stderr).into_owned(), report)
+    };
+    let (err, r) = eval("map");
+    assert!(
+        err.contains("warning: every query row is also a database row: the same-modal tasks"),
+        "{err}"
+    );
+    let warnings = r["warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 1, "{r}");
+    assert!(err.contains(warnings[0].as_str().unwrap()), "{err}");
+    assert_eq!(r["tasks"][0]["recall_at"][0][1], 1.0);
+    let (err, r) = eval("query,map");
+    assert!(
+        err.contains(&format!(
+            "warning: {PLACES} of {} query rows are also database rows (ids 0, 1, 2, 3, 4, ...)",
+            2 * PLACES
+        )),
+        "{err}"
+    );
+    assert_eq!(r["warnings"].as_array().unwrap().len(), 1);
+    let (err, r) = eval("query");
+    assert!(!err.contains("database row"), "{err}");
+    assert!(r.get("warnings").is_none(), "{r}");
+}

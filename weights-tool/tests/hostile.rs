@@ -288,16 +288,27 @@ fn embed_limits_arena_and_work() {
         &image_tensors()[..3 * 64 * 128],
         false,
     );
-    let mut bytes = std::fs::read(&blob).unwrap();
-    patch_header(&mut bytes, panoloc::format::field::ARENA_BYTES, !63u32);
-    let big = dir.path().join("big_arena.blob");
-    std::fs::write(&big, &bytes).unwrap();
     let out = dir.path().join("d.npy");
-    let err = run_err(&["embed", s(&big), s(&input), "-o", s(&out)]);
+    let err = run_err(&[
+        "embed",
+        s(&blob),
+        s(&input),
+        "-o",
+        s(&out),
+        "--max-arena",
+        "4096",
+    ]);
     assert!(
         err.contains("byte arena") && err.contains("--max-arena"),
         "{err}"
     );
+    // A header that claims a larger arena than its plan is refused at load.
+    let mut bytes = std::fs::read(&blob).unwrap();
+    patch_header(&mut bytes, panoloc::format::field::ARENA_BYTES, !63u32);
+    let big = dir.path().join("big_arena.blob");
+    std::fs::write(&big, &bytes).unwrap();
+    let err = run_err(&["embed", s(&big), s(&input), "-o", s(&out)]);
+    assert!(err.contains("header"), "{err}");
     let err = run_err(&[
         "embed",
         s(&blob),
@@ -313,6 +324,38 @@ fn embed_limits_arena_and_work() {
     );
     assert!(!out.exists());
     run_ok(&["embed", s(&blob), s(&input), "-o", s(&out)]);
+}
+
+/// Two op records swapped (checksum fixed): refused, naming the op that
+/// reads what no earlier op wrote.
+#[test]
+fn a_broken_dataflow_is_refused_naming_the_op() {
+    use panoloc::format::{self, OP_RECORD_BYTES};
+    let dir = TempDir::new().unwrap();
+    let blob = image_blob(dir.path());
+    let input = dir.path().join("in.npy");
+    write_npy(
+        &input,
+        &[3, 64, 128],
+        &image_tensors()[..3 * 64 * 128],
+        false,
+    );
+    let mut bytes = std::fs::read(&blob).unwrap();
+    let entry = format::HEADER_BYTES + 4;
+    let ops = u32::from_le_bytes(bytes[entry..entry + 4].try_into().unwrap()) as usize;
+    let (a, b) = (ops + OP_RECORD_BYTES, ops + 2 * OP_RECORD_BYTES);
+    let first = bytes[a..b].to_vec();
+    bytes.copy_within(b..b + OP_RECORD_BYTES, a);
+    bytes[b..b + OP_RECORD_BYTES].copy_from_slice(&first);
+    patch_header(&mut bytes, format::field::CRC, 0);
+    let swapped = dir.path().join("swapped.blob");
+    std::fs::write(&swapped, &bytes).unwrap();
+    let out = dir.path().join("d.npy");
+    let err = run_err(&["embed", s(&swapped), s(&input), "-o", s(&out)]);
+    assert!(
+        err.contains("at op 1: reads arena bytes that no earlier op wrote"),
+        "{err}"
+    );
 }
 
 // ---------------------------------------------------------------------------

@@ -49,8 +49,10 @@
 //! Loading checks, in order: the container prefix (length, magic, version,
 //! declared length, CRC, alignment), every header field, the section table,
 //! each section's dtype and element count against N, D and the storage, then every value:
-//! scales finite and positive, positions and headings finite, float
-//! descriptors finite (one pass over them). Any failure is an [`Error`].
+//! scales finite, positive and at most [`MAX_VALUE`]` / 127`, int8 codes
+//! in `-127..=127` (the writer's range), positions and headings finite,
+//! float descriptors finite and at most [`MAX_VALUE`] in magnitude (one pass
+//! over them). Any failure is an [`Error`].
 
 use half::f16;
 
@@ -77,6 +79,10 @@ pub const REFINE_SECTION_COUNT: usize = 6;
 pub const MAX_DIM: usize = 65536;
 /// Header flag: section 4 holds one heading per entry.
 pub const FLAG_HEADINGS: u32 = 1;
+/// The largest magnitude of a stored descriptor value (2^32; a NetVLAD
+/// descriptor is unit-norm): any norm or distance of `MAX_DIM` such values
+/// stays finite in f32.
+pub const MAX_VALUE: f32 = 4_294_967_296.0;
 /// Alignment of the sections the writer lays out (a cache line, a multiple
 /// of the container's 16).
 pub const SECTION_ALIGN: usize = 64;
@@ -281,20 +287,23 @@ impl<'a> DatabaseBlob<'a> {
         let place_ids: &[u32] = cast(view(section::PLACE_IDS, DType::U32, n)?)?;
         let positions: &[f32] = cast(view(section::POSITIONS, DType::F32, 2 * n)?)?;
         let headings: &[f32] = cast(view(section::HEADINGS, DType::F32, headings_len)?)?;
-        if scales.iter().any(|s| !(s.is_finite() && *s > 0.0))
+        let in_range = |v: f32| v.abs() <= MAX_VALUE;
+        if scales.iter().any(|&s| !(s > 0.0 && in_range(s * 127.0)))
             || positions.iter().chain(headings).any(|v| !v.is_finite())
+            || (header.storage.has_scales() && desc.contains(&(i8::MIN as u8)))
         {
             return Err(Error::BadValue);
         }
         let descriptors = match header.storage {
             Storage::F32 => {
                 let v: &[f32] = cast(desc)?;
-                if v.iter().any(|x| !x.is_finite()) {
+                if !v.iter().all(|&x| in_range(x)) {
                     return Err(Error::BadValue);
                 }
                 Descriptors::F32(v)
             }
             Storage::F16 => {
+                // Every finite f16 is far below MAX_VALUE.
                 let v: &[f16] = cast(desc)?;
                 if v.iter().any(|x| !x.is_finite()) {
                     return Err(Error::BadValue);
@@ -1030,6 +1039,21 @@ mod tests {
                 Err(Error::BadValue)
             );
         }
+        // A scale whose largest value would pass MAX_VALUE; the largest that
+        // does not is accepted.
+        let limit = MAX_VALUE / 127.0;
+        let above = f32::from_bits(limit.to_bits() + 1);
+        let ok = f32::from_bits(limit.to_bits() - 1);
+        let scale = at(section::SCALES) + 4;
+        assert_eq!(mutated(&blob, scale, above.to_bits()), Err(Error::BadValue));
+        assert_eq!(mutated(&blob, scale, ok.to_bits()), Ok(()));
+        // An int8 code of -128, which the writer never writes.
+        let code = at(section::DESCRIPTORS);
+        let word = u32::from_le_bytes(blob.bytes()[code..code + 4].try_into().unwrap());
+        assert_eq!(
+            mutated(&blob, code, (word & !0xFF) | 0x80),
+            Err(Error::BadValue)
+        );
         for sec in [section::POSITIONS, section::HEADINGS] {
             assert_eq!(
                 mutated(&blob, at(sec) + 4, f32::NAN.to_bits()),

@@ -268,10 +268,13 @@ pub struct Header {
 }
 
 impl Header {
-    /// Bytes of the input tensor in the arena.
+    /// Bytes of the input tensor in the arena (saturating: a parsed
+    /// header's input fits its arena).
     pub fn input_bytes(&self) -> usize {
         let [a, b, c] = self.input_dims;
-        a * b * c.max(1) * if self.u8_input { 1 } else { 4 }
+        a.saturating_mul(b)
+            .saturating_mul(c.max(1))
+            .saturating_mul(if self.u8_input { 1 } else { 4 })
     }
 }
 

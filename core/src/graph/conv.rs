@@ -2,8 +2,9 @@
 //! im2col of each output row, then a GEMM with the bias (and residual) and
 //! the activation fused.
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{
-    align_up, f32_bytes, prod, regions, with_weights, Operands, Regions, Weights,
+    add, align_up, f32_bytes, prod, regions, with_weights, Operands, Regions, Weights,
 };
 use super::qparams::Params;
 use super::record::{flag, word, OpRecord, NONE};
@@ -32,6 +33,25 @@ struct ConvRegions {
 }
 
 impl ConvRegions {
+    /// What a convolution from `[geom.h][geom.w][cin]` to `[out][cout]`
+    /// reads and writes, with `tensor` making its tensors (f32 or int8).
+    fn flow(
+        &self,
+        tensor: fn(Region, Shape) -> Tensor,
+        geom: SphereGeom,
+        sampler: &Sampler<'_>,
+        (cin, cout): (usize, usize),
+    ) -> Result<Flow> {
+        let (oh, ow) = sampler.out_size(geom)?;
+        let output = Shape::Image(oh, ow, cout);
+        Ok(Flow {
+            input: tensor(self.src, Shape::Image(geom.h, geom.w, cin)),
+            extra: self.residual.map(|r| tensor(r, output)),
+            output: tensor(self.dst, output),
+            ends_input: false,
+        })
+    }
+
     /// The regions of convolution record `r` from `[h][w][cin]` to `[oh][ow]
     /// [cout]` values of `elem` bytes; its scratch of `scratch_bytes` starts
     /// with the `u32` tap indices of an output row (aligned).
@@ -45,7 +65,7 @@ impl ConvRegions {
         scratch_bytes: usize,
     ) -> Result<Self> {
         let [_, flags, src, dst, scratch, aux, ..] = r.0;
-        let idx_bytes = align_up(prod(&[geom.taps(), ow, 4])?);
+        let idx_bytes = align_up(prod(&[geom.taps(), ow, 4])?)?;
         let scratch = g.region(scratch, scratch_bytes)?;
         let patch_bytes = scratch.1.checked_sub(idx_bytes).ok_or(Error::BadGraph)?;
         let residual = if flags & flag::RESIDUAL != 0 {
@@ -125,14 +145,20 @@ pub(super) struct ConvI8<'a> {
 /// then its f32 patches.
 pub(super) fn scratch_bytes(r: &OpRecord) -> Result<usize> {
     let (taps, out_w) = taps_and_out_w(r)?;
-    Ok(align_up(f32_bytes(prod(&[taps, out_w])?)?) + f32_bytes(prod(&[out_w, taps, r.dim(2)?])?)?)
+    add(
+        align_up(f32_bytes(prod(&[taps, out_w])?)?)?,
+        f32_bytes(prod(&[out_w, taps, r.dim(2)?])?)?,
+    )
 }
 
 /// Scratch bytes of a CONV_I8: the tap indices of one output row
 /// (aligned), then its int8 patches.
 pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
     let (taps, out_w) = taps_and_out_w(r)?;
-    Ok(align_up(prod(&[taps, out_w, 4])?) + prod(&[out_w, taps, r.dim(2)?])?)
+    add(
+        align_up(prod(&[taps, out_w, 4])?)?,
+        prod(&[out_w, taps, r.dim(2)?])?,
+    )
 }
 
 impl<'a> Conv<'a> {
@@ -163,6 +189,13 @@ impl<'a> Conv<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.regions.src, self.regions.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let channels = (self.cin, self.cout);
+        self.regions
+            .flow(Tensor::f32, self.geom, &self.sampler, channels)
     }
 
     /// The arena regions the op touches.
@@ -250,6 +283,13 @@ impl<'a> ConvI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.regions.src, self.regions.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let channels = (self.cin, self.cout);
+        self.regions
+            .flow(Tensor::i8, self.geom, &self.sampler, channels)
     }
 
     /// The arena regions the op touches.

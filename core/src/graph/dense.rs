@@ -2,6 +2,7 @@
 //! branch's MLPs and the image head, and TRANSFORM, the product of every
 //! point with the transform net's run-time matrix.
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{f32_bytes, prod, regions, with_weights, Operands, Regions, Weights};
 use super::qparams::Params;
 use super::record::{flag, word, OpRecord};
@@ -77,6 +78,14 @@ impl<'a> Dense<'a> {
         (self.src, self.dst)
     }
 
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        Ok(Flow::new(
+            Tensor::f32(self.src, Shape::Matrix(self.rows, self.inp)),
+            Tensor::f32(self.dst, Shape::Matrix(self.rows, self.out)),
+        ))
+    }
+
     /// The arena regions the op touches.
     pub(super) fn regions(&self) -> Result<Regions> {
         regions(&[self.src, self.dst])
@@ -110,7 +119,9 @@ impl<'a> DenseI8<'a> {
         let f32_out = flags & flag::OUTPUT_F32 != 0;
         let params = g.params(r.0[word::QPARAMS], out)?;
         params.zp(0)?;
-        if !f32_out {
+        if f32_out {
+            params.check_f32_output()?;
+        } else {
             params.check_int8_output(false)?;
         }
         if !f32_out && act == Act::Sigmoid {
@@ -134,6 +145,19 @@ impl<'a> DenseI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let output = if self.f32_out {
+            Tensor::f32
+        } else {
+            Tensor::i8
+        };
+        Ok(Flow::new(
+            Tensor::i8(self.src, Shape::Matrix(self.rows, self.inp)),
+            output(self.dst, Shape::Matrix(self.rows, self.out)),
+        ))
     }
 
     /// The arena regions the op touches.
@@ -213,6 +237,20 @@ impl Transform {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let rows = Shape::Matrix(self.rows, self.d);
+        Ok(Flow {
+            input: Tensor::f32(self.src, rows),
+            extra: Some(Tensor::f32(
+                self.matrix,
+                Shape::Elements(self.d.saturating_mul(self.d)),
+            )),
+            output: Tensor::f32(self.dst, rows),
+            ends_input: false,
+        })
     }
 
     /// The arena regions the op touches.

@@ -2,8 +2,9 @@
 //! descriptor, with f32 / f16 weights or int8 ones (then `y` is quantized
 //! first and the product accumulates in i32).
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{
-    align_up, f32_bytes, prod, regions, with_weights, Operands, Regions, Weights,
+    add, align_up, f32_bytes, prod, regions, with_weights, Operands, Regions, Weights,
 };
 use super::qparams::Params;
 use super::record::{word, OpRecord};
@@ -48,7 +49,7 @@ pub(super) fn scratch_bytes(r: &OpRecord) -> Result<usize> {
 /// Scratch bytes of a GATING_I8: the quantized `y` (aligned), then the i32
 /// accumulators.
 pub(super) fn scratch_bytes_i8(r: &OpRecord) -> Result<usize> {
-    Ok(align_up(r.dim(0)?) + prod(&[r.dim(0)?, 4])?)
+    add(align_up(r.dim(0)?)?, prod(&[r.dim(0)?, 4])?)
 }
 
 impl<'a> Gating<'a> {
@@ -70,6 +71,15 @@ impl<'a> Gating<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let vector = Shape::Matrix(1, self.d);
+        Ok(Flow::new(
+            Tensor::f32(self.src, vector),
+            Tensor::f32(self.dst, vector),
+        ))
     }
 
     /// The arena regions the op touches.
@@ -108,12 +118,13 @@ impl<'a> GatingI8<'a> {
         let params = g.params(r.0[word::QPARAMS], d)?;
         params.zp(0)?;
         params.scale(1)?;
+        params.check_f32_output()?;
         let scratch = g.region(scratch, scratch_bytes_i8(r)?)?;
         Ok(GatingI8 {
             src: g.region(src, prod(&[d, 4])?)?,
             dst: g.region(dst, prod(&[d, 4])?)?,
-            yq: (scratch.0, align_up(d)),
-            acc: (scratch.0 + align_up(d), d * 4),
+            yq: (scratch.0, align_up(d)?),
+            acc: (add(scratch.0, align_up(d)?)?, prod(&[d, 4])?),
             d,
             weight: g.i8s(r.0[word::S0], prod(&[d, d])?)?,
             bias: g.i32s(r.0[word::S1], d)?,
@@ -124,6 +135,15 @@ impl<'a> GatingI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let vector = Shape::Matrix(1, self.d);
+        Ok(Flow::new(
+            Tensor::f32(self.src, vector),
+            Tensor::f32(self.dst, vector),
+        ))
     }
 
     /// The arena regions the op touches.

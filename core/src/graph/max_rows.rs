@@ -1,6 +1,7 @@
 //! Max over rows (MAX_ROWS, MAX_ROWS_I8): the point branch's symmetric
 //! function, `[rows][c]` to `[c]`.
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{f32_bytes, prod, regions, Operands, Regions};
 use super::record::OpRecord;
 use crate::arena::{carve, Region};
@@ -14,7 +15,9 @@ use crate::kernels::vector::max_rows;
 pub(super) struct MaxRows {
     src: Region,
     dst: Region,
+    rows: usize,
     c: usize,
+    int8: bool,
 }
 
 impl MaxRows {
@@ -26,7 +29,9 @@ impl MaxRows {
         Ok(MaxRows {
             src: g.region(src, f32_bytes(prod(&[rows, c])?)?)?,
             dst: g.region(dst, f32_bytes(c)?)?,
+            rows,
             c,
+            int8: false,
         })
     }
 
@@ -38,13 +43,24 @@ impl MaxRows {
         Ok(MaxRows {
             src: g.region(src, prod(&[rows, c])?)?,
             dst: g.region(dst, c)?,
+            rows,
             c,
+            int8: true,
         })
     }
 
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let tensor = if self.int8 { Tensor::i8 } else { Tensor::f32 };
+        Ok(Flow::new(
+            tensor(self.src, Shape::Matrix(self.rows, self.c)),
+            tensor(self.dst, Shape::Matrix(1, self.c)),
+        ))
     }
 
     /// The arena regions the op touches.

@@ -2,6 +2,7 @@
 //! local feature to K clusters and the normalised sum of its residuals,
 //! over f32 features or int8 ones (with the gates of a SQUEEZE_EXCITE_I8).
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{f32_bytes, prod, regions, Operands, Regions};
 use super::record::{flag, word, OpRecord, NONE};
 use crate::arena::{carve, Region};
@@ -79,6 +80,17 @@ impl<'a> NetVlad<'a> {
         (self.src, self.dst)
     }
 
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        Ok(Flow {
+            ends_input: self.normalize,
+            ..Flow::new(
+                Tensor::f32(self.src, Shape::Matrix(self.n, self.c)),
+                Tensor::f32(self.dst, Shape::Matrix(self.k, self.c)),
+            )
+        })
+    }
+
     /// The arena regions the op touches.
     pub(super) fn regions(&self) -> Result<Regions> {
         regions(&[self.src, self.dst, self.scratch])
@@ -147,6 +159,17 @@ impl<'a> NetVladI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        Ok(Flow {
+            extra: self.gates.map(|g| Tensor::f32(g, Shape::Matrix(1, self.c))),
+            ..Flow::new(
+                Tensor::i8(self.src, Shape::Matrix(self.n, self.c)),
+                Tensor::f32(self.dst, Shape::Matrix(self.k, self.c)),
+            )
+        })
     }
 
     /// The arena regions the op touches.

@@ -15,6 +15,9 @@ use crate::kernels::bytes::{cast, Plain};
 pub(super) struct Operands<'a> {
     /// The blob of the op list.
     pub(super) blob: Blob<'a>,
+    /// Whether to check that every float constant is finite (at load; the
+    /// ops decoded again to run skip the pass over their weights).
+    pub(super) check_values: bool,
 }
 
 /// The arena regions one op touches (at most 5; they must be disjoint).
@@ -38,9 +41,25 @@ pub(super) fn prod(dims: &[usize]) -> Result<usize> {
         .ok_or(Error::BadGraph)
 }
 
-/// `bytes` rounded up to the arena's alignment.
-pub(super) fn align_up(bytes: usize) -> usize {
-    bytes.div_ceil(ALIGN) * ALIGN
+/// Whether every value is finite (bitwise: no float arithmetic, the same
+/// answer on every target).
+pub(super) fn all_finite(values: &[f32]) -> bool {
+    values
+        .iter()
+        .all(|v| v.to_bits() & 0x7F80_0000 != 0x7F80_0000)
+}
+
+/// `bytes` rounded up to the arena's alignment, or `BadGraph` on overflow.
+pub(super) fn align_up(bytes: usize) -> Result<usize> {
+    bytes
+        .div_ceil(ALIGN)
+        .checked_mul(ALIGN)
+        .ok_or(Error::BadGraph)
+}
+
+/// `a + b`, or `BadGraph` on overflow.
+pub(super) fn add(a: usize, b: usize) -> Result<usize> {
+    a.checked_add(b).ok_or(Error::BadGraph)
 }
 
 /// Weights as stored in the blob.
@@ -57,6 +76,14 @@ impl Weights<'_> {
         match self {
             Weights::F32(w) => w.len(),
             Weights::F16(w) => w.len(),
+        }
+    }
+
+    /// Whether every weight is finite.
+    fn all_finite(&self) -> bool {
+        match self {
+            Weights::F32(w) => all_finite(w),
+            Weights::F16(w) => w.iter().all(|v| v.is_finite()),
         }
     }
 }
@@ -103,7 +130,8 @@ impl<'a> Operands<'a> {
     }
 
     /// The `elems` f32 or f16 weights of section `index` (f16 only in a
-    /// build with the `f16` feature).
+    /// build with the `f16` feature), every one finite (else `BadValue`; when
+    /// [`Operands::check_values`]).
     pub(super) fn weights(&self, index: u32, elems: usize) -> Result<Weights<'a>> {
         let s = self.section(index)?;
         let w = match s.dtype {
@@ -115,16 +143,24 @@ impl<'a> Operands<'a> {
         if w.len() != elems {
             return Err(Error::BadGraph);
         }
+        if self.check_values && !w.all_finite() {
+            return Err(Error::BadValue);
+        }
         Ok(w)
     }
 
-    /// The `elems` f32 values of section `index`.
+    /// The `elems` f32 values of section `index`, every one finite (else
+    /// `BadValue`; when [`Operands::check_values`]).
     pub(super) fn f32s(&self, index: u32, elems: usize) -> Result<&'a [f32]> {
         let s = self.section(index)?;
         if s.dtype != DType::F32 || s.elems != elems {
             return Err(Error::BadGraph);
         }
-        cast(s.bytes)
+        let values = cast(s.bytes)?;
+        if self.check_values && !all_finite(values) {
+            return Err(Error::BadValue);
+        }
+        Ok(values)
     }
 
     /// [`Operands::f32s`], or `None` if `index` is [`NONE`].

@@ -1,6 +1,7 @@
 //! Max-pool (MAX_POOL, MAX_POOL_I8): the spherical bilinear pool over the
 //! sphere's tables, or the plain (-inf padded) k x k window.
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{f32_bytes, prod, regions, Operands, Regions};
 use super::record::{flag, word, OpRecord, NONE};
 use super::sampler::output_rows;
@@ -87,6 +88,17 @@ impl<'a> MaxPool<'a> {
         (self.src, self.dst)
     }
 
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let out = self.sampler.out_size(self.geom)?;
+        let input = Shape::Image(self.geom.h, self.geom.w, self.c);
+        let output = Shape::Image(out.0, out.1, self.c);
+        Ok(Flow::new(
+            Tensor::f32(self.src, input),
+            Tensor::f32(self.dst, output),
+        ))
+    }
+
     /// The arena regions the op touches.
     pub(super) fn regions(&self) -> Result<Regions> {
         regions(&[self.src, self.dst, self.scratch])
@@ -140,6 +152,17 @@ impl<'a> MaxPoolI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let out = self.sampler.out_size(self.geom)?;
+        let input = Shape::Image(self.geom.h, self.geom.w, self.c);
+        let output = Shape::Image(out.0, out.1, self.c);
+        Ok(Flow::new(
+            Tensor::i8(self.src, input),
+            Tensor::i8(self.dst, output),
+        ))
     }
 
     /// The arena regions the op touches.

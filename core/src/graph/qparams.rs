@@ -73,6 +73,18 @@ impl Params<'_> {
         }
     }
 
+    /// Checks the per-channel `(f32 scale bits, 0)` pairs of an f32
+    /// output: every scale finite (else `BadValue`), every second word 0.
+    pub(super) fn check_f32_output(&self) -> Result<()> {
+        if self.channels.iter().any(|r| r.shift != 0) {
+            return Err(Error::BadGraph);
+        }
+        if !self.scales().all(f32::is_finite) {
+            return Err(Error::BadValue);
+        }
+        Ok(())
+    }
+
     /// The per-channel dequantization scales of an f32 output.
     pub(super) fn scales(&self) -> impl Iterator<Item = f32> + '_ {
         self.channels

@@ -2,6 +2,7 @@
 //! scale and zero point, where the int8 body of a blob meets its f32 input
 //! or head.
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{prod, regions, Operands, Regions};
 use super::record::{word, OpRecord};
 use crate::arena::{carve, Region};
@@ -15,6 +16,8 @@ use crate::kernels::quantize::{dequantize, quantize};
 pub(super) struct Quantization {
     src: Region,
     dst: Region,
+    len: usize,
+    to_int8: bool,
     scale: f32,
     zero_point: i32,
 }
@@ -32,6 +35,8 @@ impl Quantization {
         Ok(Quantization {
             src: g.region(src, src_bytes)?,
             dst: g.region(dst, dst_bytes)?,
+            len,
+            to_int8,
             scale,
             zero_point,
         })
@@ -40,6 +45,19 @@ impl Quantization {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        // The output keeps the input's shape.
+        let (f32s, i8s): (fn(_, _) -> _, fn(_, _) -> _) = (Tensor::f32, Tensor::i8);
+        let (input, output) = if self.to_int8 {
+            (f32s, i8s)
+        } else {
+            (i8s, f32s)
+        };
+        let len = Shape::Elements(self.len);
+        Ok(Flow::new(input(self.src, len), output(self.dst, len)))
     }
 
     /// The arena regions the op touches.

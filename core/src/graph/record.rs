@@ -105,6 +105,19 @@ pub mod flag {
     pub const NORMALIZE_INPUT: u32 = 16;
     /// f32 output from int8 inputs (DENSE_I8).
     pub const OUTPUT_F32: u32 = 32;
+
+    /// The flags op `code` may carry (any other bit set is `BadGraph`).
+    pub const fn allowed(code: u32) -> u32 {
+        use super::opcode::*;
+        match code {
+            CONV | CONV_I8 => RELU | SPHERICAL | RESIDUAL,
+            MAX_POOL | MAX_POOL_I8 => SPHERICAL,
+            DENSE => RELU | SIGMOID,
+            DENSE_I8 => RELU | SIGMOID | OUTPUT_F32,
+            NETVLAD => NORMALIZE_INPUT,
+            _ => 0,
+        }
+    }
 }
 
 /// One op record as 16 words; the writer builds these, the loader reads them.
@@ -115,10 +128,8 @@ impl OpRecord {
     /// Reads record `index` of the op section.
     pub fn read(ops: &Section<'_>, index: usize) -> Result<Self> {
         let start = index.checked_mul(OP_RECORD_BYTES).ok_or(Error::BadGraph)?;
-        let bytes = ops
-            .bytes
-            .get(start..start + OP_RECORD_BYTES)
-            .ok_or(Error::BadGraph)?;
+        let end = start.checked_add(OP_RECORD_BYTES).ok_or(Error::BadGraph)?;
+        let bytes = ops.bytes.get(start..end).ok_or(Error::BadGraph)?;
         let mut words = [0u32; 16];
         for (w, b) in words.iter_mut().zip(bytes.chunks_exact(4)) {
             *w = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);

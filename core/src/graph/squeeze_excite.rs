@@ -3,6 +3,7 @@
 //! features, or written out as f32 gates of int8 features (which the
 //! NETVLAD_I8 that follows applies).
 
+use super::dataflow::{Flow, Shape, Tensor};
 use super::operands::{f32_bytes, prod, regions, with_weights, Operands, Regions, Weights};
 use super::record::{word, OpRecord, NONE};
 use crate::arena::{carve, Region};
@@ -20,6 +21,7 @@ use crate::kernels::vlad::int8::{
 pub(super) struct SqueezeExcite<'a> {
     x: Region,
     scratch: Region,
+    rows: usize,
     c: usize,
     hidden: usize,
     fc1: Weights<'a>,
@@ -63,6 +65,7 @@ impl<'a> SqueezeExcite<'a> {
         Ok(SqueezeExcite {
             x: g.region(src, f32_bytes(prod(&[rows, c])?)?)?,
             scratch: g.region(scratch, scratch_bytes(r)?)?,
+            rows,
             c,
             hidden,
             fc1: g.weights(r.0[word::S0], prod(&[c, hidden])?)?,
@@ -73,6 +76,12 @@ impl<'a> SqueezeExcite<'a> {
     /// The main input and output (one region: the op runs in place).
     pub(super) fn io(&self) -> (Region, Region) {
         (self.x, self.x)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        let x = Tensor::f32(self.x, Shape::Matrix(self.rows, self.c));
+        Ok(Flow::new(x, x))
     }
 
     /// The arena regions the op touches.
@@ -86,6 +95,7 @@ impl<'a> SqueezeExcite<'a> {
         let SqueezeExcite {
             x,
             scratch,
+            rows: _,
             c,
             hidden,
             fc1,
@@ -134,6 +144,14 @@ impl<'a> SqueezeExciteI8<'a> {
     /// The main input and output.
     pub(super) fn io(&self) -> (Region, Region) {
         (self.src, self.dst)
+    }
+
+    /// What the op reads and writes.
+    pub(super) fn flow(&self) -> Result<Flow> {
+        Ok(Flow::new(
+            Tensor::i8(self.src, Shape::Matrix(self.rows, self.c)),
+            Tensor::f32(self.dst, Shape::Matrix(1, self.c)),
+        ))
     }
 
     /// The arena regions the op touches.

@@ -285,6 +285,8 @@ fn pixel_pair<const C: usize>(row: &[[i8; C]], x: u32) -> Option<&[[i8; C]; 2]> 
 /// The `c` values of pixel `x` of input row `row`, or [`Error::BadGraph`].
 #[inline(always)]
 fn pixel_of(row: &[i8], x: u32, c: usize) -> Result<&[i8]> {
+    // No overflow: `x < w` (the table's columns, `TapRows::columns`) and
+    // `check_row` proved `h w c` fits `usize`, so `x c + c <= w c` does.
     let start = x as usize * c;
     row.get(start..start + c).ok_or(Error::BadGraph)
 }
@@ -616,6 +618,44 @@ mod tests {
             rows.extend([y0 as u32, wy.to_bits(), off_q]);
         }
         rows
+    }
+
+    /// Absurd channel counts (whose products with the map overflow
+    /// `usize`) and rows are errors, never panics.
+    #[test]
+    fn table_pool_rejects_absurd_sizes() {
+        let geom = SphereGeom {
+            h: 4,
+            w: 8,
+            k: 3,
+            stride: 2,
+        };
+        let mut rng = Rng(0xab5_0a11);
+        let rows = random_table(&mut rng, geom);
+        let table = BilinearTable::new(geom, &rows).unwrap();
+        let src = rng.i8s(4 * 8 * 2);
+        let mut out = vec![0i8; geom.out_w() * 2];
+        let half = usize::MAX / 2 + 1;
+        for c in [half, usize::MAX, 1 << 61, usize::MAX / 3 + 1, 0] {
+            for n in [0, 1, out.len()] {
+                assert_eq!(
+                    bilinear_max_pool_table_row_i8(&src, c, 0, &table, 0, &mut out[..n]),
+                    Err(Error::BadGraph),
+                    "c {c}"
+                );
+            }
+        }
+        for ho in [geom.out_h(), usize::MAX, half] {
+            assert_eq!(
+                bilinear_max_pool_table_row_i8(&src, 2, 0, &table, ho, &mut out),
+                Err(Error::BadTable)
+            );
+        }
+        assert_eq!(
+            bilinear_max_pool_table_row_i8(&src, 2, i32::MIN, &table, 0, &mut out),
+            Err(Error::BadGraph)
+        );
+        assert!(bilinear_max_pool_table_row_i8(&src, 2, 0, &table, 1, &mut out).is_ok());
     }
 
     /// The pool straight from the table against the reference on the taps

@@ -91,15 +91,23 @@ pub fn squared_l2_i8_refined(q: &[f32], codes: &[i8], residuals: &[i8], scale: f
 
 /// `(sum q[i] * x[i], sum x[i] * x[i])` in `i32`: the portable scalar
 /// reference. Exact (no overflow) for up to `2^16` elements (the database
-/// format's `MAX_DIM`).
+/// format's `MAX_DIM`); longer slices never panic, their sums wrap modulo
+/// 2^32 (the same in every variant: integer sums modulo 2^32 do not depend
+/// on the order).
 pub fn dot_norm_i8_reference(q: &[i8], x: &[i8]) -> (i32, i32) {
     let mut dot = 0i32;
     let mut norm = 0i32;
     for (&a, &b) in q.iter().zip(x) {
-        dot += i32::from(a) * i32::from(b);
-        norm += i32::from(b) * i32::from(b);
+        dot = dot.wrapping_add(i32::from(a) * i32::from(b));
+        norm = norm.wrapping_add(i32::from(b) * i32::from(b));
     }
     (dot, norm)
+}
+
+/// The sum of `v`, wrapping (see [`dot_norm_i8_reference`]).
+#[inline(always)]
+fn wrapping_sum(v: &[i32]) -> i32 {
+    v.iter().fold(0i32, |s, &x| s.wrapping_add(x))
 }
 
 /// Lanes of [`dot_norm_i8_portable`]'s partial sums.
@@ -118,12 +126,15 @@ pub fn dot_norm_i8_portable(q: &[i8], x: &[i8]) -> (i32, i32) {
         let lanes = dot.iter_mut().zip(norm.iter_mut());
         for ((dot, norm), (&a, &b)) in lanes.zip(a.iter().zip(b)) {
             // |a * b| <= 2^14: exact in i16.
-            *dot += i32::from(i16::from(a) * i16::from(b));
-            *norm += i32::from(i16::from(b) * i16::from(b));
+            *dot = dot.wrapping_add(i32::from(i16::from(a) * i16::from(b)));
+            *norm = norm.wrapping_add(i32::from(i16::from(b) * i16::from(b)));
         }
     }
     let (d, n) = dot_norm_i8_reference(qr, xr);
-    (dot.iter().sum::<i32>() + d, norm.iter().sum::<i32>() + n)
+    (
+        wrapping_sum(&dot).wrapping_add(d),
+        wrapping_sum(&norm).wrapping_add(n),
+    )
 }
 
 /// [`dot_norm_i8_reference`] in the variant `kernels` names, bit-exact
@@ -198,7 +209,10 @@ mod avx2 {
             _mm256_storeu_si256(n.as_mut_ptr().cast(), norm);
         }
         let (rd, rn) = super::dot_norm_i8_reference(qr, xr);
-        (d.iter().sum::<i32>() + rd, n.iter().sum::<i32>() + rn)
+        (
+            super::wrapping_sum(&d).wrapping_add(rd),
+            super::wrapping_sum(&n).wrapping_add(rn),
+        )
     }
 }
 
@@ -237,7 +251,10 @@ mod avx512 {
             _mm512_storeu_si512(n.as_mut_ptr().cast(), norm);
         }
         let (rd, rn) = super::dot_norm_i8_reference(qr, xr);
-        (d.iter().sum::<i32>() + rd, n.iter().sum::<i32>() + rn)
+        (
+            super::wrapping_sum(&d).wrapping_add(rd),
+            super::wrapping_sum(&n).wrapping_add(rn),
+        )
     }
 }
 
@@ -268,7 +285,7 @@ mod sse2 {
         let mut lanes = [0i32; 4];
         // SAFETY: an unaligned store of 16 bytes into a `[i32; 4]`.
         unsafe { _mm_storeu_si128(lanes.as_mut_ptr().cast(), v) };
-        lanes.iter().sum()
+        super::wrapping_sum(&lanes)
     }
 
     /// `(sum q * x, sum x * x)` of two slices of the same length.
@@ -293,7 +310,7 @@ mod sse2 {
             (sum(dot), sum(norm))
         };
         let (d, n) = super::dot_norm_i8_reference(qr, xr);
-        (dot + d, norm + n)
+        (dot.wrapping_add(d), norm.wrapping_add(n))
     }
 }
 
@@ -371,5 +388,35 @@ mod tests {
             dot_norm_i8(Kernels::detect(), &q, &x),
             (-128 * 127 * len as i32, 127 * 127 * len as i32)
         );
+    }
+
+    /// Longer vectors than the format allows, whose sums overflow `i32`,
+    /// never panic: every variant wraps modulo 2^32, the same.
+    #[test]
+    fn dot_norm_i8_wraps_past_the_exact_range() {
+        for len in [(1 << 17) + 33, (1 << 18) + 16] {
+            let q = std::vec![-128i8; len];
+            let x = std::vec![-128i8; len];
+            let y = std::vec![127i8; len];
+            let square = (16384 * len as i64) as i32;
+            let qy = (-128 * 127 * len as i64) as i32;
+            let yy = (127 * 127 * len as i64) as i32;
+            assert_eq!(dot_norm_i8_reference(&q, &x), (square, square));
+            assert_eq!(dot_norm_i8_portable(&q, &x), (square, square));
+            assert_eq!(dot_norm_i8_portable(&q, &y), (qy, yy));
+            for kernels in Kernels::supported() {
+                assert_eq!(
+                    dot_norm_i8(kernels, &q, &x),
+                    (square, square),
+                    "{kernels:?}"
+                );
+                assert_eq!(dot_norm_i8(kernels, &q, &y), (qy, yy), "{kernels:?}");
+                // Slices of different lengths: the common length.
+                assert_eq!(
+                    dot_norm_i8(kernels, &q, &x[..len - 1]),
+                    dot_norm_i8_reference(&q[..len - 1], &x[..len - 1])
+                );
+            }
+        }
     }
 }

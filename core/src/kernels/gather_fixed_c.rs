@@ -170,7 +170,13 @@ fn gather3(
     // The last tap of the last row: `(out_w - 1) + (taps - 1) out_w <
     // idx.len()`.
     if let Some(&i) = idx.last() {
-        let v = match src.get(3 * i as usize..).and_then(|p| p.first_chunk::<3>()) {
+        // `3 i` checked: it overflows a 32-bit `usize` for large indices
+        // (`OUTSIDE` among them).
+        let start = (i as usize).checked_mul(3);
+        let v = match start
+            .and_then(|s| src.get(s..))
+            .and_then(|p| p.first_chunk::<3>())
+        {
             Some(&[a, b, c]) if i != OUTSIDE => [a, b, c],
             _ if i == OUTSIDE => fill,
             _ => return Err(Error::BadGraph),
@@ -289,9 +295,11 @@ unsafe fn word_run(
 #[cfg(any(panoloc_arm_dsp, test))]
 #[inline(never)]
 fn edge_word(src: &[i8], i: usize, pixels: usize) -> Result<u32> {
-    let p = match src.get(3 * i..) {
-        Some(rest) if i < pixels => rest.first_chunk::<3>(),
-        _ => None,
+    // `i < pixels = src.len() / 3` first: then `3 i < src.len()` cannot
+    // overflow.
+    let p = match i < pixels {
+        true => src.get(3 * i..).and_then(|rest| rest.first_chunk::<3>()),
+        false => None,
     };
     let [a, b, c] = *p.ok_or(Error::BadGraph)?;
     Ok(u32::from_le_bytes([a as u8, b as u8, c as u8, 0]))
@@ -343,6 +351,62 @@ mod tests {
                 gather_patches_i8_fixed(&src, 3, &bad, taps as usize, None, 0, &mut got).is_err()
             );
         }
+    }
+
+    /// Absurd sizes and indices are errors, never panics: a patch width
+    /// `taps * c` that overflows, indices whose byte offset `3 i` would
+    /// overflow a 32-bit `usize` (or, for `edge_word`'s argument, a 64-bit
+    /// one), `OUTSIDE` as the very last tap.
+    #[test]
+    fn fixed_c_gather_rejects_absurd_sizes() {
+        let bad = Err(Error::BadGraph);
+        let half = usize::MAX / 2 + 1;
+        let src = [1i8, 2, 3, 4, 5, 6];
+        let mut patch = [0i8; 12];
+        for c in [1, 2, 3, 4, 8, 16, 32, 5] {
+            for taps in [half, usize::MAX, usize::MAX / 3 + 1] {
+                assert_eq!(
+                    gather_patches_i8_fixed(&src, c, &[], taps, None, 0, &mut patch),
+                    bad,
+                    "c {c} taps {taps}"
+                );
+            }
+            assert_eq!(
+                gather_patches_i8_fixed(&src, c, &[0, 0], 0, None, 0, &mut patch),
+                bad
+            );
+            // A channel fill of the wrong length.
+            assert_eq!(
+                gather_patches_i8_fixed(&src, c, &[0], 1, Some(&[0; 33]), 0, &mut patch),
+                bad
+            );
+        }
+        for i in [u32::MAX - 1, 1 << 31, 0x5555_5556, 2] {
+            // The index as the last tap, and before it.
+            for idx in [[0, i], [i, 0]] {
+                assert_eq!(
+                    gather_patches_i8_fixed(&src, 3, &idx, 2, None, 0, &mut patch[..6]),
+                    bad,
+                    "{idx:?}"
+                );
+            }
+        }
+        gather_patches_i8_fixed(
+            &src,
+            3,
+            &[1, OUTSIDE],
+            2,
+            Some(&[7, 8, 9]),
+            0,
+            &mut patch[..6],
+        )
+        .unwrap();
+        assert_eq!(patch[..6], [4, 5, 6, 7, 8, 9]);
+        let bad = Err(Error::BadGraph);
+        assert_eq!(edge_word(&src, usize::MAX / 2, 2), bad);
+        assert_eq!(edge_word(&src, usize::MAX, 2), bad);
+        assert_eq!(edge_word(&src, 2, 2), bad);
+        assert_eq!(edge_word(&src, 1, 2), Ok(0x0006_0504));
     }
 
     #[test]

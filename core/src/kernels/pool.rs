@@ -17,20 +17,23 @@ pub fn max_pool_row(
     taps: usize,
     out: &mut [f32],
 ) -> Result<()> {
-    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) || out.len() != idx.len() / taps * c {
+    if taps == 0 || c == 0 || !idx.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = idx.len() / taps;
+    if Some(out.len()) != out_w.checked_mul(c) {
+        return Err(Error::BadGraph);
+    }
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(f32::NEG_INFINITY);
         for t in 0..taps {
+            // `wo < out_w`, `t < taps`: below `taps * out_w = idx.len()`.
             let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             if index == OUTSIDE {
                 continue;
             }
-            let start = (index as usize).checked_mul(c).ok_or(Error::BadGraph)?;
-            let pixel = src.get(start..start + c).ok_or(Error::BadGraph)?;
-            dst.iter_mut().zip(pixel).for_each(|(o, &x)| *o = o.max(x));
+            let px = pixel(src, index, c)?;
+            dst.iter_mut().zip(px).for_each(|(o, &x)| *o = o.max(x));
         }
     }
     Ok(())
@@ -47,26 +50,23 @@ pub fn bilinear_max_pool_row(
     taps: usize,
     out: &mut [f32],
 ) -> Result<()> {
-    if taps == 0
-        || c == 0
-        || !taps_row.len().is_multiple_of(taps)
-        || out.len() != taps_row.len() / taps * c
-    {
+    if taps == 0 || c == 0 || !taps_row.len().is_multiple_of(taps) {
         return Err(Error::BadGraph);
     }
     let out_w = taps_row.len() / taps;
+    if Some(out.len()) != out_w.checked_mul(c) {
+        return Err(Error::BadGraph);
+    }
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(f32::NEG_INFINITY);
         for t in 0..taps {
+            // `wo < out_w`, `t < taps`: below `taps * out_w = taps_row.len()`.
             let tap = taps_row.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             let mut corner: [&[f32]; 4] = [&[]; 4];
             let mut weight = [0.0f32; 4];
             for n in 0..4 {
                 if tap.idx[n] != OUTSIDE {
-                    let start = (tap.idx[n] as usize)
-                        .checked_mul(c)
-                        .ok_or(Error::BadGraph)?;
-                    corner[n] = src.get(start..start + c).ok_or(Error::BadGraph)?;
+                    corner[n] = pixel(src, tap.idx[n], c)?;
                     weight[n] = tap.weight[n];
                 }
             }
@@ -107,6 +107,7 @@ pub fn max_pool_row_i8(
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(i8::MIN);
         for t in 0..taps {
+            // `wo < out_w`, `t < taps`: below `taps * out_w = idx.len()`.
             let index = *idx.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             if index == OUTSIDE {
                 continue;
@@ -178,6 +179,7 @@ pub fn bilinear_max_pool_row_i8(
     for (wo, dst) in out.chunks_exact_mut(c).enumerate() {
         dst.fill(i8::MIN);
         for t in 0..taps {
+            // `wo < out_w`, `t < taps`: below `taps * out_w = taps_row.len()`.
             let tap = taps_row.get(t * out_w + wo).ok_or(Error::BadGraph)?;
             let mut corner: [&[i8]; 4] = [&[]; 4];
             let mut weight = [0i32; 4];
@@ -335,6 +337,66 @@ mod tests {
             bad
         );
         assert_eq!(bilinear_max_pool_row_i8(&src, 0, 0, &[t], 1, &mut []), bad);
+    }
+
+    /// Sizes whose products overflow `usize` (standing in for Cortex-M's
+    /// 32-bit overflows) are errors, never panics.
+    #[test]
+    fn pools_reject_absurd_sizes() {
+        let bad = Err(Error::BadGraph);
+        let half = usize::MAX / 2 + 1;
+        let src = [1.0f32; 4];
+        let src8 = [1i8; 4];
+        let tap = BilinearTap {
+            idx: [0, 1, OUTSIDE, OUTSIDE],
+            weight: [0.25; 4],
+        };
+        let mut out = [0.0f32; 4];
+        let mut out8 = [0i8; 4];
+        for c in [half, usize::MAX, 1 << 62] {
+            for n in [0, 1, 2, 4] {
+                // `out_w * c` overflows (out_w = 2, 4).
+                let idx = [0u32; 4];
+                assert_eq!(max_pool_row(&src, c, &idx, 1, &mut out[..n]), bad);
+                assert_eq!(max_pool_row_i8(&src8, c, &idx, 1, &mut out8[..n]), bad);
+                let taps = [tap; 4];
+                assert_eq!(bilinear_max_pool_row(&src, c, &taps, 1, &mut out[..n]), bad);
+                assert_eq!(
+                    bilinear_max_pool_row_i8(&src8, c, 0, &taps, 1, &mut out8[..n]),
+                    bad
+                );
+                // One output column, an output too short for `c`.
+                assert_eq!(max_pool_row(&src, c, &[1], 1, &mut out[..n]), bad);
+                assert_eq!(max_pool_row_i8(&src8, c, &[1], 1, &mut out8[..n]), bad);
+            }
+        }
+        // Huge indices on a valid shape.
+        for index in [u32::MAX - 1, 1 << 31, 4] {
+            assert_eq!(max_pool_row(&src, 2, &[index], 1, &mut out[..2]), bad);
+            assert_eq!(max_pool_row_i8(&src8, 2, &[index], 1, &mut out8[..2]), bad);
+            let far = BilinearTap {
+                idx: [index, 0, 0, 0],
+                weight: [0.25; 4],
+            };
+            assert_eq!(
+                bilinear_max_pool_row(&src, 2, &[far], 1, &mut out[..2]),
+                bad
+            );
+            assert_eq!(
+                bilinear_max_pool_row_i8(&src8, 2, 0, &[far], 1, &mut out8[..2]),
+                bad
+            );
+        }
+        // `usize::MAX` taps and no column: nothing to do.
+        assert_eq!(max_pool_row(&src, 1, &[], usize::MAX, &mut []), Ok(()));
+        assert_eq!(
+            bilinear_max_pool_row(&src, 1, &[], usize::MAX, &mut []),
+            Ok(())
+        );
+        assert_eq!(
+            bilinear_row_width_i8(half, 0, 2, 1, 0),
+            Err(Error::BadGraph)
+        );
     }
 
     #[test]

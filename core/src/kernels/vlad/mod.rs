@@ -31,7 +31,8 @@ pub struct VladWeights<'a> {
 ///
 /// then each row of `V` L2-normalised, then all of it. `out` is `V`,
 /// `[k][c]`. `scratch` holds `2 * n * k + k` floats. Both products run
-/// [`gemm`] in the variant `kernels` names.
+/// [`gemm`] in the variant `kernels` names. A zero or overflowing size, or
+/// a length that does not match, is [`Error::BadGraph`].
 #[allow(clippy::too_many_arguments)]
 #[cfg_attr(target_arch = "x86_64", inline(always))]
 pub fn netvlad(
@@ -46,13 +47,15 @@ pub fn netvlad(
     out: &mut [f32],
 ) -> Result<()> {
     let nk = n.checked_mul(k).ok_or(Error::BadGraph)?;
+    let nc = n.checked_mul(c).ok_or(Error::BadGraph)?;
+    let kc = k.checked_mul(c).ok_or(Error::BadGraph)?;
     let (c_nz, k_nz) = (nonzero(c, Error::BadGraph)?, nonzero(k, Error::BadGraph)?);
     if n == 0
         || c == 0
         || k == 0
-        || x.len() != n * c
-        || out.len() != k * c
-        || weights.centroids.len() != k * c
+        || x.len() != nc
+        || out.len() != kc
+        || weights.centroids.len() != kc
     {
         return Err(Error::BadGraph);
     }
@@ -78,6 +81,7 @@ pub fn netvlad(
     mass.fill(0.0);
     for (row, a) in rows(soft, k_nz).enumerate() {
         for (kk, &v) in a.iter().enumerate() {
+            // `kk < k`, `row < n`: below `n * k` (checked above).
             if let Some(slot) = soft_t.get_mut(kk * n + row) {
                 *slot = v;
             }
@@ -99,4 +103,53 @@ pub fn netvlad(
     }
     l2_normalize(out);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sizes whose products overflow `usize` (standing in for Cortex-M's
+    /// 32-bit overflows) are errors, never panics; a consistent call runs.
+    #[test]
+    fn netvlad_rejects_absurd_sizes() {
+        let bad = Err(Error::BadGraph);
+        let half = usize::MAX / 2 + 1;
+        let (n, c, k) = (2, 3, 2);
+        let assign = [0.5f32; 3 * 2];
+        let centroids = [0.25f32; 2 * 3];
+        let weights = VladWeights {
+            assign: &assign,
+            assign_bias: None,
+            centroids: &centroids,
+        };
+        let mut x = [1.0f32; 2 * 3];
+        let mut scratch = [0.0f32; 2 * 2 * 2 + 2];
+        let mut out = [0.0f32; 2 * 3];
+        let kernels = Kernels::detect();
+        let mut run = |n: usize, c: usize, k: usize, x: &mut [f32], out: &mut [f32]| {
+            netvlad(kernels, x, n, c, k, false, weights, &mut scratch, out)
+        };
+        assert_eq!(run(n, c, k, &mut x, &mut out), Ok(()));
+        assert!(out.iter().all(|v| v.is_finite()));
+        for (n, c, k) in [
+            // `n * c` overflows (`n * k` does not).
+            (half, 2, 1),
+            (usize::MAX, 3, 1),
+            // `k * c` overflows.
+            (1, 2, half),
+            (1, usize::MAX, 2),
+            // `n * k` overflows.
+            (half, 1, 2),
+            (usize::MAX, usize::MAX, usize::MAX),
+            // 65536 x 65536: 2^32, a 32-bit overflow, here a bad length.
+            (1 << 16, 1 << 16, 1),
+            (0, 3, 2),
+            (2, 0, 2),
+            (2, 3, 0),
+        ] {
+            assert_eq!(run(n, c, k, &mut x, &mut out), bad, "{n} {c} {k}");
+            assert_eq!(run(n, c, k, &mut [], &mut []), bad, "{n} {c} {k}");
+        }
+    }
 }

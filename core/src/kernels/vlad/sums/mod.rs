@@ -75,8 +75,8 @@ pub fn logits_scratch_bytes(n: usize, c: usize, k: usize) -> Option<usize> {
 /// planes run over weights packed per 4 channels (see `vnni_logits`);
 /// with VNNI and another `k`, both planes go through
 /// [`crate::kernels::qgemm::gemm_i8_i32`].
-/// Bit-identical to [`logits_reference`]. Bad lengths or a weight beyond the
-/// limit are [`Error::BadGraph`].
+/// Bit-identical to [`logits_reference`]. Bad lengths, `c` or `k` of 0 or a
+/// weight beyond the limit are [`Error::BadGraph`].
 #[allow(clippy::too_many_arguments)]
 pub fn logits(
     kernels: Kernels,
@@ -131,9 +131,15 @@ fn logits_vnni(
     // Two int8 planes, `w = 256 * hi + lo` (`hi` rows first), through
     // the int8 GEMM: out[i][j] = H, out[i][k + j] = L, then
     // 256 * H + L, which cannot overflow (the weight limit).
-    let (planes, zeros) = scratch.split_at_mut(align_up(2 * k * c).ok_or(Error::BadGraph)?);
+    // The sizes as `logits_scratch_bytes` checked them (`scratch` holds
+    // that many bytes).
+    let k2 = k.checked_mul(2).ok_or(Error::BadGraph)?;
+    let plane_bytes = k2.checked_mul(c).ok_or(Error::BadGraph)?;
+    let (planes, zeros) = scratch
+        .split_at_mut_checked(align_up(plane_bytes).ok_or(Error::BadGraph)?)
+        .ok_or(Error::BadGraph)?;
     let planes: &mut [i8] = cast_mut::<i8>(planes)?
-        .get_mut(..2 * k * c)
+        .get_mut(..plane_bytes)
         .ok_or(Error::BadGraph)?;
     let (hi, lo) = planes.split_at_mut(k * c);
     for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(w) {
@@ -141,7 +147,8 @@ fn logits_vnni(
         *h = high as i8;
         *l = (i32::from(v) - 256 * high) as i8;
     }
-    let zeros: &mut [i32] = cast_mut(zeros.get_mut(..2 * k * 4).ok_or(Error::BadGraph)?)?;
+    let zero_bytes = k2.checked_mul(4).ok_or(Error::BadGraph)?;
+    let zeros: &mut [i32] = cast_mut(zeros.get_mut(..zero_bytes).ok_or(Error::BadGraph)?)?;
     zeros.fill(0);
     gemm_i8_i32(kernels, n, c, 2 * k, q, planes, zeros, out)?;
     for row in out.chunks_exact_mut(2 * k) {
@@ -193,9 +200,14 @@ pub fn logits_reference(
     Ok(())
 }
 
+/// The checks of [`logits`]; `c, k > 0` (the kernels take rows of `c`
+/// features and of `2 k` logits), every product of sizes checked, so that
+/// the kernels' index arithmetic (below these products) cannot overflow.
 fn check_logits(n: usize, c: usize, k: usize, q: &[i8], w: &[i16], out: &[i32]) -> Result<()> {
     let limit = weight_limit(c);
-    let ok = Some(q.len()) == n.checked_mul(c)
+    let ok = c != 0
+        && k != 0
+        && Some(q.len()) == n.checked_mul(c)
         && Some(w.len()) == k.checked_mul(c)
         && Some(out.len()) == k.checked_mul(2).and_then(|k2| k2.checked_mul(n))
         && w.iter().all(|&v| (-limit..=limit).contains(&v));
@@ -236,8 +248,13 @@ pub fn aggregate_scratch_bytes(n: usize, c: usize, k: usize) -> Option<usize> {
     Some(vnni.max(sse2))
 }
 
+/// The checks of [`aggregate`]; `c, k > 0` (the kernels take rows of `c`
+/// sums), every product of sizes checked, so that the kernels' index
+/// arithmetic (below these products) cannot overflow.
 fn check_aggregate(n: usize, c: usize, k: usize, a: &[u16], q: &[i8], s: &[i64]) -> Result<()> {
-    let ok = n <= MAX_POINTS
+    let ok = c != 0
+        && k != 0
+        && n <= MAX_POINTS
         && Some(a.len()) == n.checked_mul(k)
         && Some(q.len()) == n.checked_mul(c)
         && Some(s.len()) == k.checked_mul(c)
@@ -261,8 +278,8 @@ fn check_aggregate(n: usize, c: usize, k: usize, a: &[u16], q: &[i8], s: &[i64])
 /// pairs, `pmaddwd` of a pair of features against a pair of weights, each
 /// block's `i32` sums added into `s`. Other columns and clusters, and other
 /// targets, run the portable kernel. Bit-identical to
-/// [`aggregate_reference`]. Bad lengths, an assignment above [`A_MAX`] or
-/// `n > MAX_POINTS` are [`Error::BadGraph`].
+/// [`aggregate_reference`]. Bad lengths, `c` or `k` of 0, an assignment
+/// above [`A_MAX`] or `n > MAX_POINTS` are [`Error::BadGraph`].
 #[allow(clippy::too_many_arguments)]
 pub fn aggregate(
     kernels: Kernels,
@@ -591,6 +608,55 @@ mod tests {
         assert_eq!(weight_limit(1 << 25), 0);
         assert_eq!(logits_scratch_bytes(4, usize::MAX, 2), None);
     }
+    }
+
+    /// Zero channels or clusters (rows of width 0 for the kernels), and
+    /// sizes whose products overflow `usize` (standing in for Cortex-M's
+    /// 32-bit overflows), are errors in every variant, never panics.
+    #[test]
+    fn zero_and_absurd_sizes_are_errors() {
+        let bad = Err(Error::BadGraph);
+        let half = usize::MAX / 2 + 1;
+        let mut s = scratch(1 << 12);
+        let mut out = vec![0i32; 64];
+        let mut sums = vec![0i64; 64];
+        for kernels in Kernels::supported() {
+            let s = bytes(&mut s);
+            for (n, c, k) in [
+                // Zero channels (`out` `[n][2k]` still consistent).
+                (3, 0, 2),
+                (0, 0, 2),
+                // Zero clusters (`k` a multiple of 16 for VNNI).
+                (3, 4, 0),
+                (0, 4, 0),
+                (0, 0, 0),
+                // Overflowing products.
+                (half, 2, 1),
+                (2, half, 1),
+                (1, 2, half),
+                (usize::MAX, usize::MAX, usize::MAX),
+                (0, usize::MAX, 2),
+            ] {
+                let (nc, kc) = (n.saturating_mul(c), k.saturating_mul(c));
+                let q = vec![1i8; nc.min(64)];
+                let w = vec![1i16; kc.min(64)];
+                let o = &mut out[..n.saturating_mul(2 * k.min(32)).min(64)];
+                assert_eq!(logits(kernels, n, c, k, &q, &w, s, o), bad, "{n} {c} {k}");
+                assert_eq!(logits_reference(n, c, k, &q, &w, o), bad, "{n} {c} {k}");
+                let a = vec![1u16; n.saturating_mul(k).min(64)];
+                let sm = &mut sums[..kc.min(64)];
+                assert_eq!(
+                    aggregate(kernels, n, c, k, &a, &q, s, sm),
+                    bad,
+                    "{n} {c} {k}"
+                );
+                assert_eq!(aggregate_reference(n, c, k, &a, &q, sm), bad, "{n} {c} {k}");
+            }
+        }
+        assert_eq!(logits_scratch_bytes(half, 1, 1), None);
+        assert_eq!(aggregate_scratch_bytes(1, half, 1), None);
+        assert_eq!(weight_limit(0), 32639);
+        assert_eq!(weight_limit(usize::MAX), 0);
     }
 
     fn check_aggregate_case(

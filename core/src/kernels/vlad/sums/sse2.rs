@@ -98,11 +98,22 @@ pub fn aggregate(
 ) -> Result<usize> {
     let groups = c / 8;
     let pairs_max = n.min(BLOCK_POINTS).div_ceil(2);
+    // The sizes `aggregate_scratch_bytes` checked, checked again (they
+    // bound every index below).
+    let xp_bytes = pairs_max
+        .checked_mul(4)
+        .and_then(|b| b.checked_mul(groups))
+        .and_then(|b| b.checked_mul(8))
+        .ok_or(Error::BadGraph)?;
+    let ap_bytes = pairs_max
+        .checked_mul(4)
+        .and_then(|b| b.checked_mul(k))
+        .ok_or(Error::BadGraph)?;
     let (xp, rest) = scratch
-        .split_at_mut_checked(super::align_up(pairs_max * 4 * groups * 8).ok_or(Error::BadGraph)?)
+        .split_at_mut_checked(super::align_up(xp_bytes).ok_or(Error::BadGraph)?)
         .ok_or(Error::BadGraph)?;
     let xp: &mut [i16] = cast_mut(xp)?;
-    let ap: &mut [u32] = cast_mut(rest.get_mut(..pairs_max * 4 * k).ok_or(Error::BadGraph)?)?;
+    let ap: &mut [u32] = cast_mut(rest.get_mut(..ap_bytes).ok_or(Error::BadGraph)?)?;
     if groups == 0 {
         return Ok(0);
     }

@@ -37,16 +37,26 @@ pub fn aggregate(
         return Ok((0, 0));
     }
     let rows_max = n.min(BLOCK_POINTS).div_ceil(4) * 4;
+    // The sizes `aggregate_scratch_bytes` checked, checked again (they
+    // bound every index below; `k2 = 2 k <= 2 s.len()` cannot overflow).
+    let stage_bytes = k2
+        .checked_mul(c)
+        .and_then(|b| b.checked_mul(4))
+        .ok_or(Error::BadGraph)?;
+    let xpack_bytes = rows_max
+        .checked_mul(strips * STRIP)
+        .ok_or(Error::BadGraph)?;
+    let a_bytes = rows_max.checked_mul(k2).ok_or(Error::BadGraph)?;
     let (stage, rest) = scratch
-        .split_at_mut_checked(align_up(k2 * c * 4).ok_or(Error::BadGraph)?)
+        .split_at_mut_checked(align_up(stage_bytes).ok_or(Error::BadGraph)?)
         .ok_or(Error::BadGraph)?;
     let (xpack, rest) = rest
-        .split_at_mut_checked(align_up(rows_max * strips * STRIP).ok_or(Error::BadGraph)?)
+        .split_at_mut_checked(align_up(xpack_bytes).ok_or(Error::BadGraph)?)
         .ok_or(Error::BadGraph)?;
     let (apack, rest) = rest
-        .split_at_mut_checked(align_up(rows_max * k2).ok_or(Error::BadGraph)?)
+        .split_at_mut_checked(align_up(a_bytes).ok_or(Error::BadGraph)?)
         .ok_or(Error::BadGraph)?;
-    let abytes = rest.get_mut(..rows_max * k2).ok_or(Error::BadGraph)?;
+    let abytes = rest.get_mut(..a_bytes).ok_or(Error::BadGraph)?;
     let stage: &mut [i32] = cast_mut(stage)?;
     stage.fill(0);
     let quads = n.div_ceil(4);

@@ -34,12 +34,19 @@ pub fn logits(
     out: &mut [i32],
 ) -> Result<()> {
     let quads = c.div_ceil(4);
+    // The sizes `logits_scratch_bytes` checked, checked again (they bound
+    // every index below; `k2 = 2 k` fits, `check_logits` checked it).
     let k2 = 2 * k;
-    let (panel, rest) = scratch
-        .split_at_mut_checked(align_up(quads * k2 * 4).ok_or(Error::BadGraph)?)
+    let panel_bytes = quads
+        .checked_mul(k2)
+        .and_then(|b| b.checked_mul(4))
         .ok_or(Error::BadGraph)?;
-    let panel = panel.get_mut(..quads * k2 * 4).ok_or(Error::BadGraph)?;
-    let sums: &mut [i32] = cast_mut(rest.get_mut(..n * 4).ok_or(Error::BadGraph)?)?;
+    let sum_bytes = n.checked_mul(4).ok_or(Error::BadGraph)?;
+    let (panel, rest) = scratch
+        .split_at_mut_checked(align_up(panel_bytes).ok_or(Error::BadGraph)?)
+        .ok_or(Error::BadGraph)?;
+    let panel = panel.get_mut(..panel_bytes).ok_or(Error::BadGraph)?;
+    let sums: &mut [i32] = cast_mut(rest.get_mut(..sum_bytes).ok_or(Error::BadGraph)?)?;
     panel.fill(128);
     for (j, row) in w.chunks_exact(c).enumerate().take(k) {
         for (ch, &v) in row.iter().enumerate() {
