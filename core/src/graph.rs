@@ -415,7 +415,7 @@ fn check_disjoint(op: &Op<'_>) -> Result<()> {
 /// `-C target-cpu` build would compile it, while its GEMMs still run the
 /// variant's own kernels (`kernels` goes with them). AVX2 rather than
 /// AVX-512 for this code: LLVM's 512-bit autovectorisation of the pool
-/// loops (without a CPU's tuning) measured 2.8x slower than its 256-bit one.
+/// loops (without a CPU's tuning) is slower than its 256-bit one.
 /// The results do not change (no float contraction; integer code exact).
 fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
     match (kernels.isa(), op) {
@@ -435,8 +435,8 @@ fn run_op(op: Op<'_>, kernels: Kernels, arena: &mut [u8]) -> Result<()> {
 }
 
 /// A QUANTIZE compiled for AVX-512 (F and BW): its division and rounding
-/// loop runs 16 lanes wide, 0.127 -> 0.077 ms per 262 k values at paper
-/// size (the AVX2 form's other ops gained nothing or lost).
+/// loop runs 16 lanes wide (the AVX2 form's other ops gain nothing from
+/// AVX-512).
 #[cfg(all(target_arch = "x86_64", feature = "int8"))]
 #[target_feature(enable = "avx,avx2,fma,avx512f,avx512bw")]
 fn quantize_avx512(op: Quantization, arena: &mut [u8]) -> Result<()> {

@@ -36,8 +36,8 @@
 //!   reported when the confidence reaches
 //!   [`LocalizerConfig::report_threshold`].
 
+use crate::database::{Database, Entry};
 use crate::error::{Error, Result};
-use crate::matcher::{Database, Entry};
 
 /// How far the platform moved since the previous step.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -142,7 +142,7 @@ pub struct Estimate {
 }
 
 /// A discrete Bayes filter over a database's entries and the direction of
-/// travel.
+/// travel. The [crate example](crate#example) runs one.
 #[derive(Debug)]
 pub struct Localizer<'d, 'b> {
     db: Database<'d>,

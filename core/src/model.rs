@@ -12,6 +12,25 @@ use crate::graph::Graph;
 use crate::kernels::isa::{Isa, Kernels};
 
 /// A validated model, borrowing its blob (typically `&'static` flash).
+///
+/// # Example
+///
+/// One camera frame to a descriptor (compiled; it runs on a blob written by
+/// `weights-tool convert`, such as the demo's):
+///
+/// ```no_run
+/// use panoloc::{Aligned, Model};
+///
+/// fn describe(blob: &'static [u8], rgb: &[u8]) -> Result<[f32; 128], panoloc::Error> {
+///     static mut ARENA: Aligned<[u8; 80 * 1024]> = Aligned([0; 80 * 1024]);
+///     let model = Model::from_blob(blob)?;
+///     let mut descriptor = [0.0f32; 128];
+///     // SAFETY: the one use of ARENA, on one thread.
+///     let arena = unsafe { &mut *core::ptr::addr_of_mut!(ARENA) };
+///     model.embed_image_u8(rgb, &mut arena.0, &mut descriptor)?;
+///     Ok(descriptor)
+/// }
+/// ```
 #[derive(Clone, Copy, Debug)]
 pub struct Model<'a> {
     blob: Blob<'a>,
@@ -26,11 +45,22 @@ impl<'a> Model<'a> {
     ///
     /// The model runs the fastest kernel variant of this CPU, detected here
     /// once ([`Kernels::detect`]); see [`Model::with_isa`] to choose one.
+    ///
+    /// # Errors
+    /// `Truncated`, `BadMagic`, `UnsupportedVersion`, `LengthMismatch`,
+    /// `BadChecksum`, `Misaligned` for the container; `BadHeader`,
+    /// `BadSection`, `BadGraph`, `BadTable` for a field, section, op or
+    /// table that does not fit (the op list must be a dataflow:
+    /// [`Graph::check`] names the op); `BadValue` for a non-finite constant;
+    /// `Unsupported` for an op or weight type this build leaves out.
     pub fn from_blob(bytes: &'a [u8]) -> Result<Self> {
         Self::from_blob_with(bytes, Kernels::detect())
     }
 
     /// [`Model::from_blob`] running the given (supported) kernel variant.
+    ///
+    /// # Errors
+    /// As [`Model::from_blob`].
     pub fn from_blob_with(bytes: &'a [u8], kernels: Kernels) -> Result<Self> {
         let blob = Blob::parse(bytes)?;
         if !is_aligned(bytes) {
@@ -42,8 +72,11 @@ impl<'a> Model<'a> {
 
     /// This model running kernel variant `isa` instead (for tests,
     /// benchmarks, reproducible calibration, or a firmware that knows its
-    /// chip), or [`Error::UnsupportedIsa`] if this CPU lacks it
-    /// ([`Isa::supported`] lists the ones it has).
+    /// chip).
+    ///
+    /// # Errors
+    /// `UnsupportedIsa` if this CPU lacks it ([`Isa::supported`] lists the
+    /// ones it has).
     pub fn with_isa(self, isa: Isa) -> Result<Self> {
         let kernels = Kernels::new(isa).ok_or(Error::UnsupportedIsa)?;
         Ok(self.with_kernels(kernels))
@@ -100,6 +133,12 @@ impl<'a> Model<'a> {
 
     /// Embeds one image given as the normalised float tensor `[3][H][W]` the
     /// reference network receives (CHW, row-major) into `out`.
+    ///
+    /// # Errors
+    /// `WrongBranch` for a point blob, `WrongInputType` for a u8-input
+    /// blob, `WrongInputSize` / `WrongOutputSize` for slices of the wrong
+    /// length, `NonFiniteInput`, `ArenaTooSmall` for an arena shorter than
+    /// [`Model::arena_bytes`], `NonFiniteOutput` if the descriptor overflows.
     pub fn embed_image(&self, chw: &[f32], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
         if self.header().branch != Branch::Image {
             return Err(Error::WrongBranch);
@@ -113,6 +152,10 @@ impl<'a> Model<'a> {
     /// normalises the pixels with the mean and std it stores
     /// ([`Model::normalisation`]) into the arena, with no input buffer (an
     /// older blob that stores none is `WrongInputType`).
+    ///
+    /// # Errors
+    /// As [`Model::embed_image`] (but a u8-input blob is right here, and a
+    /// float blob without a stored normalisation is `WrongInputType`).
     pub fn embed_image_u8(&self, rgb: &[u8], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
         self.embed_image_u8_traced(rgb, arena, out, |_, _| {})
     }
@@ -158,6 +201,9 @@ impl<'a> Model<'a> {
     }
 
     /// Embeds one point cloud given as `[N][3]` (x, y, z in metres) into `out`.
+    ///
+    /// # Errors
+    /// As [`Model::embed_image`], with `WrongBranch` for an image blob.
     pub fn embed_points(&self, xyz: &[f32], arena: &mut [u8], out: &mut [f32]) -> Result<()> {
         if self.header().branch != Branch::Points {
             return Err(Error::WrongBranch);

@@ -16,14 +16,14 @@
 use host_tests::{image_inputs, paper_dir, point_inputs};
 use panoloc::format::Precision;
 use weights_tool::bench::{self, Input};
-use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
+use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
     points: 4096,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+    normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
 };
 
 fn main() {
@@ -74,16 +74,19 @@ fn main() {
             };
             let blob = if precision == Precision::Int8 {
                 // Calibrated on the benchmark's own input: enough for timing.
-                convert_int8(
+                convert(
                     &ckpt,
-                    &OPTS,
-                    std::slice::from_ref(tensor),
-                    name.starts_with("image"),
+                    &ConvertOptions {
+                        u8_input: name.starts_with("image"),
+                        ..ConvertOptions::int8(OPTS, std::slice::from_ref(tensor))
+                    },
                 )
                 .unwrap()
                 .0
             } else {
-                convert(&ckpt, &OPTS, precision).unwrap().0
+                convert(&ckpt, &ConvertOptions::float(OPTS, precision))
+                    .unwrap()
+                    .0
             };
             let blob = AlignedBytes::new(&blob);
             let model = panoloc::Model::from_blob(blob.bytes()).unwrap();

@@ -140,11 +140,13 @@ pub fn write_firmware_files_for(
         points: 4096,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+        normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
     };
     let float_blob = || -> Result<AlignedBytes> {
-        let (blob, _, _) =
-            weights_tool::convert_state_dict(&sd, &opts, panoloc::format::Precision::F32)?;
+        let (blob, _, _) = weights_tool::convert_state_dict(
+            &sd,
+            &weights_tool::ConvertOptions::float(opts, panoloc::format::Precision::F32),
+        )?;
         Ok(AlignedBytes::new(&blob))
     };
     let (h, w) = model.input_size;
@@ -177,7 +179,13 @@ pub fn write_firmware_files_for(
                     calib.len()
                 );
                 calib.truncate(CALIBRATION);
-                let (blob, _, _) = weights_tool::convert_int8_state_dict(&sd, &opts, &calib, true)?;
+                let (blob, _, _) = weights_tool::convert_state_dict(
+                    &sd,
+                    &weights_tool::ConvertOptions {
+                        u8_input: true,
+                        ..weights_tool::ConvertOptions::int8(opts, &calib)
+                    },
+                )?;
                 AlignedBytes::new(&blob)
             };
             let (shape, rgb) = read_u8(&golden(queries))?;
@@ -205,7 +213,7 @@ pub fn write_firmware_files_for(
     write(BLOB_FILE, blob.bytes())?;
     write(
         CONSTANTS_FILE,
-        weights_tool::emit_rs::constants_rs(&report).as_bytes(),
+        weights_tool::emit::rust_constants::constants_rs(&report).as_bytes(),
     )?;
     write(QUERIES_FILE, &queries.concat())?;
     write(DATABASE_FILE, database.bytes())?;
@@ -216,11 +224,11 @@ pub fn write_firmware_files_for(
             .iter()
             .take(1)
             .flat_map(|q| {
-                weights_tool::inputs::normalize_rgb(
+                weights_tool::io::inputs::normalize_rgb(
                     q,
                     h,
                     w,
-                    &weights_tool::inputs::REFERENCE_NORMALISATION,
+                    &weights_tool::io::inputs::REFERENCE_NORMALISATION,
                 )
             })
             .flat_map(f32::to_le_bytes)
@@ -291,14 +299,14 @@ fn self_database(blob: &[u8], queries: &[Vec<u8>]) -> Result<AlignedBytes> {
         descriptors.extend_from_slice(&desc);
     }
     let n = queries.len();
-    let entries = weights_tool::database::DatabaseEntries {
+    let entries = weights_tool::db::blob::DatabaseEntries {
         dim: desc.len(),
         descriptors,
         place_ids: (0..n as u32).collect(),
         positions: (0..n).map(|i| [10.0 * i as f32, 0.0]).collect(),
         headings: None,
     };
-    weights_tool::database::build_blob(&entries, panoloc::format::database::Storage::I8, 5.0)
+    weights_tool::db::blob::build_blob(&entries, panoloc::format::database::Storage::I8, 5.0)
 }
 
 /// FNV-1a (64-bit) of the descriptor's f32 bit patterns, little-endian: the

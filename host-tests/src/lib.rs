@@ -14,7 +14,7 @@ pub const GOLDEN_OPTS: weights_tool::ImportOptions = weights_tool::ImportOptions
     points: 512,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+    normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
 };
 
 /// The committed golden folder.
@@ -26,12 +26,12 @@ pub fn golden(name: &str) -> PathBuf {
 
 /// Reads an `.npy` file as f32 with its shape.
 pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
-    weights_tool::inputs::read_npy(path)
+    weights_tool::io::inputs::read_npy(path)
 }
 
 /// Reads an `.npy` file of u8 with its shape.
 pub fn read_u8(path: &Path) -> Result<(Vec<usize>, Vec<u8>)> {
-    weights_tool::inputs::read_npy(path)
+    weights_tool::io::inputs::read_npy(path)
 }
 
 /// Euclidean distance.
@@ -96,11 +96,11 @@ pub fn image_inputs(path: &Path) -> Result<Vec<Vec<f32>>> {
     };
     Ok((0..m)
         .map(|i| {
-            weights_tool::inputs::normalize_rgb(
+            weights_tool::io::inputs::normalize_rgb(
                 &rgb[i * h * w * 3..(i + 1) * h * w * 3],
                 h,
                 w,
-                &weights_tool::inputs::REFERENCE_NORMALISATION,
+                &weights_tool::io::inputs::REFERENCE_NORMALISATION,
             )
         })
         .collect())

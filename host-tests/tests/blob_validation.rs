@@ -20,7 +20,7 @@ use panoloc::graph::{flag, opcode, MAX_DIM, NONE, QPARAM_HEAD};
 use panoloc::kernels::vlad::int8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
 use panoloc::sphere::{EXCEPTION_OUTSIDE, OUTSIDE, SPHERE_Q};
 use panoloc::{Branch, Error, Model};
-use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
+use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
 
 /// A 16-byte aligned offset far beyond any blob or arena.
 const FAR: u32 = !15;
@@ -43,16 +43,22 @@ fn blobs() -> &'static Blobs {
     static BLOBS: OnceLock<Blobs> = OnceLock::new();
     BLOBS.get_or_init(|| {
         let conv = |name: &str, precision| {
-            convert(&host_tests::golden(name), &OPTS, precision)
-                .unwrap_or_else(|e| panic!("converting {name}: {e:#}"))
-                .0
+            convert(
+                &host_tests::golden(name),
+                &ConvertOptions::float(OPTS, precision),
+            )
+            .unwrap_or_else(|e| panic!("converting {name}: {e:#}"))
+            .0
         };
         let calib = host_tests::point_inputs(&host_tests::golden("extra_points.npy"))
             .expect("golden calibration points");
         let int8 = |name: &str| {
-            convert_int8(&host_tests::golden(name), &OPTS, &calib[..8], false)
-                .unwrap_or_else(|e| panic!("converting {name} to int8: {e:#}"))
-                .0
+            convert(
+                &host_tests::golden(name),
+                &ConvertOptions::int8(OPTS, &calib[..8]),
+            )
+            .unwrap_or_else(|e| panic!("converting {name} to int8: {e:#}"))
+            .0
         };
         Blobs {
             image: conv("image_ae_spherical.pth.tar", Precision::F32),

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use host_tests::{agreement, golden, image_inputs, point_inputs, read_f32};
 use panoloc::format::Precision;
-use weights_tool::{convert, convert_int8, embed_all, AlignedBytes, ImportOptions};
+use weights_tool::{convert, embed_all, AlignedBytes, ConvertOptions, EmbedOptions, ImportOptions};
 
 /// The trained runs: an image branch and the point branch trained with it.
 const RUNS: [&str; 2] = ["ae_spherical", "resnet"];
@@ -32,7 +32,7 @@ fn options() -> ImportOptions {
         points: pshape[1],
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+        normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
     }
 }
 
@@ -58,10 +58,17 @@ fn check(checkpoint: &str, expected: &str, image: bool, precision: Precision) ->
     };
     let path = model(checkpoint);
     let (blob, _, _) = match precision {
-        Precision::Int8 => convert_int8(&path, &opts, &calib, image).unwrap(),
-        _ => convert(&path, &opts, precision).unwrap(),
+        Precision::Int8 => convert(
+            &path,
+            &ConvertOptions {
+                u8_input: image,
+                ..ConvertOptions::int8(opts, &calib)
+            },
+        )
+        .unwrap(),
+        _ => convert(&path, &ConvertOptions::float(opts, precision)).unwrap(),
     };
-    let got = embed_all(&AlignedBytes::new(&blob), &inputs).unwrap();
+    let got = embed_all(&AlignedBytes::new(&blob), &inputs, &EmbedOptions::default()).unwrap();
     let (shape, want) = read_f32(&demo(expected)).unwrap();
     assert_eq!(
         got.len(),

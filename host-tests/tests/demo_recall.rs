@@ -35,9 +35,12 @@ fn int8_against_f32(run: &str, calib: &World, dir: &Path) -> EvalReport {
         Some(path)
     };
     let f32_blob = |checkpoint| {
-        weights_tool::convert(checkpoint, &opts, Precision::F32)
-            .unwrap()
-            .0
+        weights_tool::convert(
+            checkpoint,
+            &weights_tool::ConvertOptions::float(opts, Precision::F32),
+        )
+        .unwrap()
+        .0
     };
     evaluate(&EvalOptions {
         image_model: write(

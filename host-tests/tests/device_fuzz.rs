@@ -36,8 +36,8 @@ use panoloc::graph::{flag, opcode, word, NONE};
 use panoloc::{Branch, Database, Error, Kernels, Localizer, LocalizerConfig, Model, Motion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use weights_tool::database::{build_blob, DatabaseEntries};
-use weights_tool::{convert, convert_int8, AlignedBytes, ImportOptions};
+use weights_tool::db::blob::{build_blob, DatabaseEntries};
+use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
@@ -112,11 +112,21 @@ struct Seed {
 fn seeds() -> Vec<Seed> {
     let images = image_inputs(&golden("extra_images.npy")).unwrap();
     let points = point_inputs(&golden("extra_points.npy")).unwrap();
-    let float = |name: &str, precision| convert(&golden(name), &OPTS, precision).unwrap().0;
-    let int8 = |name: &str, calib: &[Vec<f32>], u8_input| {
-        convert_int8(&golden(name), &OPTS, calib, u8_input)
+    let float = |name: &str, precision| {
+        convert(&golden(name), &ConvertOptions::float(OPTS, precision))
             .unwrap()
             .0
+    };
+    let int8 = |name: &str, calib: &[Vec<f32>], u8_input| {
+        convert(
+            &golden(name),
+            &ConvertOptions {
+                u8_input,
+                ..ConvertOptions::int8(OPTS, calib)
+            },
+        )
+        .unwrap()
+        .0
     };
     let rgb: Vec<u8> = (0..3 * 64 * 128).map(|i| (i * 37 % 251) as u8).collect();
     let sph = "image_ae_spherical.pth.tar";

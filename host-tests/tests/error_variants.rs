@@ -6,7 +6,7 @@
 
 use panoloc::format::{self, field, HEADER_BYTES};
 use panoloc::{Error, Model};
-use weights_tool::{convert, AlignedBytes, ImportOptions};
+use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
@@ -17,9 +17,12 @@ fn golden(name: &str) -> std::path::PathBuf {
 }
 
 fn blob(name: &str) -> Vec<u8> {
-    convert(&golden(name), &OPTS, format::Precision::F32)
-        .unwrap()
-        .0
+    convert(
+        &golden(name),
+        &ConvertOptions::float(OPTS, format::Precision::F32),
+    )
+    .unwrap()
+    .0
 }
 
 fn u32_at(b: &[u8], at: usize) -> u32 {
@@ -151,10 +154,10 @@ fn inference_errors() {
     // exactly as the host does.
     let rgb: Vec<u8> = (0..3 * 64 * 128).map(|i| (i * 37 % 256) as u8).collect();
     let norm = m.normalisation().unwrap();
-    assert_eq!(norm, weights_tool::inputs::REFERENCE_NORMALISATION);
+    assert_eq!(norm, weights_tool::io::inputs::REFERENCE_NORMALISATION);
     let mut from_u8 = vec![0.0; m.descriptor_len()];
     m.embed_image_u8(&rgb, &mut arena, &mut from_u8).unwrap();
-    let chw = weights_tool::inputs::normalize_rgb(&rgb, 64, 128, &norm);
+    let chw = weights_tool::io::inputs::normalize_rgb(&rgb, 64, 128, &norm);
     m.embed_image(&chw, &mut arena, &mut out).unwrap();
     assert_eq!(from_u8, out);
     // A version-2 float blob records no normalisation: it takes f32 only.
@@ -230,7 +233,7 @@ fn normalisation_section_errors() {
 #[test]
 fn int8_refine_database_errors() {
     use panoloc::format::database::{self as db, field as dbf, section, Storage};
-    use weights_tool::database::{build_blob, DatabaseEntries};
+    use weights_tool::db::blob::{build_blob, DatabaseEntries};
     let (n, dim) = (4, 8);
     let entries = DatabaseEntries {
         dim,

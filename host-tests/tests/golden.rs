@@ -3,7 +3,7 @@
 
 use host_tests::{agreement, golden, read_f32, Agreement};
 use panoloc::format::Precision;
-use weights_tool::{convert, embed_all, AlignedBytes, ImportOptions};
+use weights_tool::{convert, embed_all, AlignedBytes, ConvertOptions, EmbedOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
@@ -23,8 +23,9 @@ fn check(
     rel: f32,
     to_nearest: f32,
 ) -> Agreement {
-    let (blob, _, _) = convert(&golden(checkpoint), &OPTS, precision).unwrap();
-    let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
+    let (blob, _, _) =
+        convert(&golden(checkpoint), &ConvertOptions::float(OPTS, precision)).unwrap();
+    let got = embed_all(&AlignedBytes::new(&blob), inputs, &EmbedOptions::default()).unwrap();
     let (shape, want) = read_f32(&golden(expected)).unwrap();
     assert_eq!(
         got.len(),

@@ -6,7 +6,7 @@
 
 use host_tests::{distance, golden, image_inputs, norm, point_inputs};
 use panoloc::format::Precision;
-use weights_tool::{convert, convert_int8, embed_all, AlignedBytes, ImportOptions};
+use weights_tool::{convert, embed_all, AlignedBytes, ConvertOptions, EmbedOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 const IMAGES: [&str; 4] = [
@@ -74,11 +74,11 @@ fn recaptures(checkpoint: &str) -> Vec<Vec<f32>> {
                     .iter()
                     .map(|&v| (v as f32 + 3.0 * noise()).round().clamp(0.0, 255.0) as u8)
                     .collect();
-                weights_tool::inputs::normalize_rgb(
+                weights_tool::io::inputs::normalize_rgb(
                     &px,
                     h,
                     w,
-                    &weights_tool::inputs::REFERENCE_NORMALISATION,
+                    &weights_tool::io::inputs::REFERENCE_NORMALISATION,
                 )
             })
             .collect()
@@ -101,7 +101,7 @@ fn database(checkpoint: &str, more: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
 /// nearest other one, divided by its norm: how far apart the int8 error must
 /// stay for retrieval to work.
 fn separation(fblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
-    let f = embed_all(fblob, inputs).unwrap();
+    let f = embed_all(fblob, inputs, &EmbedOptions::default()).unwrap();
     let d = f.len() / inputs.len();
     let all: Vec<&[f32]> = f.chunks_exact(d).collect();
     let nearest = |i: usize| {
@@ -121,8 +121,19 @@ fn separation(fblob: &AlignedBytes, inputs: &[Vec<f32>]) -> f32 {
 /// takes raw RGB.
 fn blobs(checkpoint: &str, u8_input: bool) -> (AlignedBytes, AlignedBytes) {
     let calib = &extra_inputs(checkpoint)[..CALIBRATION];
-    let (f, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
-    let (q, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, u8_input).unwrap();
+    let (f, _, _) = convert(
+        &golden(checkpoint),
+        &ConvertOptions::float(OPTS, Precision::F32),
+    )
+    .unwrap();
+    let (q, _, _) = convert(
+        &golden(checkpoint),
+        &ConvertOptions {
+            u8_input,
+            ..ConvertOptions::int8(OPTS, calib)
+        },
+    )
+    .unwrap();
     (AlignedBytes::new(&f), AlignedBytes::new(&q))
 }
 
@@ -136,8 +147,8 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 fn agreement(checkpoint: &str, u8_input: bool) -> (f32, f32, f32) {
     let inputs = test_inputs(checkpoint);
     let (fblob, qblob) = blobs(checkpoint, u8_input);
-    let f = embed_all(&fblob, &inputs).unwrap();
-    let q = embed_all(&qblob, &inputs).unwrap();
+    let f = embed_all(&fblob, &inputs, &EmbedOptions::default()).unwrap();
+    let q = embed_all(&qblob, &inputs, &EmbedOptions::default()).unwrap();
     let d = f.len() / inputs.len();
     let pairs = || f.chunks_exact(d).zip(q.chunks_exact(d));
     let cos: Vec<f32> = pairs().map(|(a, b)| cosine(a, b)).collect();
@@ -179,19 +190,19 @@ fn int8_is_deterministic() {
     for checkpoint in [IMAGES[3], POINTS[1]] {
         let inputs = test_inputs(checkpoint);
         let calib = &extra_inputs(checkpoint)[..CALIBRATION];
-        let blob = convert_int8(&golden(checkpoint), &OPTS, calib, false)
+        let blob = convert(&golden(checkpoint), &ConvertOptions::int8(OPTS, calib))
             .unwrap()
             .0;
         assert_eq!(
             blob,
-            convert_int8(&golden(checkpoint), &OPTS, calib, false)
+            convert(&golden(checkpoint), &ConvertOptions::int8(OPTS, calib))
                 .unwrap()
                 .0,
             "{checkpoint}: conversion differs"
         );
         let blob = AlignedBytes::new(&blob);
-        let first = embed_all(&blob, &inputs).unwrap();
-        let second = embed_all(&blob, &inputs).unwrap();
+        let first = embed_all(&blob, &inputs, &EmbedOptions::default()).unwrap();
+        let second = embed_all(&blob, &inputs, &EmbedOptions::default()).unwrap();
         assert!(
             first
                 .iter()
@@ -210,7 +221,14 @@ fn int8_is_deterministic() {
 fn int8_u8_input_blob_takes_raw_rgb() {
     for checkpoint in [IMAGES[0], IMAGES[3]] {
         let calib = &extra_inputs(checkpoint)[..CALIBRATION];
-        let (blob, _, _) = convert_int8(&golden(checkpoint), &OPTS, calib, true).unwrap();
+        let (blob, _, _) = convert(
+            &golden(checkpoint),
+            &ConvertOptions {
+                u8_input: true,
+                ..ConvertOptions::int8(OPTS, calib)
+            },
+        )
+        .unwrap();
         let blob = AlignedBytes::new(&blob);
         let model = panoloc::Model::from_blob(blob.bytes()).unwrap();
         assert!(model.header().u8_input);
@@ -223,9 +241,9 @@ fn int8_u8_input_blob_takes_raw_rgb() {
             model.embed_image(input, &mut arena, &mut out),
             Err(panoloc::Error::WrongInputType)
         );
-        let rgb = weights_tool::inputs::denormalize_rgb(
+        let rgb = weights_tool::io::inputs::denormalize_rgb(
             input,
-            &weights_tool::inputs::REFERENCE_NORMALISATION,
+            &weights_tool::io::inputs::REFERENCE_NORMALISATION,
         );
         model.embed_image_u8(&rgb, &mut arena, &mut out).unwrap();
         assert!(out.iter().all(|v| v.is_finite()));
@@ -289,9 +307,13 @@ fn int8_queries_retrieve_themselves() {
         let near = near_duplicates(checkpoint);
         let gap = separation(&fblob, &near);
         let inputs = database(checkpoint, near);
-        let db = embed_all(&fblob, &inputs).unwrap();
+        let db = embed_all(&fblob, &inputs, &EmbedOptions::default()).unwrap();
         let d = db.len() / inputs.len();
-        let nearest = nearest_entries(&db, &embed_all(&qblob, &inputs).unwrap(), d);
+        let nearest = nearest_entries(
+            &db,
+            &embed_all(&qblob, &inputs, &EmbedOptions::default()).unwrap(),
+            d,
+        );
         let distinct = own_entry_rate(&nearest, 0..DISTINCT);
         let near = own_entry_rate(&nearest, DISTINCT..inputs.len());
         println!(
@@ -319,13 +341,21 @@ fn int8_recaptures_find_their_place() {
     let mut failed = Vec::new();
     for checkpoint in IMAGES.iter().chain(&POINTS) {
         let (fblob, qblob) = blobs(checkpoint, false);
-        let (hblob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F16).unwrap();
+        let (hblob, _, _) = convert(
+            &golden(checkpoint),
+            &ConvertOptions::float(OPTS, Precision::F16),
+        )
+        .unwrap();
         let again = recaptures(checkpoint);
         let gap = separation(&fblob, &again);
         let inputs = database(checkpoint, again);
-        let db = embed_all(&fblob, &inputs).unwrap();
+        let db = embed_all(&fblob, &inputs, &EmbedOptions::default()).unwrap();
         let d = db.len() / inputs.len();
-        let nearest = nearest_entries(&db, &embed_all(&qblob, &inputs).unwrap(), d);
+        let nearest = nearest_entries(
+            &db,
+            &embed_all(&qblob, &inputs, &EmbedOptions::default()).unwrap(),
+            d,
+        );
         // the place itself is the first of the distinct inputs
         let recaptured = DISTINCT..inputs.len();
         let same_place = recaptured
@@ -333,7 +363,12 @@ fn int8_recaptures_find_their_place() {
             .filter(|&i| nearest[i] == 0 || nearest[i] >= DISTINCT)
             .count() as f32
             / recaptured.len() as f32;
-        let f16 = embed_all(&AlignedBytes::new(&hblob), &inputs).unwrap();
+        let f16 = embed_all(
+            &AlignedBytes::new(&hblob),
+            &inputs,
+            &EmbedOptions::default(),
+        )
+        .unwrap();
         let f16 = nearest_entries(&db, &f16, d);
         println!(
             "{checkpoint}: re-captures retrieve their place {:.1} %; own re-capture first: int8 \

@@ -7,9 +7,7 @@
 use host_tests::{distance, golden, image_inputs, norm, point_inputs};
 use panoloc::format::Precision;
 use panoloc::{Error, Isa, Kernels, Model};
-use weights_tool::{
-    convert, convert_int8_with, embed_all_with, AlignedBytes, ImportOptions, RunLimits,
-};
+use weights_tool::{convert, embed_all, AlignedBytes, ConvertOptions, EmbedOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 const CALIBRATION: usize = 24;
@@ -46,13 +44,28 @@ fn calibration(checkpoint: &str) -> Vec<Vec<f32>> {
 
 fn int8_blob(checkpoint: &str, u8_input: bool, kernels: Kernels) -> Vec<u8> {
     let calib = calibration(checkpoint);
-    convert_int8_with(&golden(checkpoint), &OPTS, &calib, u8_input, kernels)
-        .unwrap()
-        .0
+    convert(
+        &golden(checkpoint),
+        &ConvertOptions {
+            u8_input,
+            kernels,
+            ..ConvertOptions::int8(OPTS, &calib)
+        },
+    )
+    .unwrap()
+    .0
 }
 
 fn embed(blob: &AlignedBytes, inputs: &[Vec<f32>], kernels: Kernels) -> Vec<f32> {
-    embed_all_with(blob, inputs, &RunLimits::default(), kernels).unwrap()
+    embed_all(
+        blob,
+        inputs,
+        &EmbedOptions {
+            kernels,
+            ..EmbedOptions::default()
+        },
+    )
+    .unwrap()
 }
 
 /// The variants this CPU supports, printing the ones it lacks (their checks
@@ -100,7 +113,11 @@ fn int8_descriptors_are_bit_identical_under_every_variant() {
 fn f32_descriptors_agree_under_every_variant() {
     let variants = variants();
     for checkpoint in F32 {
-        let (blob, _, _) = convert(&golden(checkpoint), &OPTS, Precision::F32).unwrap();
+        let (blob, _, _) = convert(
+            &golden(checkpoint),
+            &ConvertOptions::float(OPTS, Precision::F32),
+        )
+        .unwrap();
         let blob = AlignedBytes::new(&blob);
         let inputs = test_inputs(checkpoint);
         let want = embed(&blob, &inputs, Kernels::PORTABLE);
@@ -132,7 +149,11 @@ fn f32_descriptors_agree_under_every_variant() {
 
 #[test]
 fn with_isa_accepts_exactly_the_supported_variants() {
-    let (blob, _, _) = convert(&golden(F32[1]), &OPTS, Precision::F32).unwrap();
+    let (blob, _, _) = convert(
+        &golden(F32[1]),
+        &ConvertOptions::float(OPTS, Precision::F32),
+    )
+    .unwrap();
     let blob = AlignedBytes::new(&blob);
     let model = Model::from_blob(blob.bytes()).unwrap();
     assert_eq!(model.isa(), Isa::detect());

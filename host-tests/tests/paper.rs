@@ -5,14 +5,14 @@
 
 use host_tests::{agreement, image_inputs, paper_dir, point_inputs, read_f32};
 use panoloc::format::Precision;
-use weights_tool::{convert, convert_int8, embed_all, AlignedBytes, ImportOptions};
+use weights_tool::{convert, embed_all, AlignedBytes, ConvertOptions, EmbedOptions, ImportOptions};
 
 const OPTS: ImportOptions = ImportOptions {
     input_size: (512, 1024),
     points: 4096,
     no_attention: false,
     max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-    normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+    normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
 };
 
 #[test]
@@ -40,8 +40,10 @@ fn paper_size_matches_pytorch() {
     for (ckpt, expected, inputs) in cases {
         let (_, want) = read_f32(&dir.join(expected)).unwrap();
         for (precision, limit) in [(Precision::F32, 1e-4), (Precision::F16, 1e-2)] {
-            let (blob, stats, _) = convert(&dir.join(ckpt), &OPTS, precision).unwrap();
-            let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
+            let (blob, stats, _) =
+                convert(&dir.join(ckpt), &ConvertOptions::float(OPTS, precision)).unwrap();
+            let got =
+                embed_all(&AlignedBytes::new(&blob), inputs, &EmbedOptions::default()).unwrap();
             let a = agreement(&got, &want, want.len() / inputs.len());
             println!(
                 "{ckpt} {precision:?}: max relative L2 {:.2e}, error/nearest {:.2e}; blob {} B, arena {} B (live peak {} B)",
@@ -53,9 +55,15 @@ fn paper_size_matches_pytorch() {
         // only, since these checkpoints are untrained (far more sensitive to
         // quantization than trained ones); the int8 accuracy target is
         // asserted on the trained small goldens (`tests/int8.rs`).
-        let (blob, stats, _) =
-            convert_int8(&dir.join(ckpt), &OPTS, inputs, ckpt.starts_with("image")).unwrap();
-        let got = embed_all(&AlignedBytes::new(&blob), inputs).unwrap();
+        let (blob, stats, _) = convert(
+            &dir.join(ckpt),
+            &ConvertOptions {
+                u8_input: ckpt.starts_with("image"),
+                ..ConvertOptions::int8(OPTS, inputs)
+            },
+        )
+        .unwrap();
+        let got = embed_all(&AlignedBytes::new(&blob), inputs, &EmbedOptions::default()).unwrap();
         let d = want.len() / inputs.len();
         let cos: Vec<f32> = got
             .chunks_exact(d)

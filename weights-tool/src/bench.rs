@@ -40,8 +40,8 @@ impl Input {
                 if header.u8_input {
                     Input::U8(rgb)
                 } else {
-                    let norm = crate::inputs::blob_normalisation(model);
-                    Input::F32(crate::inputs::normalize_rgb(&rgb, b, c, &norm))
+                    let norm = crate::io::inputs::blob_normalisation(model);
+                    Input::F32(crate::io::inputs::normalize_rgb(&rgb, b, c, &norm))
                 }
             }
             Branch::Points => Input::F32((0..a * 3).map(|_| rng.gen_range(-1.0..1.0)).collect()),
@@ -55,8 +55,8 @@ impl Input {
     pub fn for_blob(model: &Model, tensor: &[f32]) -> Input {
         let header = model.header();
         if header.branch == Branch::Image && header.u8_input {
-            let norm = crate::inputs::blob_normalisation(model);
-            Input::U8(crate::inputs::denormalize_rgb(tensor, &norm))
+            let norm = crate::io::inputs::blob_normalisation(model);
+            Input::U8(crate::io::inputs::denormalize_rgb(tensor, &norm))
         } else {
             Input::F32(tensor.to_vec())
         }

@@ -3,7 +3,8 @@
 //! allocating more than the input allows. Used by the libFuzzer targets of
 //! `fuzz/` and by the deterministic mutation test `tests/fuzz.rs`.
 
-use crate::{checkpoint, import, inputs, inspect, AlignedBytes, RunLimits};
+use crate::io::inputs;
+use crate::{checkpoint, import, inspect, AlignedBytes, EmbedOptions, RunLimits};
 
 /// The checkpoint reader (zip, pickle, safetensors, told apart by content),
 /// loading everything and loading the model tensors only; a state dict that
@@ -17,9 +18,10 @@ pub fn checkpoint(bytes: &[u8]) {
             points: 64,
             no_attention: false,
             max_memory: 256 << 20,
-            normalisation: crate::inputs::REFERENCE_NORMALISATION,
+            normalisation: crate::io::inputs::REFERENCE_NORMALISATION,
         };
-        let _ = crate::convert_state_dict(&sd, &opts, panoloc::format::Precision::F32);
+        let opts = crate::ConvertOptions::float(opts, panoloc::format::Precision::F32);
+        let _ = crate::convert_state_dict(&sd, &opts);
     }
 }
 
@@ -72,11 +74,14 @@ fn run_blob(bytes: &[u8]) {
     if len > 1 << 20 {
         return;
     }
-    let limits = RunLimits {
-        max_arena_bytes: 16 << 20,
-        max_macs: 50_000_000,
+    let opts = EmbedOptions {
+        limits: RunLimits {
+            max_arena_bytes: 16 << 20,
+            max_macs: 50_000_000,
+        },
+        ..EmbedOptions::default()
     };
-    let _ = crate::embed_all_within(&blob, &[vec![0.0; len]], &limits);
+    let _ = crate::embed_all(&blob, &[vec![0.0; len]], &opts);
 }
 
 /// The database loader, `db inspect`, a top-k search and a sequence filter
@@ -98,7 +103,7 @@ fn run_database(bytes: &[u8]) {
     let Ok(db) = panoloc::Database::from_blob(blob.bytes()) else {
         return;
     };
-    let _ = crate::database::inspect(blob.bytes());
+    let _ = crate::db::blob::inspect(blob.bytes());
     let query = vec![1.0f32; db.dim()];
     let mut scratch = vec![0i8; db.scratch_bytes()];
     let _ = db.top_k::<8>(&query, &mut scratch);

@@ -301,7 +301,7 @@ fn preprocessing(h: &panoloc::Header, norm: Option<panoloc::format::Normalisatio
     let stats = match norm {
         Some(n) => format!("mean {:?}, std {:?}", n.mean, n.std),
         None => {
-            let n = crate::inputs::REFERENCE_NORMALISATION;
+            let n = crate::io::inputs::REFERENCE_NORMALISATION;
             format!(
                 "not recorded (format v{} blob), taken as the reference's mean {:?}, std {:?}",
                 h.version, n.mean, n.std

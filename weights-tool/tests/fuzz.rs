@@ -277,7 +277,7 @@ fn fuzz_blob_loader() {
         points: 64,
         no_attention: false,
         max_memory: weights_tool::import::DEFAULT_MAX_MEMORY,
-        normalisation: weights_tool::inputs::REFERENCE_NORMALISATION,
+        normalisation: weights_tool::io::inputs::REFERENCE_NORMALISATION,
     };
     let seeds: Vec<Vec<u8>> = ["image_scnn.pth.tar", "point_plain.ckpt"]
         .iter()
@@ -286,7 +286,11 @@ fn fuzz_blob_loader() {
                 panoloc::format::Precision::F32,
                 panoloc::format::Precision::F16,
             ]
-            .map(|p| weights_tool::convert(&golden(n), &opts, p).unwrap().0)
+            .map(|p| {
+                weights_tool::convert(&golden(n), &weights_tool::ConvertOptions::float(opts, p))
+                    .unwrap()
+                    .0
+            })
         })
         .collect();
     fuzz("blob", &seeds, fuzzing::blob);
@@ -352,7 +356,7 @@ fn fuzz_input_readers() {
 #[test]
 fn fuzz_database_loader() {
     use panoloc::format::database::Storage;
-    use weights_tool::database::{build_blob, DatabaseEntries};
+    use weights_tool::db::blob::{build_blob, DatabaseEntries};
     let (n, dim) = (6, 8);
     let entries = DatabaseEntries {
         dim,

@@ -781,7 +781,7 @@ fn normalisation_is_stored_in_the_blob_and_used() {
         .save(&png)
         .unwrap();
     let by_hand = dir.path().join("t.npy");
-    let chw = weights_tool::inputs::normalize_rgb(&px[..n], 64, 128, &custom);
+    let chw = weights_tool::io::inputs::normalize_rgb(&px[..n], 64, 128, &custom);
     write_npy(&by_hand, &[3, 64, 128], &chw, false);
     let from_png = embed(dir.path(), &blob, &[&png]);
     assert_eq!(from_png, embed(dir.path(), &blob, &[&by_hand]));

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use panoloc::sphere::{BilinearTap, OUTSIDE};
-use weights_tool::sphere_grid::{
+use weights_tool::emit::sphere_grid::{
     bilinear_difference, build_bilinear, build_nearest, decode_bilinear, decode_nearest,
     reference_bilinear, reference_grid, reference_nearest,
 };

@@ -3,7 +3,7 @@
 //! the [`database`] blob that `weights-tool db build` writes.
 //!
 //! The model blob's items are re-exported here (`panoloc::format::MAGIC`,
-//! `panoloc::format::Blob`, ...), as they were before the split.
+//! `panoloc::format::Blob`, ...).
 
 pub mod container;
 pub mod database;

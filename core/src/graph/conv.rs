@@ -388,7 +388,7 @@ impl Rows<'_, '_, '_> {
     /// cin]` patches (spherical nearest or zero-padded im2col), then `gemm(ho,
     /// m, patches, row)`, `m` the output width. One copy of the loop for
     /// every kind of GEMM (on Cortex-M its own function: a copy per caller
-    /// made LLVM outline the index walk, 2 % slower on the stem).
+    /// makes LLVM outline the index walk, slower on the stem).
     #[cfg_attr(not(target_arch = "x86_64"), inline(never))]
     fn each(&mut self, dst: &mut [i8], gemm: &mut RowGemm<'_>) -> Result<()> {
         let ConvI8 {

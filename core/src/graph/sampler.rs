@@ -108,8 +108,7 @@ impl Sampler<'_> {
     /// The input pixel of every tap of output row `ho` of a conv
     /// (`idx[t * out_w + wo]`). On Cortex-M its own function, with the
     /// nearest-table walk inlined: inlined into the conv's row loop, the
-    /// walk was left out of line and spilled a register (2 % slower on the
-    /// stem).
+    /// walk is left out of line and spills a register on the stem.
     #[cfg_attr(target_arch = "x86_64", inline(always))]
     #[cfg_attr(not(target_arch = "x86_64"), inline(never))]
     pub(super) fn conv_row(

@@ -6,17 +6,15 @@
 //! One family per module, each with its API, its scalar reference and its
 //! run-time dispatch in `mod.rs` and one file per variant ([`isa`] names
 //! them): [`gemm`] (f32 GEMM), [`qgemm`] (int8 GEMM), [`vlad`] (NetVLAD, f32
-//! and int8, with its integer [`vlad::sums`]), [`distance`]; shared pieces
-//! ([`requant`], [`quantize`], [`vector`], [`align`], [`taps`]) are defined
+//! and int8, with its integer [`vlad::sums`]), [`distance`], [`gather`]
+//! (im2col) and [`pool`] (max-pools); shared pieces ([`requant`],
+//! [`quantize`], [`vector`], [`align`], [`taps`], [`rows`]) are defined
 //! once.
 
 pub mod align;
-pub mod bilinear_pool_i8;
 pub(crate) mod bytes;
 pub mod distance;
 pub mod gather;
-#[cfg(any(target_arch = "arm", test))]
-pub mod gather_fixed_c;
 pub mod gemm;
 pub mod isa;
 pub mod pool;
@@ -24,13 +22,13 @@ pub mod qgemm;
 pub mod quantize;
 pub mod requant;
 pub mod rows;
+#[cfg(target_arch = "x86_64")]
+mod sse2;
 pub mod taps;
 #[cfg(test)]
 pub(crate) mod test_rng;
 pub mod vector;
 pub mod vlad;
-#[cfg(target_arch = "x86_64")]
-mod x86_64;
 
 /// `x`, checked to be `Some` in debug builds: for the lookups that a
 /// kernel's validated shapes guarantee. Release builds keep the caller's

@@ -17,8 +17,8 @@ use panoloc_demo::{
     calibration_world, convert_image, database_entries, model_path, CALIBRATION_STRIDE,
 };
 use rayon::prelude::*;
-use weights_tool::database::build_blob;
-use weights_tool::eval::{nearest, nearest_refined};
+use weights_tool::db::blob::build_blob;
+use weights_tool::db::recall::{nearest, nearest_refined};
 
 const SHORTLISTS: [usize; 7] = [1, 2, 4, 8, 16, 32, 64];
 
@@ -119,7 +119,7 @@ fn main() -> Result<()> {
         }
         println!(
             "  int8-refine R={} top-5 order = f32: {refine_top5}/{n} ({:.2} %)",
-            panoloc::matcher::REFINE_SHORTLIST,
+            panoloc::database::REFINE_SHORTLIST,
             pct(refine_top5)
         );
         println!(

@@ -17,10 +17,11 @@ use demo_world::{Pose, Traversal, World, WorldConfig};
 use panoloc::format::database::Storage;
 use panoloc::{Database, LocalizerConfig, Model};
 use rayon::prelude::*;
-use weights_tool::database::{build_blob, DatabaseEntries};
-use weights_tool::eval::{recall, Recall};
-use weights_tool::localize::{run_drive, DriveSummary, Frame, FrameResult, OdometryError};
-use weights_tool::{convert_int8, inputs, AlignedBytes, ImportOptions};
+use weights_tool::db::blob::{build_blob, DatabaseEntries};
+use weights_tool::db::drive::{run_drive, DriveSummary, Frame, FrameResult, OdometryError};
+use weights_tool::db::recall::{recall, Recall};
+use weights_tool::io::inputs;
+use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
 
 pub mod picture;
 
@@ -158,11 +159,12 @@ pub fn convert_image(
             inputs::normalize_rgb(&rgb, h, w, &inputs::REFERENCE_NORMALISATION)
         })
         .collect();
-    let (blob, _, _) = convert_int8(
+    let (blob, _, _) = convert(
         image_checkpoint,
-        &import_options(calib),
-        &calib_images,
-        true,
+        &ConvertOptions {
+            u8_input: true,
+            ..ConvertOptions::int8(import_options(calib), &calib_images)
+        },
     )
     .with_context(|| format!("converting {}", image_checkpoint.display()))?;
     Ok(AlignedBytes::new(&blob))
@@ -180,11 +182,9 @@ pub fn convert_points(
         .iter()
         .map(|s| xyz(s))
         .collect();
-    let (blob, _, _) = convert_int8(
+    let (blob, _, _) = convert(
         point_checkpoint,
-        &import_options(calib),
-        &calib_submaps,
-        false,
+        &ConvertOptions::int8(import_options(calib), &calib_submaps),
     )
     .with_context(|| format!("converting {}", point_checkpoint.display()))?;
     Ok(AlignedBytes::new(&blob))

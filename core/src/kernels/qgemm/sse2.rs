@@ -7,7 +7,7 @@ use core::arch::x86_64::{
     __m128i, _mm_add_epi32, _mm_madd_epi16, _mm_setzero_si128, _mm_storeu_si128,
 };
 
-use crate::kernels::x86_64::load8;
+use crate::kernels::sse2::load8;
 
 /// Rows of `a` per tile.
 pub const MR: usize = RC.0;

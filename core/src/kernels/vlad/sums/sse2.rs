@@ -7,7 +7,7 @@ use core::arch::x86_64::{
     _mm_setzero_si128, _mm_srai_epi16, _mm_storeu_si128, _mm_unpackhi_epi8, _mm_unpacklo_epi8,
 };
 
-use crate::kernels::x86_64::load8;
+use crate::kernels::sse2::load8;
 
 /// The 4 lanes of `v`, summed (wrapping).
 #[inline(always)]
