@@ -321,7 +321,7 @@ fn preprocessing(h: &panoloc::Header, norm: Option<panoloc::format::Normalisatio
             }
         ),
         panoloc::Branch::Points => format!(
-            "{} points (x, y, z) in metres as the sensor gives them, not centred or scaled; KITTI scans: a seeded random subset of {} without replacement, intensity dropped",
+            "{} points (x, y, z) as the network was trained on them (the reference: metres, as the sensor gives them; the demo models: demo-world's normalised sub-maps), used as given, not centred or scaled; KITTI scans: a seeded random subset of {} without replacement, intensity dropped",
             h.input_dims[0], h.input_dims[0]
         ),
     }
