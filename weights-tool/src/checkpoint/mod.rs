@@ -2,7 +2,7 @@
 //! training code writes them) and `.safetensors` files.
 //!
 //! Pickled code is never executed. `data.pkl` is decoded by a small, restricted
-//! stack machine ([`pickle`]) in which `GLOBAL`/`REDUCE`/`NEWOBJ` only build inert
+//! stack machine (`pickle`) in which `GLOBAL`/`REDUCE`/`NEWOBJ` only build inert
 //! "call" nodes naming the global and holding its arguments. Afterwards only a
 //! handful of known torch globals (`torch._utils._rebuild_tensor_v2`,
 //! `_rebuild_parameter`, `torch.*Storage`, `collections.OrderedDict`, ...) are

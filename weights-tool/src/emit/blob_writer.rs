@@ -553,11 +553,11 @@ fn channel_pairs(features: &[(f32, f32)], c: usize) -> Result<Vec<(i32, i32)>> {
 }
 
 /// Serialises `net` with weights in `precision`; returns the blob and its
-/// sizes. The steps: the op records and their sections ([`op_records`]),
-/// the arena plan of values and scratch ([`plan_arena`]), the records'
-/// arena offsets ([`place_ops`]), the normalisation section
-/// ([`normalisation_section`]), the section layout ([`lay_out`]) and the
-/// header ([`write_header`]).
+/// sizes. The steps: the op records and their sections (`op_records`),
+/// the arena plan of values and scratch (`plan_arena`), the records'
+/// arena offsets (`place_ops`), the normalisation section
+/// (`normalisation_section`), the section layout (`lay_out`) and the
+/// header (`write_header`).
 pub fn write_blob(net: &Network, precision: Precision) -> Result<(Vec<u8>, BlobStats)> {
     let (mut sections, mut records) = op_records(net, precision)?;
     let arena = plan_arena(net, &records)?;
