@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
+pub mod blob_edit;
 pub mod firmware;
 
 /// The conversion options of the golden checkpoints: 64 x 128 images, 512

@@ -12,9 +12,11 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use host_tests::blob_edit::{
+    edit, entry_at, find_op, get, op, op_count, op_word, put, sections, with_crc, Entry,
+};
 use panoloc::format::{
-    crc32_skipping, field, DType, Precision, ARENA_ALIGN, HEADER_BYTES, MAX_SECTIONS,
-    OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
+    field, DType, Precision, ARENA_ALIGN, HEADER_BYTES, MAX_SECTIONS, OP_RECORD_BYTES,
 };
 use panoloc::graph::{flag, opcode, MAX_DIM, NONE, QPARAM_HEAD};
 use panoloc::kernels::vlad::int8::{SE_MAX_ROWS, VLAD_MAX_POINTS};
@@ -103,28 +105,6 @@ fn all_blobs() -> [(&'static str, &'static [u8]); 3] {
     ]
 }
 
-fn get(blob: &[u8], at: usize) -> u32 {
-    u32::from_le_bytes(blob[at..at + 4].try_into().unwrap())
-}
-
-fn put(blob: &mut [u8], at: usize, value: u32) {
-    blob[at..at + 4].copy_from_slice(&value.to_le_bytes());
-}
-
-/// Recomputes and stores the CRC, so that a mutation reaches the checks behind it.
-fn with_crc(mut blob: Vec<u8>) -> Vec<u8> {
-    let crc = crc32_skipping(&blob, field::CRC);
-    put(&mut blob, field::CRC, crc);
-    blob
-}
-
-/// A copy of `blob` changed by `f`, with the CRC recomputed.
-fn edit(blob: &[u8], f: impl FnOnce(&mut Vec<u8>)) -> Vec<u8> {
-    let mut b = blob.to_vec();
-    f(&mut b);
-    with_crc(b)
-}
-
 /// A copy of `blob` with the byte at `at` inverted (CRC left stale).
 fn flipped(blob: &[u8], at: usize) -> Vec<u8> {
     let mut b = blob.to_vec();
@@ -144,61 +124,6 @@ fn expect(bytes: &[u8], want: Error, what: &str) {
     assert_eq!(load(bytes), Err(want), "{what}");
 }
 
-/// One section-table entry.
-#[derive(Clone, Copy, Debug)]
-struct Entry {
-    dtype: u32,
-    offset: usize,
-    bytes: usize,
-    elems: usize,
-}
-
-impl Entry {
-    fn end(&self) -> usize {
-        self.offset + self.bytes
-    }
-}
-
-/// Byte offset of section-table entry `index`.
-fn entry_at(index: usize) -> usize {
-    HEADER_BYTES + index * SECTION_ENTRY_BYTES
-}
-
-fn sections(blob: &[u8]) -> Vec<Entry> {
-    (0..get(blob, field::SECTION_COUNT) as usize)
-        .map(|i| {
-            let at = entry_at(i);
-            Entry {
-                dtype: get(blob, at),
-                offset: get(blob, at + 4) as usize,
-                bytes: get(blob, at + 8) as usize,
-                elems: get(blob, at + 12) as usize,
-            }
-        })
-        .collect()
-}
-
-fn op_count(blob: &[u8]) -> usize {
-    sections(blob)[0].elems
-}
-
-/// Byte offset of word `word` of op record `op`.
-fn op_word(blob: &[u8], op: usize, word: usize) -> usize {
-    sections(blob)[0].offset + op * OP_RECORD_BYTES + word * 4
-}
-
-fn op(blob: &[u8], op: usize) -> [u32; 16] {
-    core::array::from_fn(|w| get(blob, op_word(blob, op, w)))
-}
-
-/// Index of the first op for which `pred` holds.
-fn find_op(blob: &[u8], pred: impl Fn(&[u32; 16]) -> bool) -> usize {
-    (0..op_count(blob))
-        .find(|&i| pred(&op(blob, i)))
-        .expect("no op matches")
-}
-
-/// Geometry of a CONV / MAX_POOL record: (h, w, k, stride, out_h, out_w, taps).
 fn geometry(r: &[u32; 16]) -> (usize, usize, usize, usize, usize, usize, usize) {
     let (h, w) = (r[6] as usize, r[7] as usize);
     let (k, s) = ((r[10] & 0xFF) as usize, ((r[10] >> 8) & 0xFF) as usize);

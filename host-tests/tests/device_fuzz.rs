@@ -27,17 +27,18 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use host_tests::blob_edit::{find_op, fix_crc, get, op_count, op_word, put, sections, Entry};
 use host_tests::{golden, image_inputs, point_inputs};
 use panoloc::format::database::Storage;
 use panoloc::format::{
-    crc32_skipping, field, DType, Precision, HEADER_BYTES, OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
+    field, DType, Precision, HEADER_BYTES, OP_RECORD_BYTES, SECTION_ENTRY_BYTES,
 };
 use panoloc::graph::{flag, opcode, word, NONE};
 use panoloc::{Branch, Database, Error, Kernels, Localizer, LocalizerConfig, Model, Motion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use weights_tool::db::blob::{build_blob, DatabaseEntries};
-use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
+use weights_tool::{convert, fuzzing, AlignedBytes, ConvertOptions, ImportOptions};
 
 const OPTS: ImportOptions = host_tests::GOLDEN_OPTS;
 
@@ -73,21 +74,6 @@ const EXTREMES: [f32; 10] = [
     1e-42,
     0.0,
 ];
-
-fn budget() -> Duration {
-    let secs = std::env::var("PANOLOC_FUZZ_SECS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(4.0);
-    Duration::from_secs_f64(secs)
-}
-
-fn fuzz_seed() -> u64 {
-    std::env::var("PANOLOC_FUZZ_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(29)
-}
 
 // ---------------------------------------------------------------------------
 // Blobs, inputs and their layout
@@ -175,43 +161,6 @@ fn seeds() -> Vec<Seed> {
             int8: true,
         },
     ]
-}
-
-fn get(b: &[u8], at: usize) -> u32 {
-    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
-}
-
-fn put(b: &mut [u8], at: usize, v: u32) {
-    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
-}
-
-/// The section table of `b`.
-fn sections(b: &[u8]) -> Layout {
-    let count = get(b, field::SECTION_COUNT) as usize;
-    (0..count)
-        .map(|i| {
-            let e = HEADER_BYTES + i * SECTION_ENTRY_BYTES;
-            (
-                DType::from_code(get(b, e)),
-                get(b, e + 4) as usize,
-                get(b, e + 12) as usize,
-            )
-        })
-        .collect()
-}
-
-/// Byte offset of word `w` of op record `i`.
-fn op_word(b: &[u8], i: usize, w: usize) -> usize {
-    sections(b)[0].1 + i * OP_RECORD_BYTES + 4 * w
-}
-
-fn op_count(b: &[u8]) -> usize {
-    sections(b)[0].2
-}
-
-fn fix_crc(b: &mut [u8], crc: usize) {
-    let sum = crc32_skipping(b, crc);
-    put(b, crc, sum);
 }
 
 // ---------------------------------------------------------------------------
@@ -345,9 +294,7 @@ fn shape_type_and_non_finite_constants_are_refused() {
         .iter()
         .find(|s| s.name == "image resnet int8")
         .unwrap();
-    let conv = (0..op_count(&resnet.blob))
-        .find(|&i| get(&resnet.blob, op_word(&resnet.blob, i, 0)) == opcode::CONV_I8)
-        .unwrap();
+    let conv = find_op(&resnet.blob, |r| r[0] == opcode::CONV_I8);
     let stem = op_word(&resnet.blob, conv, word::GEOMETRY);
     let geometry = get(&resnet.blob, stem);
     assert_eq!(geometry >> 16, 3, "the plain stem pads by 3");
@@ -376,13 +323,14 @@ fn shape_type_and_non_finite_constants_are_refused() {
             }
         }
         let mut planted = 0;
-        for (index, &(dtype, offset, elems)) in sections(b).iter().enumerate() {
+        for (index, section) in sections(b).iter().enumerate() {
+            let (dtype, offset) = (DType::from_code(section.dtype), section.offset);
             let bits = match dtype {
                 Some(DType::F32) => [f32::INFINITY.to_bits(), f32::NAN.to_bits()],
                 Some(DType::F16) => [0x7C00, 0x7E00],
                 _ => continue,
             };
-            if elems == 0 {
+            if section.elems == 0 {
                 continue;
             }
             for v in bits {
@@ -423,16 +371,29 @@ fn new_word(rng: &mut ChaCha8Rng, old: u32) -> u32 {
     }
 }
 
-/// A blob's section table: per section its dtype, byte offset and
-/// element count.
-type Layout = Vec<(Option<DType>, usize, usize)>;
+/// A random non-empty section of one of `dtypes` among `secs`: its dtype,
+/// byte offset and element count.
+fn pick_section(
+    rng: &mut ChaCha8Rng,
+    secs: &[Entry],
+    dtypes: &[DType],
+) -> Option<(DType, usize, usize)> {
+    let found: Vec<_> = secs
+        .iter()
+        .filter_map(|s| {
+            let dtype = DType::from_code(s.dtype).filter(|d| dtypes.contains(d))?;
+            (s.elems > 0).then_some((dtype, s.offset, s.elems))
+        })
+        .collect();
+    (!found.is_empty()).then(|| found[rng.gen_range(0..found.len())])
+}
 
-/// One structured mutation of `b`, a copy of a blob laid out as `secs`
-/// (read from the unmutated blob, so that a changed section table does not
-/// move the next mutation), described.
-fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &Layout) -> String {
-    let n = secs[0].2;
-    let op_word = |_: &[u8], i: usize, w: usize| secs[0].1 + i * OP_RECORD_BYTES + 4 * w;
+/// One structured mutation of `b`, a copy of a blob whose section table is
+/// `secs` (read from the unmutated blob, so that a changed section table
+/// does not move the next mutation), described.
+fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &[Entry]) -> String {
+    let n = secs[0].elems;
+    let op_word = |_: &[u8], i: usize, w: usize| secs[0].offset + i * OP_RECORD_BYTES + 4 * w;
     let record = |b: &[u8], i: usize| {
         let at = op_word(b, i, 0);
         b[at..at + OP_RECORD_BYTES].to_vec()
@@ -472,17 +433,13 @@ fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &Layout) -> String {
             format!("op {i} word {w} = {v:#x}")
         }
         4 => {
-            let floats: Vec<_> = secs
-                .iter()
-                .filter(|s| matches!(s.0, Some(DType::F32 | DType::F16)) && s.2 > 0)
-                .collect();
-            let Some(&&(dtype, offset, elems)) = floats.get(rng.gen_range(0..floats.len().max(1)))
+            let Some((dtype, offset, elems)) = pick_section(rng, secs, &[DType::F32, DType::F16])
             else {
                 return "no float section".into();
             };
             let e = rng.gen_range(0..elems);
             let v = EXTREMES[rng.gen_range(0..EXTREMES.len())];
-            if dtype == Some(DType::F16) {
+            if dtype == DType::F16 {
                 let h = half::f16::from_f32(v).to_bits();
                 b[offset + 2 * e..offset + 2 * e + 2].copy_from_slice(&h.to_le_bytes());
             } else {
@@ -491,11 +448,8 @@ fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &Layout) -> String {
             format!("float {e} at {offset} = {v}")
         }
         5 => {
-            let words: Vec<_> = secs
-                .iter()
-                .filter(|s| matches!(s.0, Some(DType::I32 | DType::U32)) && s.2 > 0)
-                .collect();
-            let Some(&&(_, offset, elems)) = words.get(rng.gen_range(0..words.len().max(1))) else {
+            let Some((_, offset, elems)) = pick_section(rng, secs, &[DType::I32, DType::U32])
+            else {
                 return "no integer section".into();
             };
             // Parameter headers and the first channels most often.
@@ -509,11 +463,7 @@ fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &Layout) -> String {
             format!("word {e} at {offset} = {v:#x}")
         }
         6 => {
-            let i8s: Vec<_> = secs
-                .iter()
-                .filter(|s| matches!(s.0, Some(DType::I8)) && s.2 > 0)
-                .collect();
-            let Some(&&(_, offset, elems)) = i8s.get(rng.gen_range(0..i8s.len().max(1))) else {
+            let Some((_, offset, elems)) = pick_section(rng, secs, &[DType::I8]) else {
                 return "no int8 section".into();
             };
             let e = rng.gen_range(0..elems);
@@ -539,8 +489,8 @@ fn mutate_blob(rng: &mut ChaCha8Rng, b: &mut [u8], secs: &Layout) -> String {
 #[test]
 fn fuzz_blobs() {
     let seeds = seeds();
-    let mut rng = ChaCha8Rng::seed_from_u64(fuzz_seed());
-    let (start, budget) = (Instant::now(), budget());
+    let mut rng = ChaCha8Rng::seed_from_u64(fuzzing::seed(29));
+    let (start, budget) = (Instant::now(), fuzzing::budget());
     let (mut execs, mut accepted) = (0usize, 0usize);
     let mut findings = Vec::new();
     while start.elapsed() < budget {
@@ -660,8 +610,8 @@ fn check_database(bytes: &[u8], rng: &mut ChaCha8Rng) -> Result<bool, String> {
 fn fuzz_databases() {
     use panoloc::format::database::{field as dbf, HEADER_BYTES as DB_HEADER};
     let seeds = database_seeds();
-    let mut rng = ChaCha8Rng::seed_from_u64(fuzz_seed());
-    let (start, budget) = (Instant::now(), budget());
+    let mut rng = ChaCha8Rng::seed_from_u64(fuzzing::seed(29));
+    let (start, budget) = (Instant::now(), fuzzing::budget());
     let (mut execs, mut accepted) = (0usize, 0usize);
     let mut findings = Vec::new();
     while start.elapsed() < budget {

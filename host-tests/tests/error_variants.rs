@@ -4,6 +4,7 @@
 //! when the tests run on such a target, e.g. under
 //! `cargo miri test --target s390x-unknown-linux-gnu`.
 
+use host_tests::blob_edit::{find_op, get, op_word, put, sections, with_crc};
 use panoloc::format::{self, field, HEADER_BYTES};
 use panoloc::{Error, Model};
 use weights_tool::{convert, AlignedBytes, ConvertOptions, ImportOptions};
@@ -25,26 +26,14 @@ fn blob(name: &str) -> Vec<u8> {
     .0
 }
 
-fn u32_at(b: &[u8], at: usize) -> u32 {
-    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
-}
-
 /// Sets a little-endian word and fixes the checksum.
 fn patch(mut b: Vec<u8>, at: usize, v: u32) -> Vec<u8> {
-    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
-    let crc = format::crc32_skipping(&b, field::CRC);
-    b[field::CRC..field::CRC + 4].copy_from_slice(&crc.to_le_bytes());
-    b
+    put(&mut b, at, v);
+    with_crc(b)
 }
 
 fn load(b: &[u8]) -> Result<(), Error> {
     Model::from_blob(AlignedBytes::new(b).bytes()).map(|_| ())
-}
-
-/// Byte offset of word `w` of op record `i`.
-fn op_word(b: &[u8], i: usize, w: usize) -> usize {
-    let ops = u32_at(b, HEADER_BYTES + 4) as usize;
-    ops + i * format::OP_RECORD_BYTES + 4 * w
 }
 
 #[test]
@@ -80,8 +69,8 @@ fn blob_validation_errors() {
         Err(Error::BadGraph)
     );
     // The stem's nearest-neighbour rows table: a row index far outside the image.
-    let rows = u32_at(&b, op_word(&b, 0, 13)) as usize;
-    let rows_at = u32_at(&b, HEADER_BYTES + 16 * rows + 4) as usize;
+    let rows = get(&b, op_word(&b, 0, 13)) as usize;
+    let rows_at = get(&b, HEADER_BYTES + 16 * rows + 4) as usize;
     assert_eq!(
         load(&patch(b.clone(), rows_at, 0x7FFF_FFFF)),
         Err(Error::BadTable)
@@ -125,17 +114,12 @@ fn inference_errors() {
     // Finite constants too large for f32 arithmetic (every NetVLAD centroid
     // f32::MAX): the residual sums overflow and the descriptor is NaN.
     let mut huge = blob("image_resnet.pth.tar");
-    let ops = u32_at(&huge, HEADER_BYTES + 12) as usize;
-    let netvlad = (0..ops)
-        .find(|&i| u32_at(&huge, op_word(&huge, i, 0)) == panoloc::graph::opcode::NETVLAD)
-        .unwrap();
-    let centroids = u32_at(&huge, op_word(&huge, netvlad, 13)) as usize;
-    let entry = HEADER_BYTES + centroids * format::SECTION_ENTRY_BYTES;
-    let (at, n) = (u32_at(&huge, entry + 4) as usize, u32_at(&huge, entry + 12));
-    for i in 0..n as usize {
-        huge[at + 4 * i..at + 4 * i + 4].copy_from_slice(&f32::MAX.to_le_bytes());
+    let netvlad = find_op(&huge, |r| r[0] == panoloc::graph::opcode::NETVLAD);
+    let centroids = sections(&huge)[get(&huge, op_word(&huge, netvlad, 13)) as usize];
+    for i in 0..centroids.elems {
+        put(&mut huge, centroids.offset + 4 * i, f32::MAX.to_bits());
     }
-    let huge = AlignedBytes::new(&patch(huge, field::CRC, 0));
+    let huge = AlignedBytes::new(&with_crc(huge));
     let overflowing = Model::from_blob(huge.bytes()).unwrap();
     assert_eq!(
         overflowing.embed_image(&input, &mut arena, &mut out),
@@ -181,13 +165,13 @@ fn inference_errors() {
 #[test]
 fn normalisation_section_errors() {
     let b = blob("image_resnet.pth.tar");
-    assert_eq!(u32_at(&b, field::VERSION), format::VERSION);
-    let index = u32_at(&b, field::NORM_SECTION) as usize;
+    assert_eq!(get(&b, field::VERSION), format::VERSION);
+    let index = get(&b, field::NORM_SECTION) as usize;
     assert!(index > 0);
     let entry = HEADER_BYTES + index * format::SECTION_ENTRY_BYTES;
-    assert_eq!(u32_at(&b, entry), format::DType::F32.code());
-    assert_eq!(u32_at(&b, entry + 12), 6);
-    let data = u32_at(&b, entry + 4) as usize;
+    assert_eq!(get(&b, entry), format::DType::F32.code());
+    assert_eq!(get(&b, entry + 12), 6);
+    let data = get(&b, entry + 4) as usize;
     for (what, at, v) in [
         ("std 0", 3, 0.0f32),
         ("std negative", 5, -0.3),
@@ -202,7 +186,7 @@ fn normalisation_section_errors() {
         Err(Error::BadHeader),
         "a version-3 image blob without normalisation"
     );
-    let count = u32_at(&b, field::SECTION_COUNT);
+    let count = get(&b, field::SECTION_COUNT);
     for bad in [count, u32::MAX] {
         assert_eq!(
             load(&patch(b.clone(), field::NORM_SECTION, bad)),
@@ -221,7 +205,7 @@ fn normalisation_section_errors() {
         "a normalisation in a version-2 blob"
     );
     let points = blob("point_plain.ckpt");
-    assert_eq!(u32_at(&points, field::NORM_SECTION), 0);
+    assert_eq!(get(&points, field::NORM_SECTION), 0);
     assert_eq!(
         load(&patch(points, field::NORM_SECTION, 1)),
         Err(Error::BadHeader)

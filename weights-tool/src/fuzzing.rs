@@ -3,8 +3,29 @@
 //! allocating more than the input allows. Used by the libFuzzer targets of
 //! `fuzz/` and by the deterministic mutation test `tests/fuzz.rs`.
 
+use std::time::Duration;
+
 use crate::io::inputs;
 use crate::{checkpoint, import, inspect, AlignedBytes, EmbedOptions, RunLimits};
+
+/// How long each deterministic fuzz target runs: `PANOLOC_FUZZ_SECS`
+/// seconds, default 4 (the mutation tests of weights-tool and host-tests).
+pub fn budget() -> Duration {
+    let secs = std::env::var("PANOLOC_FUZZ_SECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(4.0);
+    Duration::from_secs_f64(secs)
+}
+
+/// The seed of a deterministic fuzz run: `PANOLOC_FUZZ_SEED`, else
+/// `default`.
+pub fn seed(default: u64) -> u64 {
+    std::env::var("PANOLOC_FUZZ_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
+}
 
 /// The checkpoint reader (zip, pickle, safetensors, told apart by content),
 /// loading everything and loading the model tensors only; a state dict that

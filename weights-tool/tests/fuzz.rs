@@ -21,21 +21,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use weights_tool::fuzzing;
 
-fn budget() -> Duration {
-    let secs = std::env::var("PANOLOC_FUZZ_SECS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(4.0);
-    Duration::from_secs_f64(secs)
-}
-
-fn seed() -> u64 {
-    std::env::var("PANOLOC_FUZZ_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(10)
-}
-
 fn fixture(name: &str) -> Vec<u8> {
     std::fs::read(
         Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -123,8 +108,8 @@ fn mutate(rng: &mut ChaCha8Rng, data: &mut Vec<u8>, other: &[u8]) {
 /// saving the input) on a panic or an execution over 5 s (a hang; the
 /// slowest seen is printed, about 2 s for a blob on a loaded 2-core machine).
 fn fuzz(name: &str, seeds: &[Vec<u8>], target: fn(&[u8])) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed() ^ name.len() as u64);
-    let (start, budget) = (Instant::now(), budget());
+    let mut rng = ChaCha8Rng::seed_from_u64(fuzzing::seed(10) ^ name.len() as u64);
+    let (start, budget) = (Instant::now(), fuzzing::budget());
     let (mut execs, mut slowest) = (0u64, Duration::ZERO);
     if let Some(dir) = std::env::var_os("PANOLOC_FUZZ_CORPUS") {
         let dir = Path::new(&dir).join(name);
